@@ -1,0 +1,16 @@
+# Primary config. Experiments live in conf/exp/ and are applied with +exp=NAME.
+defaults:
+  - scene: hardness
+  - model: tacpromp
+  - eval: default
+  - trainer: default
+  - _self_
+
+seed: 0
+data:
+  root: data              # cache of simulated datasets (relative to the launch directory)
+  path: null              # a user's own dataset directory (format: tacpromp_torch/data.py)
+  arm: pose               # pose (position + wxyz quaternion) or joints
+  demos_per_interaction: 20
+  workers: 2              # simulation processes
+  sensor_noise: default   # name of a noise model in sim/tactile.py (zero for tests)

@@ -1,0 +1,68 @@
+"""Phase, normalised Gaussian basis functions and basis weights (paper section II-B, eq. 2).
+
+The block-diagonal Psi_t of eq. (2) is never formed: every channel shares one (T, K) basis matrix
+``Phi`` and the weights of a demonstration are stored as a (D, K) array, flattened channel-major
+into the stacked weight vector w = [w_1, ..., w_D] of eq. (4).
+"""
+from __future__ import annotations
+
+from typing import Sequence
+
+import torch
+from torch import Tensor
+
+
+def phase(num_steps: int, *, device=None, dtype=torch.float64) -> Tensor:
+    """Phase z in [0, 1] at ``num_steps`` evenly spaced steps: (T,)."""
+    return torch.linspace(0.0, 1.0, num_steps, device=device, dtype=dtype)
+
+
+def gaussian_basis(z: Tensor, num_basis: int, width: float | None = None) -> Tensor:
+    """Normalised Gaussian basis functions evaluated at phases ``z`` (T,): returns (T, K).
+
+    Centres are evenly spaced over [0, 1]; ``width`` is the standard deviation of each Gaussian
+    in phase units, by default the spacing between centres.
+    """
+    if num_basis < 1:
+        raise ValueError(f"num_basis must be >= 1, got {num_basis}")
+    centres = torch.linspace(0.0, 1.0, num_basis, device=z.device, dtype=z.dtype)
+    if width is None:
+        width = 1.0 / max(num_basis - 1, 1)
+    if width <= 0:
+        raise ValueError(f"basis width must be positive, got {width}")
+    logits = -0.5 * ((z[:, None] - centres[None, :]) / width) ** 2
+    # Normalising in log space keeps far-off phases finite (no 0/0).
+    return torch.softmax(logits, dim=-1)
+
+
+def resample(demos: Sequence[Tensor] | Tensor, num_steps: int) -> Tensor:
+    """Map each demo (T_i, D) to phase [0, 1] and resample it linearly to ``num_steps``: (N, T, D)."""
+    if isinstance(demos, Tensor) and demos.ndim == 3 and demos.shape[1] == num_steps:
+        return demos
+    out = []
+    for demo in demos:
+        t_i = demo.shape[0]
+        pos = torch.linspace(0.0, t_i - 1, num_steps, device=demo.device, dtype=torch.float64)
+        lo = pos.floor().long().clamp(max=t_i - 2)
+        frac = (pos - lo).to(demo.dtype)[:, None]
+        out.append(demo[lo] * (1 - frac) + demo[lo + 1] * frac)
+    return torch.stack(out)
+
+
+def fit_weights(trajectories: Tensor, basis: Tensor, ridge: float) -> Tensor:
+    """Regularised least squares weights, batched over demos and channels in one solve.
+
+    ``trajectories`` (N, T, D), ``basis`` (T, K) -> weights (N, D, K) with
+    w = (Phi^T Phi + ridge I)^-1 Phi^T y for every demo and channel (section II-B).
+    """
+    k = basis.shape[1]
+    gram = basis.T @ basis + ridge * torch.eye(k, device=basis.device, dtype=basis.dtype)
+    chol = torch.linalg.cholesky(gram)
+    rhs = torch.einsum("tk,ntd->kdn", basis, trajectories)  # (K, D, N)
+    sol = torch.cholesky_solve(rhs.reshape(k, -1), chol).reshape(rhs.shape)
+    return sol.permute(2, 1, 0).contiguous()
+
+
+def trajectories_from_weights(weights: Tensor, basis: Tensor) -> Tensor:
+    """Mean trajectory Psi w for weights (..., D, K) and basis (T, K): (..., T, D)."""
+    return torch.einsum("tk,...dk->...td", basis, weights)

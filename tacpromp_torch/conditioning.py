@@ -1,0 +1,164 @@
+"""Closed-form Gaussian conditioning in weight space (eqs. 5-7) and the marginal likelihood of an
+observation (eq. 10), for the structured weight covariances of this library.
+
+Weight-space Gaussians are stored as
+
+    Sigma = U C U^T + sigma2 (I - U U^T),
+
+with U (P, r) an orthonormal basis of the span of the training weights, C (..., r, r) the
+covariance in that span and sigma2 the (small) variance of the directions the demonstrations never
+visit. This is exact, not an approximation: every sample covariance of the demonstrations lies in
+the span of their (centred) weights, so a regularised covariance S + sigma2 I is exactly of this
+form. With r = P (U = I) it is an ordinary dense covariance. Nothing of size P x P is formed.
+
+An observation picks channels ``channels`` (n_c,) at steps with basis rows ``basis_obs``
+(n_t, K): it is y = H w + eps, eps ~ N(0, diag(noise)), where H is the H_{t:t'} of eqs. (5)-(7).
+The observation index is t-major: entry j = t * n_c + c.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+
+def cholesky(matrix: Tensor, what: str = "matrix") -> Tensor:
+    """Cholesky factor with a dtype-dependent jitter retry; a clear error instead of NaN."""
+    chol, info = torch.linalg.cholesky_ex(matrix)
+    if bool((info == 0).all()):
+        return chol
+    eye = torch.eye(matrix.shape[-1], device=matrix.device, dtype=matrix.dtype)
+    scale = matrix.diagonal(dim1=-2, dim2=-1).abs().mean(-1)[..., None, None].clamp_min(1e-30)
+    jitter = 1e-10 if matrix.dtype == torch.float64 else 1e-5
+    for _ in range(6):
+        chol, info = torch.linalg.cholesky_ex(matrix + jitter * scale * eye)
+        if bool((info == 0).all()):
+            return chol
+        jitter *= 10
+    raise ValueError(f"the {what} is not positive definite, even with jitter; "
+                     f"check the measurement noise and the demonstrations for degenerate data")
+
+
+@dataclass
+class ObservationModel:
+    """The observation operator H of eq. (5) in structured form."""
+
+    basis_obs: Tensor   # (n_t, K) basis rows of the observed steps
+    channels: Tensor    # (n_c,) long, observed channel indices
+    noise: Tensor       # (n_c,) measurement noise variance per observed channel
+    num_channels: int   # D
+
+    @property
+    def size(self) -> int:
+        return self.basis_obs.shape[0] * self.channels.shape[0]
+
+    def project_factor(self, U: Tensor) -> Tensor:
+        """H U: (m, r) for U (P, r)."""
+        k = self.basis_obs.shape[1]
+        u = U.reshape(self.num_channels, k, -1)[self.channels]          # (n_c, K, r)
+        return torch.einsum("tk,ckr->tcr", self.basis_obs, u).reshape(self.size, -1)
+
+    def project_mean(self, mean: Tensor) -> Tensor:
+        """H mu: (..., m) for mu (..., P)."""
+        k = self.basis_obs.shape[1]
+        mu = mean.reshape(*mean.shape[:-1], self.num_channels, k)[..., self.channels, :]
+        return torch.einsum("tk,...ck->...tc", self.basis_obs, mu).reshape(*mean.shape[:-1], -1)
+
+    def gram(self) -> Tensor:
+        """H H^T: (m, m); channels are independent, so it is kron(Phi_o Phi_o^T, I)."""
+        eye = torch.eye(self.channels.shape[0], device=self.basis_obs.device,
+                        dtype=self.basis_obs.dtype)
+        return torch.kron(self.basis_obs @ self.basis_obs.T, eye)
+
+    def transpose_dense(self) -> Tensor:
+        """H^T: (P, m), dense but only (P x m)."""
+        n_t, k = self.basis_obs.shape
+        n_c = self.channels.shape[0]
+        ht = torch.zeros(self.num_channels, k, n_t, n_c, device=self.basis_obs.device,
+                         dtype=self.basis_obs.dtype)
+        cols = torch.arange(n_c, device=self.basis_obs.device)
+        ht[self.channels, :, :, cols] = self.basis_obs.T[None].expand(n_c, k, n_t)
+        return ht.reshape(self.num_channels * k, n_t * n_c)
+
+    def noise_diag(self) -> Tensor:
+        return self.noise.repeat(self.basis_obs.shape[0])
+
+
+@dataclass
+class Conditioned:
+    """What conditioning one weight Gaussian on one observation layout yields.
+
+    Every field has the prior's batch shape in front (e.g. one entry per mixture component).
+    """
+
+    cross: Tensor        # Sigma H^T            (..., P, m)
+    chol: Tensor         # chol(H Sigma H^T + Sigma_y*)  (..., m, m)
+    prior_obs_mean: Tensor  # H mu             (..., m)
+
+
+def observation_moments(mean: Tensor, U: Tensor, C: Tensor, sigma2: Tensor | float,
+                        obs: ObservationModel) -> Conditioned:
+    """Cross covariance Sigma H^T and the Cholesky factor of the innovation covariance (eq. 7)."""
+    hu = obs.project_factor(U)                                      # (m, r)
+    c_hut = C @ hu.T                                                 # (..., r, m)
+    hsh = hu @ c_hut + sigma2 * (obs.gram() - hu @ hu.T)             # (..., m, m)
+    innov_cov = hsh + torch.diag_embed(obs.noise_diag())
+    innov_cov = 0.5 * (innov_cov + innov_cov.transpose(-1, -2))
+    chol = cholesky(innov_cov, "innovation covariance H Sigma H^T + Sigma_y*")
+    cross = U @ c_hut + sigma2 * (obs.transpose_dense() - U @ hu.T)  # (..., P, m)
+    return Conditioned(cross, chol, obs.project_mean(mean))
+
+
+def log_marginal(moments: Conditioned, y: Tensor) -> Tensor:
+    """log N(y | H mu, H Sigma H^T + Sigma_y*) of eq. (10); y (..., m) broadcasts with the prior."""
+    innov = y - moments.prior_obs_mean
+    white = torch.linalg.solve_triangular(moments.chol, innov[..., None], upper=False)[..., 0]
+    m = innov.shape[-1]
+    logdet = moments.chol.diagonal(dim1=-2, dim2=-1).log().sum(-1)
+    return -0.5 * (white ** 2).sum(-1) - logdet - 0.5 * m * math.log(2 * math.pi)
+
+
+def posterior_mean(mean: Tensor, moments: Conditioned, y: Tensor) -> Tensor:
+    """mu_new = mu + Sigma H^T (H Sigma H^T + Sigma_y*)^-1 (y - H mu), eq. (7)."""
+    innov = (y - moments.prior_obs_mean)[..., None]
+    gain_innov = torch.cholesky_solve(innov, moments.chol)          # (..., m, 1)
+    return mean + (moments.cross @ gain_innov)[..., 0]
+
+
+def posterior_covariance(U: Tensor, C: Tensor, sigma2: Tensor | float,
+                         moments: Conditioned) -> Tensor:
+    """Dense Sigma_new = Sigma - Sigma H^T S^-1 H Sigma (eq. 7): (..., P, P). For inspection only."""
+    p = U.shape[0]
+    eye = torch.eye(p, device=U.device, dtype=U.dtype)
+    prior = U @ C @ U.T + sigma2 * (eye - U @ U.T)
+    half = torch.linalg.solve_triangular(moments.chol, moments.cross.transpose(-1, -2),
+                                         upper=False)
+    return prior - half.transpose(-1, -2) @ half
+
+
+def trajectory_prior_variance(basis: Tensor, U: Tensor, C: Tensor, sigma2: Tensor | float,
+                              num_channels: int) -> Tensor:
+    """Per-step variance diag(Psi_t Sigma Psi_t^T) of every channel (eq. 3, without Sigma_y).
+
+    basis (T, K), U (P, r), C (..., r, r) -> (..., T, D).
+    """
+    k = basis.shape[1]
+    a = torch.einsum("tk,dkr->dtr", basis, U.reshape(num_channels, k, -1))   # (D, T, r)
+    eye = torch.eye(C.shape[-1], device=C.device, dtype=C.dtype)
+    core = C - sigma2 * eye                                                   # (..., r, r)
+    ac = torch.einsum("dtr,...rs->...dts", a, core)
+    var = (ac * a).sum(-1).transpose(-1, -2)                                  # (..., T, D)
+    return var + sigma2 * (basis ** 2).sum(-1)[:, None]
+
+
+def trajectory_variance_reduction(basis: Tensor, moments: Conditioned, num_channels: int
+                                  ) -> Tensor:
+    """diag(Psi_t Sigma H^T S^-1 H Sigma Psi_t^T): what conditioning removes, (..., T, D)."""
+    k = basis.shape[1]
+    cross = moments.cross.reshape(*moments.cross.shape[:-2], num_channels, k, -1)
+    q = torch.einsum("tk,...dkm->...mtd", basis, cross)                        # (..., m, T, D)
+    shape = q.shape
+    white = torch.linalg.solve_triangular(moments.chol, q.reshape(*shape[:-2], -1), upper=False)
+    return (white ** 2).sum(-2).reshape(*shape[:-3], shape[-2], shape[-1])

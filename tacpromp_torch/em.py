@@ -1,0 +1,194 @@
+"""Expectation-Maximisation of a Gaussian mixture in weight space (section II-D, eqs. 8-9).
+
+The EM runs on the coordinates z = U^T (w - mu_0) of the weights in their span (see
+``conditioning.py``): for the covariance models here that is exactly EM in the full weight space,
+since means and sample covariances never leave the span, while the cost is that of an r-dimensional
+mixture (r <= N - 1). Everything is batched over independent fits (restarts, cross-validation folds):
+``z`` is (B, N, r) and ``mask`` (B, N) says which demos each fit may use.
+
+Covariance models (``cov_model``), each plus ``reg * I`` (diagonal loading):
+  - ``"full"``:   S_d, the responsibility-weighted sample covariance of eq. (9) (sklearn's
+                  ``covariance_type="full"`` with ``reg_covar=reg``). Singular without ``reg`` when a
+                  component holds fewer demos than dimensions, as in the paper's setting.
+  - ``"tied"``:   S_pool = sum_d n_d S_d / n, one covariance shared by all components.
+  - ``"shrunk"``: (n_d S_d + kappa S_pool) / (n_d + kappa): the MAP estimate under a
+                  normal-inverse-Wishart prior centred on the pooled covariance, kappa pseudo-demos
+                  strong. Well-posed with 4 demos per component and 1350 dimensions.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Callable
+
+import torch
+from torch import Tensor
+
+from .conditioning import cholesky
+
+COV_MODELS = ("full", "tied", "shrunk")
+
+
+@dataclass
+class GMM:
+    """Mixture parameters, batched: log_weights (B, D), means (B, D, r), covs (B, D, r, r)."""
+
+    log_weights: Tensor
+    means: Tensor
+    covs: Tensor
+    log_likelihood: Tensor | None = None          # (B,) mean per-demo log-likelihood at the end
+    history: list[Tensor] = field(default_factory=list)  # per iteration, (B,)
+    n_iter: int = 0
+
+    def select(self, index: Tensor) -> "GMM":
+        pick = lambda x: x[index]  # noqa: E731
+        return GMM(pick(self.log_weights), pick(self.means), pick(self.covs),
+                   None if self.log_likelihood is None else pick(self.log_likelihood),
+                   [pick(h) for h in self.history], self.n_iter)
+
+
+def component_log_prob(z: Tensor, means: Tensor, covs: Tensor) -> Tensor:
+    """log N(z_i | m_d, C_d): z (B, N, r), means (B, D, r), covs (B, D, r, r) -> (B, N, D)."""
+    r = z.shape[-1]
+    chol = cholesky(covs, "component covariance")
+    diff = (z[:, None, :, :] - means[:, :, None, :]).transpose(-1, -2)     # (B, D, r, N)
+    white = torch.linalg.solve_triangular(chol, diff, upper=False)
+    maha = (white ** 2).sum(-2)                                            # (B, D, N)
+    logdet = 2 * chol.diagonal(dim1=-2, dim2=-1).log().sum(-1)             # (B, D)
+    return (-0.5 * (maha + logdet[..., None] + r * math.log(2 * math.pi))).transpose(-1, -2)
+
+
+def e_step(z: Tensor, mask: Tensor, gmm: GMM) -> tuple[Tensor, Tensor]:
+    """Responsibilities r_id of eq. (8), in log space. Returns (resp (B, N, D), loglik (B, N))."""
+    joint = component_log_prob(z, gmm.means, gmm.covs) + gmm.log_weights[:, None, :]
+    loglik = torch.logsumexp(joint, dim=-1)
+    resp = torch.exp(joint - loglik[..., None]) * mask[..., None]
+    return resp, loglik
+
+
+def sufficient_stats(z: Tensor, resp: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """n_d (B, D), sum_i r_id z_i (B, D, r), sum_i r_id z_i z_i^T (B, D, r, r)."""
+    nk = resp.sum(1)
+    sz = torch.einsum("bnd,bnr->bdr", resp, z)
+    szz = torch.einsum("bnd,bnr,bns->bdrs", resp, z, z)
+    return nk, sz, szz
+
+
+def m_step(nk: Tensor, sz: Tensor, szz: Tensor, n: Tensor, *, cov_model: str, reg: float,
+           kappa: float, min_count: float = 1e-6) -> GMM:
+    """Eq. (9) from sufficient statistics, with the chosen covariance model.
+
+    A component with (almost) no responsibility keeps a well-posed state: mean at the origin of
+    the weight span, pooled covariance, and a tiny weight; callers re-seed it (see ``fit_gmm``).
+    """
+    r = sz.shape[-1]
+    eye = torch.eye(r, device=sz.device, dtype=sz.dtype)
+    safe = nk.clamp_min(min_count)
+    means = sz / safe[..., None]
+    scatter = szz - nk[..., None, None] * means[..., :, None] * means[..., None, :]  # n_d S_d
+    pooled = scatter.sum(1) / n[:, None, None]                                      # (B, r, r)
+    if cov_model == "full":
+        covs = scatter / safe[..., None, None]
+    elif cov_model == "tied":
+        covs = pooled[:, None].expand_as(scatter)
+    elif cov_model == "shrunk":
+        covs = (scatter + kappa * pooled[:, None]) / (nk + kappa)[..., None, None]
+    else:
+        raise ValueError(f"unknown covariance model {cov_model!r}; choose from {COV_MODELS}")
+    covs = 0.5 * (covs + covs.transpose(-1, -2)) + reg * eye
+    log_weights = torch.log(safe / n[:, None])
+    log_weights = log_weights - torch.logsumexp(log_weights, -1, keepdim=True)
+    return GMM(log_weights, means, covs)
+
+
+def kmeans_plusplus(z: Tensor, mask: Tensor, n_components: int, generator: torch.Generator
+                    ) -> Tensor:
+    """k-means++ seeding, batched over fits: returns centres (B, D, r)."""
+    b, n, _ = z.shape
+    rows = torch.arange(b, device=z.device)
+    prob = mask.to(z.dtype)
+    first = torch.multinomial(prob, 1, generator=generator)[:, 0]
+    centres = [z[rows, first]]
+    d2 = ((z - centres[0][:, None]) ** 2).sum(-1)
+    for _ in range(1, n_components):
+        w = d2 * mask
+        w = torch.where(w.sum(-1, keepdim=True) > 0, w, prob)   # all remaining points coincide
+        nxt = torch.multinomial(w, 1, generator=generator)[:, 0]
+        centres.append(z[rows, nxt])
+        d2 = torch.minimum(d2, ((z - centres[-1][:, None]) ** 2).sum(-1))
+    return torch.stack(centres, 1)
+
+
+def kmeans(z: Tensor, mask: Tensor, centres: Tensor, n_iter: int = 10) -> Tensor:
+    """Lloyd iterations from ``centres``; returns hard labels (B, N)."""
+    for _ in range(n_iter):
+        labels = torch.cdist(z, centres).argmin(-1)
+        onehot = torch.nn.functional.one_hot(labels, centres.shape[1]).to(z.dtype) * mask[..., None]
+        count = onehot.sum(1)
+        new = torch.einsum("bnd,bnr->bdr", onehot, z) / count.clamp_min(1)[..., None]
+        centres = torch.where(count[..., None] > 0, new, centres)
+    return torch.cdist(z, centres).argmin(-1)
+
+
+def fit_gmm(z: Tensor, mask: Tensor | None, n_components: int, *, n_init: int = 3,
+            max_iter: int = 100, tol: float = 1e-6, cov_model: str = "shrunk",
+            reg: float = 1e-6, kappa: float = 4.0, seed: int = 0,
+            callback: Callable[[int, Tensor], None] | None = None,
+            init_resp: Tensor | None = None) -> GMM:
+    """Fit a mixture to each of the B point sets z (B, N, r) (demos with mask False left out).
+
+    ``n_init`` k-means++ restarts per fit run as one batch; the restart with the highest final
+    log-likelihood wins. ``init_resp`` (B, N, D) starts EM from given responsibilities instead.
+    Returns a GMM with batch B.
+    """
+    if cov_model not in COV_MODELS:
+        raise ValueError(f"unknown covariance model {cov_model!r}; choose from {COV_MODELS}")
+    b, n, r = z.shape
+    if mask is None:
+        mask = torch.ones(b, n, dtype=torch.bool, device=z.device)
+    counts = mask.sum(-1)
+    if int(counts.min()) < n_components:
+        raise ValueError(f"fewer demonstrations ({int(counts.min())}) than mixture components "
+                         f"({n_components})")
+    maskf = mask.to(z.dtype)
+    if init_resp is None:
+        gen = torch.Generator(device=z.device).manual_seed(seed)
+        zz = z.repeat_interleave(n_init, 0)
+        mm = maskf.repeat_interleave(n_init, 0)
+        labels = kmeans(zz, mm, kmeans_plusplus(zz, mm, n_components, gen))
+        resp = torch.nn.functional.one_hot(labels, n_components).to(z.dtype) * mm[..., None]
+    else:
+        zz, mm, resp, n_init = z, maskf, init_resp * maskf[..., None], 1
+    nn_ = mm.sum(-1)
+    gmm = m_step(*sufficient_stats(zz, resp), nn_, cov_model=cov_model, reg=reg, kappa=kappa)
+    history, prev = [], None
+    it = 0
+    for it in range(1, max_iter + 1):
+        resp, loglik = e_step(zz, mm, gmm)
+        mean_ll = (loglik * mm).sum(-1) / nn_
+        history.append(mean_ll)
+        if callback is not None:
+            callback(it, mean_ll)
+        nk, sz, szz = sufficient_stats(zz, resp)
+        empty = nk < 1e-3
+        if bool(empty.any()):
+            # Re-seed an empty component on the demo the mixture explains worst.
+            worst = torch.where(mm > 0, loglik, torch.full_like(loglik, math.inf)).argmin(-1)
+            zw = zz[torch.arange(zz.shape[0], device=z.device), worst]        # (B', r)
+            one = torch.ones_like(nk)
+            nk = torch.where(empty, one, nk)
+            sz = torch.where(empty[..., None], zw[:, None, :].expand_as(sz), sz)
+            szz = torch.where(empty[..., None, None],
+                              (zw[:, :, None] * zw[:, None, :])[:, None].expand_as(szz), szz)
+        gmm = m_step(nk, sz, szz, nn_, cov_model=cov_model, reg=reg, kappa=kappa)
+        if prev is not None and bool(((mean_ll - prev).abs() < tol * (1 + prev.abs())).all()) \
+                and not bool(empty.any()):
+            break
+        prev = mean_ll
+    _, loglik = e_step(zz, mm, gmm)
+    final = (loglik * mm).sum(-1) / nn_
+    gmm.log_likelihood, gmm.history, gmm.n_iter = final, history, it
+    if n_init > 1:
+        best = final.view(b, n_init).argmax(-1) + torch.arange(b, device=z.device) * n_init
+        gmm = gmm.select(best)
+    return gmm

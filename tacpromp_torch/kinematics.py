@@ -1,0 +1,185 @@
+"""Franka Panda kinematics with pytorch-kinematics: batched forward kinematics and waypoint IK.
+
+The pose is the flange frame (``panda_link8``, where the hand is mounted and what a dataset's
+``arm_pose`` records): position [m] then unit quaternion in (w, x, y, z) order. The chain is read
+offline from pybullet_data's ``franka_panda/panda.urdf`` (the arm joints of the project's
+generated robot URDF are the same), with the robot base at the world origin.
+
+This module is the only place that imports pytorch_kinematics (imported lazily), so
+``tacpromp_torch`` itself imports with torch alone.
+"""
+from __future__ import annotations
+
+import os
+from functools import lru_cache
+
+import torch
+
+FLANGE_LINK = "panda_link8"
+N_JOINTS = 7
+
+
+def default_urdf() -> str:
+    import pybullet_data
+    return os.path.join(pybullet_data.getDataPath(), "franka_panda", "panda.urdf")
+
+
+@lru_cache(maxsize=8)
+def _chain(urdf: str, dtype: torch.dtype, device: str):
+    import logging
+
+    import pytorch_kinematics as pk
+    logging.getLogger("pytorch_kinematics").setLevel(logging.ERROR)
+    with open(urdf, "rb") as f:
+        data = f.read()
+    # the URDF parser prints a line for every tag it does not know; silence it
+    import contextlib
+    import io
+    with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
+        chain = pk.build_serial_chain_from_urdf(data, FLANGE_LINK)
+    return chain.to(dtype=dtype, device=device)
+
+
+def panda_chain(dtype: torch.dtype = torch.float64, device: str | torch.device = "cpu",
+                urdf: str | None = None):
+    """The Panda serial chain base -> flange (a pytorch_kinematics SerialChain)."""
+    return _chain(urdf or default_urdf(), dtype, str(device))
+
+
+def joint_limits(dtype: torch.dtype = torch.float64, device="cpu") -> torch.Tensor:
+    """(7, 2) lower and upper joint limits [rad]."""
+    lo, hi = panda_chain(dtype, device).get_joint_limits()
+    return torch.stack([torch.as_tensor(lo, dtype=dtype, device=device),
+                        torch.as_tensor(hi, dtype=dtype, device=device)], dim=-1)
+
+
+def matrix_to_quaternion(R: torch.Tensor) -> torch.Tensor:
+    """(..., 3, 3) rotation matrices -> (..., 4) unit quaternions (w, x, y, z), w >= 0."""
+    import pytorch_kinematics as pk
+    q = pk.matrix_to_quaternion(R)
+    q = q / q.norm(dim=-1, keepdim=True)
+    return torch.where(q[..., :1] < 0, -q, q)
+
+
+def quaternion_to_matrix(q: torch.Tensor) -> torch.Tensor:
+    """(..., 4) quaternions (w, x, y, z), normalised here -> (..., 3, 3)."""
+    import pytorch_kinematics as pk
+    return pk.quaternion_to_matrix(q / q.norm(dim=-1, keepdim=True))
+
+
+def make_continuous(q: torch.Tensor, reference: torch.Tensor | None = None) -> torch.Tensor:
+    """Flip quaternion signs along time so that consecutive ones agree, (..., T, 4) -> same.
+
+    With ``reference`` (4,) the first quaternion is put in its hemisphere, otherwise the
+    first one keeps its sign.
+    """
+    q = q.clone()
+    if reference is not None:
+        ref = torch.as_tensor(reference, dtype=q.dtype, device=q.device)
+        s = torch.where((q[..., :1, :] * ref).sum(-1, keepdim=True) < 0, -1.0, 1.0)
+        q[..., :1, :] = q[..., :1, :] * s
+    for t in range(1, q.shape[-2]):
+        s = torch.where((q[..., t:t + 1, :] * q[..., t - 1:t, :]).sum(-1, keepdim=True) < 0,
+                        -1.0, 1.0)
+        q[..., t:t + 1, :] = q[..., t:t + 1, :] * s
+    return q
+
+
+def forward_kinematics(joints: torch.Tensor, continuous: bool = True) -> torch.Tensor:
+    """Flange pose of joint angles, (..., T, 7) or (7,) -> (..., T, 7) [position, (w, x, y, z)].
+
+    Batched over every leading axis. With ``continuous`` the quaternion sign is made continuous
+    along the time axis (the second to last one; the first sample has w >= 0).
+    """
+    joints = torch.as_tensor(joints)
+    if not joints.is_floating_point():
+        joints = joints.to(torch.float64)
+    shape = joints.shape[:-1]
+    chain = panda_chain(joints.dtype, joints.device)
+    m = chain.forward_kinematics(joints.reshape(-1, N_JOINTS)).get_matrix()
+    pose = torch.cat([m[:, :3, 3], matrix_to_quaternion(m[:, :3, :3])], dim=-1).reshape(*shape, 7)
+    if continuous and len(shape) >= 1:
+        pose = torch.cat([pose[..., :3], make_continuous(pose[..., 3:])], dim=-1)
+    return pose
+
+
+def _pose_error(m: torch.Tensor, target_p: torch.Tensor, target_R: torch.Tensor) -> torch.Tensor:
+    """(B, 6) [position error, rotation error as axis * angle] in the base frame."""
+    import pytorch_kinematics as pk
+    e_p = target_p - m[:, :3, 3]
+    R_err = target_R @ m[:, :3, :3].transpose(-1, -2)
+    e_r = pk.matrix_to_axis_angle(R_err)
+    return torch.cat([e_p, e_r], dim=-1)
+
+
+def _dls(chain, q: torch.Tensor, target_p, target_R, limits, iters: int, damping: float,
+         tol_p: float, tol_r: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """Damped least-squares (pseudo-inverse) IK iterations on a batch (B, 7); clamps to limits."""
+    lo, hi = limits[:, 0], limits[:, 1]
+    eye = torch.eye(6, dtype=q.dtype, device=q.device)
+    for _ in range(iters):
+        m = chain.forward_kinematics(q).get_matrix()
+        err = _pose_error(m, target_p, target_R)
+        done = (err[:, :3].norm(dim=-1) < tol_p) & (err[:, 3:].norm(dim=-1) < tol_r)
+        if bool(done.all()):
+            break
+        J = chain.jacobian(q)                                   # (B, 6, 7), base frame
+        JJt = J @ J.transpose(-1, -2) + (damping ** 2) * eye
+        dq = (J.transpose(-1, -2) @ torch.linalg.solve(JJt, err.unsqueeze(-1))).squeeze(-1)
+        step = dq.abs().max(dim=-1, keepdim=True).values.clamp(min=0.5) / 0.5
+        q = torch.where(done.unsqueeze(-1), q, torch.minimum(torch.maximum(q + dq / step, lo), hi))
+    m = chain.forward_kinematics(q).get_matrix()
+    return q, _pose_error(m, target_p, target_R)
+
+
+def _split_pose(poses: torch.Tensor):
+    return poses[..., :3], quaternion_to_matrix(poses[..., 3:7])
+
+
+def inverse_kinematics(poses: torch.Tensor, q_init: torch.Tensor, *, tol_pos: float = 1e-3,
+                       tol_rot: float = 1e-2, iters: int = 30, damping: float = 0.02,
+                       margin: float = 0.01, restarts: int = 0, seed: int = 0) -> torch.Tensor:
+    """Joint angles that reach flange ``poses`` (T, 7) [position, wxyz], waypoint by waypoint.
+
+    Pseudo-inverse (damped least-squares) IK on the pytorch-kinematics Jacobian: waypoint t is
+    warm-started from the solution of waypoint t-1 (the first from ``q_init`` (7,)), every
+    iterate is clamped to the joint limits (shrunk by ``margin``), so solutions respect them.
+    ``restarts`` > 0 adds random starts for the first waypoint (the best is kept).
+
+    Raises ``ValueError("unreachable pose at step t ...")`` when a waypoint's error stays above
+    ``tol_pos`` [m] / ``tol_rot`` [rad]. Returns (T, 7) in the dtype of ``poses``.
+    """
+    poses = torch.as_tensor(poses)
+    if not poses.is_floating_point():
+        poses = poses.to(torch.float64)
+    squeeze = poses.ndim == 1
+    poses = poses.reshape(-1, 7)
+    dtype, device = poses.dtype, poses.device
+    chain = panda_chain(dtype, device)
+    lim = joint_limits(dtype, device)
+    lim = torch.stack([lim[:, 0] + margin, lim[:, 1] - margin], dim=-1)
+    q = torch.as_tensor(q_init, dtype=dtype, device=device).reshape(1, 7)
+    q = torch.minimum(torch.maximum(q, lim[:, 0]), lim[:, 1])
+    tp, tR = _split_pose(poses)
+    out = torch.empty(len(poses), 7, dtype=dtype, device=device)
+    for t in range(len(poses)):
+        starts = q
+        n_iter = iters
+        if t == 0:
+            n_iter = max(iters, 100)
+            if restarts > 0:
+                g = torch.Generator().manual_seed(seed)
+                r = torch.rand(restarts, 7, generator=g, dtype=dtype).to(device)
+                starts = torch.cat([q, lim[:, 0] + r * (lim[:, 1] - lim[:, 0])], dim=0)
+        B = len(starts)
+        qs, err = _dls(chain, starts, tp[t].expand(B, 3), tR[t].expand(B, 3, 3), lim, n_iter,
+                       damping, tol_pos * 0.05, tol_rot * 0.05)
+        score = err[:, :3].norm(dim=-1) + 0.1 * err[:, 3:].norm(dim=-1)
+        k = int(score.argmin())
+        e_p, e_r = float(err[k, :3].norm()), float(err[k, 3:].norm())
+        if e_p > tol_pos or e_r > tol_rot:
+            raise ValueError(f"unreachable pose at step {t}: position {poses[t, :3].tolist()}, "
+                             f"IK error {e_p * 1000:.1f} mm / {e_r:.3f} rad (joint limits respected)")
+        q = qs[k:k + 1]
+        out[t] = q[0]
+    return out[0] if squeeze else out

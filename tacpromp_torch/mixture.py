@@ -1,0 +1,470 @@
+"""A mixture of Tactile ProMPs over joint tactile / hand / arm trajectories (sections II-C, II-D).
+
+Data flow: demos (N, T_i, D) -> resample to phase -> sign-consistent quaternions -> min-max
+scaled tactile (eq. 13) -> basis weights (eq. 2) -> Gaussian mixture in weight space by EM
+(eqs. 8-9) -> condition on desired observations with per-group noise (eqs. 6-7) on the most
+probable component (eq. 10) -> posterior over trajectories in raw units.
+"""
+from __future__ import annotations
+
+import math
+from typing import Mapping, Sequence
+
+import torch
+from torch import Tensor, nn
+
+from . import conditioning as cond
+from .basis import fit_weights, gaussian_basis, phase, resample
+from .em import COV_MODELS, GMM, fit_gmm, m_step, sufficient_stats
+from .layout import ChannelLayout
+from .orientation import make_sign_consistent, normalize
+from .posterior import TrajectoryPosterior
+from .scaling import fit_minmax
+
+_FITTED = ("offset", "scale", "quat_ref", "mean", "factor", "core", "sigma2", "log_weights",
+           "prior_var")
+
+
+def as_demo_list(demos, num_channels: int) -> list[Tensor]:
+    """Validate demonstrations: an (N, T, D) tensor/array or a list of (T_i, D) ones."""
+    if isinstance(demos, Tensor) or hasattr(demos, "__array__"):
+        demos = torch.as_tensor(demos)
+        if demos.ndim == 2:
+            raise ValueError(f"got one array of shape {tuple(demos.shape)}: pass demonstrations "
+                             f"as (N, T, {num_channels}) or a list of (T_i, {num_channels})")
+        if demos.ndim != 3:
+            raise ValueError(f"demonstrations must be (N, T, {num_channels}), got shape "
+                             f"{tuple(demos.shape)}")
+        demos = list(demos)
+    elif isinstance(demos, (list, tuple)):
+        demos = [torch.as_tensor(d) for d in demos]
+    else:
+        raise TypeError(f"demonstrations must be a tensor or a list of tensors, got "
+                        f"{type(demos).__name__}")
+    if not demos:
+        raise ValueError("no demonstrations given")
+    out = []
+    for i, d in enumerate(demos):
+        if not d.is_floating_point():
+            d = d.to(torch.float64)
+        if d.ndim != 2 or d.shape[1] != num_channels:
+            raise ValueError(f"demo {i} has shape {tuple(d.shape)}; the layout has "
+                             f"{num_channels} channels, so each demo must be (T, {num_channels})")
+        if d.shape[0] < 2:
+            raise ValueError(f"demo {i} has {d.shape[0]} step(s); at least 2 are needed")
+        if not bool(torch.isfinite(d).all()):
+            bad = (~torch.isfinite(d)).nonzero()[0].tolist()
+            raise ValueError(f"demo {i} holds NaN or inf (first at step {bad[0]}, channel "
+                             f"{bad[1]})")
+        out.append(d)
+    return out
+
+
+def weight_span(centred: Tensor) -> Tensor:
+    """Orthonormal basis U (P, r) of the row span of centred weights (N, P)."""
+    _, s, vh = torch.linalg.svd(centred, full_matrices=False)
+    tol = s.max().clamp_min(1e-300) * max(centred.shape) * torch.finfo(centred.dtype).eps
+    r = int((s > tol).sum())
+    if r == 0:  # every demo identical: keep one direction so shapes stay valid
+        u = torch.zeros(centred.shape[1], 1, dtype=centred.dtype, device=centred.device)
+        u[0, 0] = 1.0
+        return u
+    return vh[:r].T.contiguous()
+
+
+class TacProMPMixture(nn.Module):
+    """Gaussian mixture of Tactile ProMPs, fit by EM on unlabelled demonstrations.
+
+    Args:
+        n_components: number of mixture components D (section II-D).
+        layout: ordered channel groups, default ``{"tactile": 15, "hand": 5, "arm": 7}``.
+        noise: measurement noise variance per group (Sigma_y*, Table III), normalised units.
+        num_basis: K Gaussian basis functions per channel. num_steps: T phase steps.
+        basis_width: basis standard deviation in phase units (default: the centre spacing).
+        ridge: lambda of the regularised least-squares weights (section II-B).
+        reg: diagonal loading of every weight covariance (also the variance of weight directions
+            no demonstration visits).
+        covariance: ``"shrunk"`` (default), ``"full"`` or ``"tied"``; see ``em.py``.
+        shrinkage: kappa, pseudo-demos of the pooled covariance in ``"shrunk"``.
+        orientation: group whose last four channels are a unit quaternion (w, x, y, z);
+            ``"auto"`` = ``"arm"`` if the layout has a 7-channel arm group; ``None`` for joints.
+        scale_groups: groups min-max scaled by eq. (13) (default the tactile group).
+        n_init, max_iter, tol: EM restarts (k-means++), iterations, relative tolerance.
+        seed: seeds the initialisation; the same seed gives the same fit.
+    """
+
+    def __init__(self, n_components: int = 14, layout: Mapping[str, int] | None = None,
+                 noise: Mapping[str, float] | None = None, *, num_basis: int = 50,
+                 num_steps: int = 200, basis_width: float | None = None, ridge: float = 1e-6,
+                 reg: float = 1e-6, covariance: str = "shrunk", shrinkage: float = 4.0,
+                 orientation: str | None = "auto", scale_groups: Sequence[str] = ("tactile",),
+                 n_init: int = 5, max_iter: int = 200, tol: float = 1e-7, seed: int = 0):
+        super().__init__()
+        for name, value, low in (("n_components", n_components, 1), ("num_basis", num_basis, 1),
+                                 ("num_steps", num_steps, 2), ("n_init", n_init, 1),
+                                 ("max_iter", max_iter, 1)):
+            if not isinstance(value, int) or isinstance(value, bool) or value < low:
+                raise ValueError(f"{name} must be an int >= {low}, got {value!r}")
+        if covariance not in COV_MODELS:
+            raise ValueError(f"covariance must be one of {COV_MODELS}, got {covariance!r}")
+        for name, value in (("ridge", ridge), ("reg", reg), ("shrinkage", shrinkage)):
+            if not (isinstance(value, (int, float)) and value >= 0 and math.isfinite(value)):
+                raise ValueError(f"{name} must be a finite number >= 0, got {value!r}")
+        if reg <= 0:
+            raise ValueError("reg must be > 0: it keeps the weight covariances well-posed")
+        self.layout = ChannelLayout(layout, noise)
+        self.n_components = n_components
+        self.num_basis, self.num_steps, self.basis_width = num_basis, num_steps, basis_width
+        self.ridge, self.reg, self.covariance, self.shrinkage = ridge, reg, covariance, shrinkage
+        self.n_init, self.max_iter, self.tol, self.seed = n_init, max_iter, tol, seed
+        for g in scale_groups:
+            self.layout.channels(g)  # raises on an unknown group
+        self.scale_groups = tuple(scale_groups)
+        if orientation == "auto":
+            orientation = "arm" if self.layout.sizes.get("arm") == 7 else None
+        if orientation is not None:
+            chans = self.layout.channels(orientation)
+            if len(chans) < 4:
+                raise ValueError(f"orientation group {orientation!r} has {len(chans)} channels; "
+                                 f"its last four must be a quaternion (w, x, y, z)")
+        self.orientation = orientation
+        self._quat = self.layout.channels(orientation)[-4:] if orientation else []
+        self.register_buffer("basis", gaussian_basis(phase(num_steps), num_basis, basis_width),
+                             persistent=False)
+        self.register_buffer("noise_var", self.layout.noise_vector(), persistent=False)
+        for name in _FITTED:
+            self.register_buffer(name, torch.empty(0, dtype=torch.float64))
+        self.history_: list[float] = []
+        self.n_iter_ = 0
+
+    # ------------------------------------------------------------------ bookkeeping
+    @property
+    def num_channels(self) -> int:
+        return self.layout.num_channels
+
+    @property
+    def fitted(self) -> bool:
+        return self.mean.numel() > 0
+
+    def config(self) -> dict:
+        """Constructor arguments: ``type(model)(**model.config())`` rebuilds an unfitted twin."""
+        cfg = dict(layout=dict(self.layout.sizes), noise=dict(self.layout.noise),
+                   num_basis=self.num_basis, num_steps=self.num_steps,
+                   basis_width=self.basis_width, ridge=self.ridge, reg=self.reg,
+                   covariance=self.covariance, shrinkage=self.shrinkage,
+                   orientation=self.orientation, scale_groups=list(self.scale_groups),
+                   n_init=self.n_init, max_iter=self.max_iter, tol=self.tol, seed=self.seed)
+        if type(self) is TacProMPMixture:
+            cfg["n_components"] = self.n_components
+        return cfg
+
+    def _require_fitted(self):
+        if not self.fitted:
+            raise RuntimeError(f"{type(self).__name__} is not fitted: call .fit(demos) first")
+
+    def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
+        # Fitted buffers have data-dependent shapes: take them from the checkpoint.
+        for name in _FITTED:
+            key = prefix + name
+            if key in state_dict:
+                ref = getattr(self, name)
+                setattr(self, name, torch.empty_like(state_dict[key], device=ref.device))
+        if prefix + "log_weights" in state_dict:
+            self.n_components = state_dict[prefix + "log_weights"].shape[0]
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
+
+    # ------------------------------------------------------------------ preprocessing
+    def preprocess(self, demos, fit: bool = False) -> tuple[Tensor, Tensor]:
+        """Demos -> (raw, normalised) trajectories (N, T, D) in float64.
+
+        ``raw`` is resampled to T phase steps with sign-consistent quaternions (the ground truth
+        that predictions are scored against); ``normalised`` has eq. (13) applied. With
+        ``fit=True`` the quaternion reference and the min-max scaler are fit on these demos.
+        """
+        demos = as_demo_list(demos, self.num_channels)
+        traj = resample([d.to(torch.float64) for d in demos], self.num_steps)
+        if self._quat:
+            q = traj[..., self._quat]
+            err = (q.norm(dim=-1) - 1).abs().mean()
+            if float(err) > 0.05:
+                raise ValueError(f"channels {self._quat} of group {self.orientation!r} are not "
+                                 f"unit quaternions (mean | |q| - 1 | = {float(err):.3f}); pass "
+                                 f"orientation=None if that group holds joint angles")
+            ref = None if fit or self.quat_ref.numel() == 0 else self.quat_ref.to(q)
+            q = make_sign_consistent(q, ref)
+            traj = traj.clone()
+            traj[..., self._quat] = q
+            if fit:
+                self.quat_ref = q[0, -1].clone()
+        if fit:
+            chans = [c for g in self.scale_groups for c in self.layout.channels(g)]
+            self.offset, self.scale = fit_minmax(traj, chans)
+        offset, scale = self.offset.to(traj), self.scale.to(traj)
+        return traj, (traj - offset) / scale
+
+    def weights(self, normalised: Tensor) -> Tensor:
+        """Stacked weight vectors (N, D*K) of normalised trajectories (N, T, D), eq. (4)."""
+        w = fit_weights(normalised, self.basis.to(normalised), self.ridge)
+        return w.reshape(w.shape[0], -1)
+
+    # ------------------------------------------------------------------ fitting
+    def fit(self, demos, callback=None) -> "TacProMPMixture":
+        """Fit on demonstrations: (N, T, D) or a list of (T_i, D) tensors, raw units.
+
+        ``callback(iteration, mean_log_likelihood)`` is called after every EM iteration.
+        The model's device and dtype become those of the demonstrations.
+        """
+        demos = as_demo_list(demos, self.num_channels)
+        if len(demos) < max(2, self.n_components):
+            raise ValueError(f"{len(demos)} demonstrations for {self.n_components} components: "
+                             f"need at least {max(2, self.n_components)}")
+        device, dtype = demos[0].device, demos[0].dtype
+        self.to(device=device, dtype=torch.float64)
+        _, normalised = self.preprocess(demos, fit=True)
+        w = self.weights(normalised)
+        mu0 = w.mean(0)
+        factor = weight_span(w - mu0)
+        z = ((w - mu0) @ factor)[None]                                        # (1, N, r)
+        const = -0.5 * (w.shape[1] - factor.shape[1]) * math.log(2 * math.pi * self.reg)
+        cb = None if callback is None else (lambda it, ll: callback(it, float(ll[0]) + const))
+        gmm = self._fit_mixture(z, cb)
+        self.history_ = [float(h[0]) + const for h in gmm.history]
+        self.n_iter_ = gmm.n_iter
+        self.log_likelihood_ = float(gmm.log_likelihood[0]) + const
+        self._store(mu0, factor, gmm, index=0)
+        self.to(device=device, dtype=dtype)
+        return self
+
+    def _fit_mixture(self, z: Tensor, callback=None, mask: Tensor | None = None) -> GMM:
+        if self.n_components == 1:   # closed form: the single Gaussian of section II-C
+            if mask is None:
+                mask = torch.ones(z.shape[:2], dtype=z.dtype, device=z.device)
+            resp = mask.to(z.dtype)[..., None]
+            gmm = m_step(*sufficient_stats(z, resp), resp.sum((1, 2)), cov_model=self.covariance,
+                         reg=self.reg, kappa=self.shrinkage)
+            from .em import e_step
+            _, ll = e_step(z, mask.to(z.dtype), gmm)
+            gmm.log_likelihood = (ll * mask).sum(-1) / mask.sum(-1)
+            gmm.history, gmm.n_iter = [gmm.log_likelihood], 1
+            if callback is not None:
+                callback(1, gmm.log_likelihood)
+            return gmm
+        return fit_gmm(z, mask, self.n_components, n_init=self.n_init, max_iter=self.max_iter,
+                       tol=self.tol, cov_model=self.covariance, reg=self.reg,
+                       kappa=self.shrinkage, seed=self.seed, callback=callback)
+
+    def _store(self, mu0: Tensor, factor: Tensor, gmm: GMM, index: int) -> None:
+        self.factor = factor
+        self.mean = mu0 + gmm.means[index] @ factor.T
+        self.core = gmm.covs[index]
+        self.log_weights = gmm.log_weights[index]
+        self.sigma2 = torch.tensor(self.reg, dtype=factor.dtype, device=factor.device)
+        self.prior_var = cond.trajectory_prior_variance(self.basis.to(factor), factor, self.core,
+                                                        self.sigma2, self.num_channels)
+
+    # ------------------------------------------------------------------ the trajectory prior
+    def _to_raw(self, traj: Tensor, var: Tensor | None = None):
+        traj = traj * self.scale + self.offset
+        if self._quat:
+            quat = normalize(traj[..., self._quat])
+            traj = torch.cat([traj[..., :self._quat[0]], quat, traj[..., self._quat[-1] + 1:]], -1)
+        if var is None:
+            return traj
+        return traj, var * self.scale ** 2
+
+    def trajectory_distribution(self) -> tuple[Tensor, Tensor]:
+        """Prior mean and per-step variance of every component, eq. (3): (n_components, T, D)."""
+        self._require_fitted()
+        d, k = self.num_channels, self.num_basis
+        mean = torch.einsum("tk,cdk->ctd", self.basis, self.mean.view(-1, d, k))
+        return self._to_raw(mean, self.prior_var)
+
+    @property
+    def mixture_weights(self) -> Tensor:
+        """alpha_d = p(d): (n_components,)."""
+        return self.log_weights.exp()
+
+    def _sample_weights(self, comp: Tensor, generator) -> Tensor:
+        """w ~ N(mu_d, Sigma_d) for each entry of comp (n,): (n, P)."""
+        n, r = comp.shape[0], self.factor.shape[1]
+        p = self.factor.shape[0]
+        opts = dict(device=self.mean.device, dtype=self.mean.dtype)
+        chol = cond.cholesky(self.core, "component covariance")
+        xi = torch.randn(n, r, 1, generator=generator, **opts)
+        xo = torch.randn(n, p, generator=generator, **opts)
+        inside = self.factor @ (chol[comp] @ xi)[..., 0].T                   # (P, n)
+        outside = xo - (xo @ self.factor) @ self.factor.T
+        return self.mean[comp] + inside.T + self.sigma2.sqrt() * outside
+
+    def sample(self, n: int, generator: torch.Generator | None = None) -> Tensor:
+        """Trajectories from the prior mixture: (n, T, D), raw units."""
+        self._require_fitted()
+        comp = torch.multinomial(self.mixture_weights, n, replacement=True, generator=generator)
+        w = self._sample_weights(comp, generator)
+        traj = torch.einsum("tk,ndk->ntd", self.basis, w.view(n, self.num_channels, -1))
+        return self._to_raw(traj)
+
+    def log_prob_weights(self, w: Tensor) -> Tensor:
+        """log N(w | mu_d, Sigma_d) of normalised weight vectors w (N, P): (N, n_components)."""
+        self._require_fitted()
+        diff = w[:, None, :] - self.mean[None]                               # (N, C, P)
+        a = diff @ self.factor                                               # (N, C, r)
+        resid = (diff ** 2).sum(-1) - (a ** 2).sum(-1)
+        chol = cond.cholesky(self.core, "component covariance")
+        white = torch.linalg.solve_triangular(chol[None], a[..., None], upper=False)[..., 0]
+        p, r = self.factor.shape
+        logdet = 2 * chol.diagonal(dim1=-2, dim2=-1).log().sum(-1) + (p - r) * self.sigma2.log()
+        maha = (white ** 2).sum(-1) + resid.clamp_min(0) / self.sigma2
+        return -0.5 * (maha + logdet + p * math.log(2 * math.pi))
+
+    def responsibilities(self, demos) -> Tensor:
+        """p(d | whole demonstration) (N, n_components), eq. (8) for new demos."""
+        _, normalised = self.preprocess(demos)
+        w = self.weights(normalised.to(self.mean))
+        return torch.softmax(self.log_prob_weights(w) + self.log_weights, -1)
+
+    # ------------------------------------------------------------------ conditioning
+    def _observation(self, observations: Mapping, at) -> tuple[cond.ObservationModel, Tensor,
+                                                               tuple, list[int]]:
+        scalar_at = isinstance(at, int) and not isinstance(at, bool)
+        steps = [at] if scalar_at else list(at)
+        if not steps:
+            raise ValueError("at must name at least one time step")
+        t = self.num_steps
+        idx = []
+        for s in steps:
+            if not isinstance(s, int) or isinstance(s, bool):
+                raise TypeError(f"time steps must be ints, got {s!r}")
+            if not -t <= s < t:
+                raise ValueError(f"time step {s} is out of range for {t} steps "
+                                 f"(valid: {-t} .. {t - 1})")
+            idx.append(s % t)
+        channels, values, batch = [], [], None
+        opts = dict(device=self.mean.device, dtype=self.mean.dtype)
+        for group, value in observations.items():
+            chans = self.layout.channels(group)  # raises on an unknown group
+            v = torch.as_tensor(value).to(**opts)
+            want = (len(chans),) if scalar_at else (len(idx), len(chans))
+            if tuple(v.shape[-len(want):]) != want or v.ndim > len(want) + 1:
+                raise ValueError(f"observation of {group!r} has shape {tuple(v.shape)}; expected "
+                                 f"{want} or (B, {', '.join(map(str, want))})")
+            if not bool(torch.isfinite(v).all()):
+                raise ValueError(f"observation of {group!r} holds NaN or inf")
+            if scalar_at:
+                v = v.unsqueeze(-2)
+            b = tuple(v.shape[:-2])
+            if batch is not None and b != batch:
+                raise ValueError(f"observations disagree in batch shape: {batch} and {b}")
+            batch = b
+            channels += chans
+            values.append(v)
+        y = torch.cat(values, -1) if len(values) > 1 else values[0]
+        ch = torch.tensor(channels, device=self.mean.device, dtype=torch.long)
+        y = (y - self.offset[ch]) / self.scale[ch]
+        obs = cond.ObservationModel(self.basis[idx], ch, self.noise_var.to(**opts)[ch],
+                                    self.num_channels)
+        return obs, y.reshape(*batch, -1), batch, idx
+
+    def _prior_posterior(self, batch=()) -> TrajectoryPosterior:
+        mean, var = self.trajectory_distribution()
+        comp = self.log_weights.argmax()
+        probs = self.mixture_weights
+        expand = lambda x: x.expand(*batch, *x.shape)  # noqa: E731
+        return TrajectoryPosterior(expand(mean[comp]), expand(var[comp]), expand(comp),
+                                   expand(probs), expand(torch.zeros_like(probs)),
+                                   expand(self.mean[comp]))
+
+    def condition(self, observations: Mapping[str, Tensor], at: int | Sequence[int] = -1,
+                  mixture: bool = False) -> TrajectoryPosterior:
+        """Condition on desired observations, e.g. ``{"tactile": s_star}`` at the last step.
+
+        ``observations`` maps group names to raw-unit values of shape (c,) or (B, c) for an int
+        ``at``, (len(at), c) or (B, len(at), c) for a list. Conditioning happens on the most
+        probable component d* (eq. 10); with ``mixture=True`` every component is conditioned and
+        the posterior mixture is returned moment-matched (mean and variance of the mixture).
+        """
+        self._require_fitted()
+        if not isinstance(observations, Mapping):
+            raise TypeError("observations must be a mapping {group: values}")
+        if not observations:
+            return self._prior_posterior()
+        obs, y, batch, _ = self._observation(observations, at)
+        hu = obs.project_factor(self.factor)                                  # (m, r)
+        c_hut = self.core @ hu.T                                              # (C, r, m)
+        hsh = hu @ c_hut + self.sigma2 * (obs.gram() - hu @ hu.T)
+        innov_cov = hsh + torch.diag_embed(obs.noise_diag())
+        chol = cond.cholesky(0.5 * (innov_cov + innov_cov.transpose(-1, -2)),
+                             "innovation covariance H Sigma H^T + Sigma_y*")
+        prior_obs = obs.project_mean(self.mean)                               # (C, m)
+        moments_all = cond.Conditioned(None, chol, prior_obs)
+        yb = y.reshape(-1, y.shape[-1])                                       # (n, m)
+        log_marg = cond.log_marginal(moments_all, yb[:, None, :])             # (n, C)
+        probs = torch.softmax(log_marg + self.log_weights, -1)
+        comp = probs.argmax(-1)
+        ht = obs.transpose_dense()
+        ut_hut = self.factor @ hu.T
+
+        def moments(c: int) -> cond.Conditioned:
+            cross = self.factor @ c_hut[c] + self.sigma2 * (ht - ut_hut)
+            return cond.Conditioned(cross, chol[c], prior_obs[c])
+
+        def condition_on(c: int, rows: Tensor):
+            mom = moments(c)
+            w = cond.posterior_mean(self.mean[c], mom, yb[rows])                 # (n_c, P)
+            red = cond.trajectory_variance_reduction(self.basis, mom, self.num_channels)
+            var = (self.prior_var[c] - red).clamp_min(0)
+            traj = torch.einsum("tk,ndk->ntd", self.basis, w.view(len(rows), self.num_channels, -1))
+            return w, traj, var
+
+        n = yb.shape[0]
+        if mixture:
+            parts = [condition_on(c, torch.arange(n, device=yb.device))
+                     for c in range(self.n_components)]
+            w_all = torch.stack([p[0] for p in parts], 1)                        # (n, C, P)
+            traj_all = torch.stack([p[1] for p in parts], 1)                     # (n, C, T, D)
+            var_all = torch.stack([p[2] for p in parts], 0)                      # (C, T, D)
+            pw = probs[..., None, None]
+            traj = (pw * traj_all).sum(1)
+            var = (pw * (var_all + traj_all ** 2)).sum(1) - traj ** 2
+            w = (probs[..., None] * w_all).sum(1)
+            var = var.clamp_min(0)
+        else:
+            order, ws, trajs, vars_ = [], [], [], []
+            for c in torch.unique(comp).tolist():
+                rows = (comp == c).nonzero()[:, 0]
+                w_c, traj_c, var_c = condition_on(c, rows)
+                order.append(rows)
+                ws.append(w_c)
+                trajs.append(traj_c)
+                vars_.append(var_c.expand(len(rows), *var_c.shape))
+            inv = torch.argsort(torch.cat(order))
+            w, traj, var = (torch.cat(x)[inv] for x in (ws, trajs, vars_))
+        traj, var = self._to_raw(traj, var)
+
+        def weight_covariance():
+            covs = [cond.posterior_covariance(self.factor, self.core[c], self.sigma2, moments(c))
+                    for c in comp.tolist()]
+            return torch.stack(covs).reshape(*batch, *covs[0].shape)
+
+        def sampler(k: int, generator=None):
+            # Matheron's rule: a prior draw corrected by the gain is an exact posterior draw.
+            out = []
+            for i, c in enumerate(comp.tolist()):
+                mom = moments(c)
+                w0 = self._sample_weights(torch.full((k,), c, device=comp.device), generator)
+                eps = torch.randn(k, obs.size, generator=generator, device=w0.device,
+                                  dtype=w0.dtype) * obs.noise_diag().sqrt()
+                shifted = cond.Conditioned(mom.cross, mom.chol, obs.project_mean(w0) + eps)
+                ws_ = cond.posterior_mean(w0, shifted, yb[i])
+                out.append(torch.einsum("tk,ndk->ntd", self.basis,
+                                        ws_.view(k, self.num_channels, -1)))
+            draws = torch.stack(out, 1)                                            # (k, n, T, D)
+            return self._to_raw(draws).reshape(k, *batch, *draws.shape[-2:])
+
+        shape = lambda x: x.reshape(*batch, *x.shape[1:])  # noqa: E731
+        return TrajectoryPosterior(shape(traj), shape(var), comp.reshape(batch), shape(probs),
+                                   shape(log_marg), shape(w), weight_covariance, sampler)
+
+    def forward(self, tactile: Tensor, at: int | Sequence[int] = -1) -> Tensor:
+        """Posterior mean trajectory (…, T, D) for desired tactile states: an nn.Module face."""
+        return self.condition({"tactile": tactile}, at=at).mean

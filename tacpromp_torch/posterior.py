@@ -1,0 +1,49 @@
+"""The result of conditioning a primitive on desired observations (eqs. 6-7, 10)."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable
+
+import torch
+from torch import Tensor
+
+
+@dataclass
+class TrajectoryPosterior:
+    """Posterior over trajectories and weights, in raw units (mN, rad, m), batch-first.
+
+    Shapes, with ``*b`` the batch of observations (empty for a single target):
+      mean, variance    (*b, T, D)   per-step mean and variance of every channel; the orientation
+                                     mean is normalised to a unit quaternion (section III-A.3)
+      component         (*b,)        the most probable component d* of eq. (10)
+      component_probs   (*b, n_components)  p(d | y*)
+      log_marginal      (*b, n_components)  log p(y* | d), eq. (10)
+      weights_mean      (*b, P)      posterior mean of the (normalised) weight vector
+    ``variance`` is that of the mean trajectory Psi w (the weight uncertainty); add the layout's
+    noise for the predictive variance of eq. (3).
+    """
+
+    mean: Tensor
+    variance: Tensor
+    component: Tensor
+    component_probs: Tensor
+    log_marginal: Tensor
+    weights_mean: Tensor
+    _weight_covariance: Callable[[], Tensor] | None = None
+    _sampler: Callable[[int, torch.Generator | None], Tensor] | None = None
+
+    @property
+    def stddev(self) -> Tensor:
+        return self.variance.sqrt()
+
+    def weight_covariance(self) -> Tensor:
+        """Dense posterior weight covariance (*b, P, P) of eq. (7). Large: for inspection."""
+        if self._weight_covariance is None:
+            raise NotImplementedError("this posterior does not carry a weight covariance")
+        return self._weight_covariance()
+
+    def sample(self, n: int, generator: torch.Generator | None = None) -> Tensor:
+        """Trajectories drawn from the posterior: (n, *b, T, D), raw units."""
+        if self._sampler is None:
+            raise NotImplementedError("this posterior cannot be sampled")
+        return self._sampler(n, generator)

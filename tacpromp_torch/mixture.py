@@ -369,7 +369,7 @@ class TacProMPMixture(nn.Module):
         mean, var = self.trajectory_distribution()
         comp = self.log_weights.argmax()
         probs = self.mixture_weights
-        expand = lambda x: x.expand(*batch, *x.shape)  # noqa: E731
+        expand = lambda x: x.expand(*batch, *x.shape) if batch else x  # noqa: E731
         return TrajectoryPosterior(expand(mean[comp]), expand(var[comp]), expand(comp),
                                    expand(probs), expand(torch.zeros_like(probs)),
                                    expand(self.mean[comp]))

@@ -10,14 +10,14 @@ def make_sign_consistent(q: Tensor, reference: Tensor | None = None) -> Tensor:
 
     Along each demo consecutive quaternions are put in the same hemisphere; then each demo as a
     whole is flipped, if needed, to agree with ``reference`` (4,) (default: the first demo's
-    final quaternion).
+    final quaternion, taken with w >= 0).
     """
     dots = (q[:, 1:] * q[:, :-1]).sum(-1)
     step_sign = torch.where(dots < 0, -1.0, 1.0).to(q.dtype)
     sign = torch.cat([torch.ones_like(step_sign[:, :1]), torch.cumprod(step_sign, dim=1)], dim=1)
     q = q * sign[..., None]
-    if reference is None:
-        reference = q[0, -1]
+    if reference is None:  # canonical: the first demo's final quaternion with w >= 0
+        reference = q[0, -1] * torch.where(q[0, -1, 0] < 0, -1.0, 1.0).to(q.dtype)
     demo_sign = torch.where((q[:, -1] * reference).sum(-1) < 0, -1.0, 1.0).to(q.dtype)
     return q * demo_sign[:, None, None]
 

@@ -155,10 +155,13 @@ def trajectory_prior_variance(basis: Tensor, U: Tensor, C: Tensor, sigma2: Tenso
 
 def trajectory_variance_reduction(basis: Tensor, moments: Conditioned, num_channels: int
                                   ) -> Tensor:
-    """diag(Psi_t Sigma H^T S^-1 H Sigma Psi_t^T): what conditioning removes, (..., T, D)."""
+    """diag(Psi_t Sigma H^T S^-1 H Sigma Psi_t^T): what conditioning removes, (..., T, D).
+
+    The cross covariance is whitened first (L^-1 H Sigma, only m x P), then one matrix product
+    with the shared basis gives every channel at every step.
+    """
     k = basis.shape[1]
-    cross = moments.cross.reshape(*moments.cross.shape[:-2], num_channels, k, -1)
-    q = torch.einsum("tk,...dkm->...mtd", basis, cross)                        # (..., m, T, D)
-    shape = q.shape
-    white = torch.linalg.solve_triangular(moments.chol, q.reshape(*shape[:-2], -1), upper=False)
-    return (white ** 2).sum(-2).reshape(*shape[:-3], shape[-2], shape[-1])
+    white = torch.linalg.solve_triangular(moments.chol, moments.cross.transpose(-1, -2),
+                                          upper=False)                      # (..., m, P)
+    q = white.reshape(*white.shape[:-1], num_channels, k) @ basis.T            # (..., m, D, T)
+    return (q ** 2).sum(-3).transpose(-1, -2)

@@ -401,12 +401,12 @@ class TacProMPMixture(nn.Module):
         log_marg = cond.log_marginal(moments_all, yb[:, None, :])             # (n, C)
         probs = torch.softmax(log_marg + self.log_weights, -1)
         comp = probs.argmax(-1)
-        ht = obs.transpose_dense()
-        ut_hut = self.factor @ hu.T
+        ht_scaled = self.sigma2 * obs.transpose_dense()
+        inner = c_hut - self.sigma2 * hu.T                                    # (C, r, m)
 
         def moments(c: int) -> cond.Conditioned:
-            cross = self.factor @ c_hut[c] + self.sigma2 * (ht - ut_hut)
-            return cond.Conditioned(cross, chol[c], prior_obs[c])
+            # Sigma H^T = U (C - sigma2 I) (H U)^T + sigma2 H^T
+            return cond.Conditioned(self.factor @ inner[c] + ht_scaled, chol[c], prior_obs[c])
 
         def condition_on(c: int, rows: Tensor):
             mom = moments(c)
@@ -428,6 +428,9 @@ class TacProMPMixture(nn.Module):
             var = (pw * (var_all + traj_all ** 2)).sum(1) - traj ** 2
             w = (probs[..., None] * w_all).sum(1)
             var = var.clamp_min(0)
+        elif self.n_components == 1 or n == 1:
+            w, traj, var = condition_on(int(comp[0]), torch.arange(n, device=yb.device))
+            var = var.expand(n, *var.shape)
         else:
             order, ws, trajs, vars_ = [], [], [], []
             for c in torch.unique(comp).tolist():

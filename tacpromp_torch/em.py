@@ -27,6 +27,7 @@ from torch import Tensor
 from .conditioning import cholesky
 
 COV_MODELS = ("full", "tied", "shrunk")
+CHUNK = 16  # fits per E-step chunk
 
 
 @dataclass
@@ -64,6 +65,18 @@ def e_step(z: Tensor, mask: Tensor, gmm: GMM) -> tuple[Tensor, Tensor]:
     loglik = torch.logsumexp(joint, dim=-1)
     resp = torch.exp(joint - loglik[..., None]) * mask[..., None]
     return resp, loglik
+
+
+def _chunked_e_step(z: Tensor, mask: Tensor, gmm: GMM, chunk: int = CHUNK
+                    ) -> tuple[Tensor, Tensor]:
+    """e_step over fits in chunks, so the (fits, D, r, N) intermediates stay in cache."""
+    if z.shape[0] <= chunk:
+        return e_step(z, mask, gmm)
+    parts = [e_step(z[i:i + chunk], mask[i:i + chunk],
+                    GMM(gmm.log_weights[i:i + chunk], gmm.means[i:i + chunk],
+                        gmm.covs[i:i + chunk]))
+             for i in range(0, z.shape[0], chunk)]
+    return torch.cat([p[0] for p in parts]), torch.cat([p[1] for p in parts])
 
 
 def sufficient_stats(z: Tensor, resp: Tensor) -> tuple[Tensor, Tensor, Tensor]:
@@ -161,30 +174,38 @@ def fit_gmm(z: Tensor, mask: Tensor | None, n_components: int, *, n_init: int = 
         zz, mm, resp, n_init = z, maskf, init_resp * maskf[..., None], 1
     nn_ = mm.sum(-1)
     gmm = m_step(*sufficient_stats(zz, resp), nn_, cov_model=cov_model, reg=reg, kappa=kappa)
-    history, prev = [], None
-    it = 0
+    # Fits that have converged leave the batch: only the active ones are iterated further.
+    active = torch.arange(zz.shape[0], device=z.device)
+    prev = torch.full((zz.shape[0],), -math.inf, dtype=z.dtype, device=z.device)
+    history, it = [], 0
     for it in range(1, max_iter + 1):
-        resp, loglik = e_step(zz, mm, gmm)
-        mean_ll = (loglik * mm).sum(-1) / nn_
-        history.append(mean_ll)
+        za, ma, na = zz[active], mm[active], nn_[active]
+        sub = GMM(gmm.log_weights[active], gmm.means[active], gmm.covs[active])
+        resp, loglik = _chunked_e_step(za, ma, sub)
+        mean_ll = (loglik * ma).sum(-1) / na
+        current = prev.clone()
+        current[active] = mean_ll
+        history.append(current)
         if callback is not None:
-            callback(it, mean_ll)
-        nk, sz, szz = sufficient_stats(zz, resp)
+            callback(it, current)
+        nk, sz, szz = sufficient_stats(za, resp)
         empty = nk < 1e-3
         if bool(empty.any()):
             # Re-seed an empty component on the demo the mixture explains worst.
-            worst = torch.where(mm > 0, loglik, torch.full_like(loglik, math.inf)).argmin(-1)
-            zw = zz[torch.arange(zz.shape[0], device=z.device), worst]        # (B', r)
-            one = torch.ones_like(nk)
-            nk = torch.where(empty, one, nk)
+            worst = torch.where(ma > 0, loglik, torch.full_like(loglik, math.inf)).argmin(-1)
+            zw = za[torch.arange(za.shape[0], device=z.device), worst]        # (B', r)
+            nk = torch.where(empty, torch.ones_like(nk), nk)
             sz = torch.where(empty[..., None], zw[:, None, :].expand_as(sz), sz)
             szz = torch.where(empty[..., None, None],
                               (zw[:, :, None] * zw[:, None, :])[:, None].expand_as(szz), szz)
-        gmm = m_step(nk, sz, szz, nn_, cov_model=cov_model, reg=reg, kappa=kappa)
-        if prev is not None and bool(((mean_ll - prev).abs() < tol * (1 + prev.abs())).all()) \
-                and not bool(empty.any()):
+        new = m_step(nk, sz, szz, na, cov_model=cov_model, reg=reg, kappa=kappa)
+        gmm.log_weights[active], gmm.means[active], gmm.covs[active] = \
+            new.log_weights, new.means, new.covs
+        done = ((mean_ll - prev[active]).abs() < tol * (1 + mean_ll.abs())) & ~empty.any(-1)
+        prev = current
+        active = active[~done]
+        if active.numel() == 0:
             break
-        prev = mean_ll
     _, loglik = e_step(zz, mm, gmm)
     final = (loglik * mm).sum(-1) / nn_
     gmm.log_likelihood, gmm.history, gmm.n_iter = final, history, it

@@ -1,0 +1,12 @@
+"""The simulated world: a Panda arm with a five-finger tactile hand (RH8D layout) in PyBullet.
+
+``sim`` knows PyBullet and nothing about ProMPs. Modules:
+
+- :mod:`sim.robot`        URDF generation (Panda arm + hand) and the actuator coupling
+- :mod:`sim.tactile`      fingertip force sensors and their noise models
+- :mod:`sim.scenes`       the paper's two scenes ("hardness", "multi_object")
+- :mod:`sim.demonstrator` scripted demonstrations (in place of the paper's glove teleoperation)
+- :mod:`sim.executor`     execution of an arm + hand trajectory, returning the tactile response
+- :mod:`sim.render`       PNG / GIF pictures (DIRECT mode, TinyRenderer)
+- :mod:`sim.record`       ``python -m sim.record +exp=hardness`` writes a dataset
+"""

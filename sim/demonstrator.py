@@ -1,0 +1,213 @@
+"""Scripted demonstrations, in place of the paper's glove teleoperation.
+
+One demonstration of interaction ``label`` with seed ``seed`` (everything random is drawn from
+``numpy.random.default_rng(seed)``):
+
+1. the grasp: the interaction's nominal palm pose on its object part, moved along the part's
+   axis (``along``), sideways (``shift``) and along the palm normal (``depth``), turned about the
+   object axis (``yaw``) and tilted (``tilt``); the final hand command is drawn in the
+   interaction's ``close`` ranges. Where the grasp lands changes what the fingertips feel (the
+   hard part is a frustum: its radius, hence the finger closure and the contact directions,
+   changes along it; the soft part is a spring whose force grows with the squeeze);
+2. the initial pose, drawn in the paper's Appendix C ranges (``initial_pose``), redrawn while
+   the IK cannot reach it or the robot would start in contact with the scene;
+3. the motion: a Cartesian transit to a pre-grasp pose ``standoff`` behind the grasp along the
+   palm normal (minimum-jerk timing, a random sideways bump of up to ``path_bump``, orientation
+   by slerp, the hand pre-shaping on the way), a straight approach, closing the hand
+   (minimum-jerk), holding. Phase lengths are drawn in ``timing``.
+
+The Cartesian path goes through the waypoint IK of :mod:`tacpromp_torch.kinematics` and is
+played by :func:`sim.executor.rollout`; what is recorded is the robot's actual state.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from tacpromp_torch.data import Demonstration
+
+from .executor import check_grasp, rollout, _final_force
+from .geometry import (axis_angle, continuous_quats, matrix_to_quat, min_jerk, quat_to_matrix,
+                       slerp)
+from .robot import ACTUATORS, ARM_HOME, actuator_ranges, mount_transform
+from .scenes import World, _cfg_get
+from .tactile import TactileSensors
+
+
+class PlanningError(RuntimeError):
+    """No reachable initial pose / path was found for a demonstration."""
+
+
+@dataclass
+class Plan:
+    arm_q: np.ndarray           # (T, 7) joint targets
+    hand: np.ndarray            # (T, 5) actuator commands
+    grasp_pose: np.ndarray      # (7,) flange pose at the grasp, wxyz
+    expected: list[int]         # fingers that must touch
+    unexpected: list[int]       # fingers that must not
+    variation: dict             # the drawn grasp variation (for the record's info)
+    resampled_initial: int = 0
+
+
+def interactions(scene_cfg) -> list:
+    return list(scene_cfg["interactions"])
+
+
+def _u(rng, lo_hi) -> float:
+    lo, hi = (float(x) for x in lo_hi)
+    return float(rng.uniform(lo, hi)) if hi > lo else lo
+
+
+def nominal_palm_rotation(inter) -> np.ndarray:
+    x = np.asarray(inter["palm_x"], dtype=float)
+    z = np.asarray(inter["palm_z"], dtype=float)
+    x /= np.linalg.norm(x)
+    z = z - np.dot(z, x) * x
+    z /= np.linalg.norm(z)
+    return np.stack([x, np.cross(z, x), z], axis=1)
+
+
+def flange_from_palm(p_palm, R_palm) -> tuple[np.ndarray, np.ndarray]:
+    xyz_m, R_m = mount_transform()
+    R_f = R_palm @ R_m.T
+    return p_palm - R_f @ xyz_m, R_f
+
+
+def pose7(p, R) -> np.ndarray:
+    return np.concatenate([p, matrix_to_quat(R)])
+
+
+def grasp_pose(world: World, inter, rng) -> tuple[np.ndarray, np.ndarray, dict]:
+    """(flange grasp pose (7,), flange pre-grasp pose (7,), drawn variation)."""
+    var = {"along": _u(rng, _cfg_get(inter, "along", [0, 0])),
+           "shift": _u(rng, _cfg_get(inter, "shift", [0, 0])),
+           "depth": _u(rng, _cfg_get(inter, "depth", [0, 0])),
+           "yaw": math.radians(float(_cfg_get(inter, "yaw", 0))) * rng.uniform(-1, 1),
+           "tilt": math.radians(float(_cfg_get(inter, "tilt", 0))) * rng.uniform(-1, 1),
+           "tilt_axis": rng.uniform(0, 2 * math.pi),
+           "standoff": _u(rng, inter["standoff"])}
+    point, R_obj = world.part_frame(inter["object"], inter["part"], var["along"])
+    R0 = R_obj @ nominal_palm_rotation(inter)
+    a = var["tilt_axis"]
+    tilt_axis = R0 @ np.array([0.0, math.cos(a), math.sin(a)])      # in the palm plane
+    R = axis_angle(R_obj[:, 2], var["yaw"]) @ axis_angle(tilt_axis, var["tilt"]) @ R0
+    g = np.asarray(inter["grasp_centre"], dtype=float) + np.array([var["depth"], var["shift"], 0])
+    p_palm = point - R @ g
+    pf, Rf = flange_from_palm(p_palm, R)
+    pre = pf + var["standoff"] * R[:, 0]          # back along the palm normal
+    return pose7(pf, Rf), pose7(pre, Rf), var
+
+
+def nominal_grasp_quaternion(world: World, inter) -> np.ndarray:
+    point, R_obj = world.part_frame(inter["object"], inter["part"])
+    _, Rf = flange_from_palm(point, R_obj @ nominal_palm_rotation(inter))
+    return matrix_to_quat(Rf)
+
+
+def sample_initial_pose(scene_cfg, rng) -> np.ndarray:
+    """(7,) flange pose drawn in the ``initial_pose`` ranges (paper Appendix C), wxyz."""
+    c = scene_cfg["initial_pose"]
+    p = [_u(rng, c[k]) for k in ("x", "y", "z")]
+    q = np.array([_u(rng, c[k]) for k in ("qw", "qx", "qy", "qz")])
+    while np.linalg.norm(q) < 1e-3:
+        q = np.array([_u(rng, c[k]) for k in ("qw", "qx", "qy", "qz")])
+    return np.concatenate([p, q / np.linalg.norm(q)])
+
+
+def _ik(poses, q0, restarts=0, seed=0) -> np.ndarray:
+    from tacpromp_torch.kinematics import inverse_kinematics
+    return inverse_kinematics(torch.as_tensor(np.atleast_2d(poses)), torch.as_tensor(q0),
+                              restarts=restarts, seed=seed).numpy()
+
+
+def _in_contact(world: World, margin: float = 0.01) -> bool:
+    r = world.robot
+    others = [world.extra["table"]] + [o.body for o in world.objects.values()]
+    return any(world.p.getClosestPoints(r.body, b, margin) for b in others)
+
+
+def plan_demo(world: World, label: int, rng) -> Plan:
+    cfg = world.scene_cfg
+    inter = interactions(cfg)[label]
+    grasp, pre, var = grasp_pose(world, inter, rng)
+    tm = cfg["timing"]
+    n_transit, n_approach, n_close, n_hold = (int(rng.integers(tm[k][0], tm[k][1] + 1))
+                                              for k in ("transit", "approach", "close", "hold"))
+    # hand: relaxed start -> pre-shape during transit -> close pattern
+    ranges = actuator_ranges()
+    h0 = ranges[:, 0] + rng.uniform(*cfg["initial_pose"]["hand"], size=5) * (ranges[:, 1] - ranges[:, 0])
+    h0 = np.clip(h0, 0.0, None)
+    pre_shape = np.asarray(inter["preshape"], dtype=float)
+    close = np.array([_u(rng, inter["close"][a]) for a in ACTUATORS])
+    expected = [0] + [k for k, a in zip((1, 2), ACTUATORS[2:4]) if inter["close"][a][1] > 0]
+    ring = inter["close"]["ring_little_flexion"][1] > 0
+    expected += [3, 4] if ring else []
+    unexpected = [] if ring else [3, 4]
+
+    # approach path (pre-grasp -> grasp), straight, fixed orientation
+    s = min_jerk(n_approach)
+    approach = np.array([np.concatenate([pre[:3] + si * (grasp[:3] - pre[:3]), grasp[3:]])
+                         for si in s])
+    # IK of the pre-grasp + approach, seeded by a few postures, then a reachable initial pose
+    q_pre = _ik(pre, ARM_HOME, restarts=16, seed=int(rng.integers(1 << 30)))[0]
+    q_approach = _ik(approach, q_pre)
+    bump_max = float(_cfg_get(cfg, "path_bump", 0.0))
+    for attempt in range(40):
+        init = sample_initial_pose(cfg, rng)
+        try:
+            q_init = _ik(init, q_pre, restarts=8, seed=int(rng.integers(1 << 30)))[0]
+        except ValueError:
+            continue
+        world.robot.reset(q_init, h0)
+        if _in_contact(world):
+            continue
+        bump_dir = rng.normal(size=3)
+        bump = bump_max * rng.uniform(0, 1) * bump_dir / np.linalg.norm(bump_dir)
+        s = min_jerk(n_transit)
+        transit = np.array([np.concatenate([init[:3] + si * (pre[:3] - init[:3])
+                                            + math.sin(math.pi * si) * bump,
+                                            slerp(init[3:], pre[3:], si)]) for si in s])
+        try:
+            q_transit = _ik(transit, q_init)
+        except ValueError:
+            continue
+        # the transit must end on the pre-grasp IK branch for the approach to be smooth
+        if np.abs(q_transit[-1] - q_pre).max() > 0.3:
+            q_approach = _ik(approach, q_transit[-1])
+        break
+    else:
+        raise PlanningError("no reachable initial pose in 40 draws")
+    arm_q = np.concatenate([q_init[None], q_transit, q_approach,
+                            np.repeat(q_approach[-1:], n_close + n_hold, 0)])
+    hand = [h0]
+    hand += [h0 + si * (pre_shape - h0) for si in min_jerk(n_transit)]
+    hand += [pre_shape] * n_approach
+    hand += [pre_shape + si * (close - pre_shape) for si in min_jerk(n_close)]
+    hand += [close] * n_hold
+    var.update(close=close.tolist(), phases=[n_transit, n_approach, n_close, n_hold],
+               initial_pose=init.tolist(), attempts=attempt + 1)
+    return Plan(arm_q, np.array(hand), grasp, expected, unexpected, var, attempt)
+
+
+def demonstrate(world: World, label: int, seed: int, sensor_noise="default"
+                ) -> tuple[Demonstration | None, str | None, dict]:
+    """Plan and record one demonstration. Returns (demo or None, failure or None, variation)."""
+    rng = np.random.default_rng(seed)
+    world.reset()
+    try:
+        plan = plan_demo(world, label, rng)
+    except (PlanningError, ValueError) as e:
+        return None, f"planning failed: {e}", {}
+    world.reset(plan.arm_q[0], plan.hand[0])
+    sensors = TactileSensors(world.robot, sensor_noise, np.random.default_rng([seed, 1]))
+    rec = rollout(world, plan.arm_q, plan.hand, sensors)
+    failure = check_grasp(world, _final_force(world), plan.expected, plan.unexpected)
+    ref = nominal_grasp_quaternion(world, interactions(world.scene_cfg)[label])
+    rec["arm_pose"][:, 3:] = continuous_quats(rec["arm_pose"][:, 3:], ref)
+    if failure is not None:
+        return None, failure, plan.variation
+    demo = Demonstration(arrays=rec, label=int(label), seed=int(seed))
+    return demo, None, plan.variation

@@ -1,0 +1,204 @@
+"""Execute an arm + hand trajectory in the scene and read the tactile response on the way.
+
+:func:`rollout` is the one stepping loop, shared by the scripted demonstrator and by
+:func:`execute`: per recorded step it sets the arm's joint targets (position control, or an
+inverse-dynamics torque controller) and the hand's coupled joint targets, runs ``substeps``
+physics steps and records the robot state and the fingertip forces.
+
+:func:`execute` is what an evaluation calls with an inferred motion: the scene is reset to the
+world the demonstrations were recorded in, the robot starts at the trajectory's first state
+(pose trajectories go through the waypoint IK of :mod:`tacpromp_torch.kinematics`), and the
+result says whether the object ended up grasped.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .geometry import continuous_quats, xyzw_to_wxyz
+from .scenes import World, _cfg_get
+from .tactile import TactileSensors
+
+
+@dataclass
+class ExecutionResult:
+    """Executed robot states and the tactile response, one row per trajectory step."""
+
+    tactile: np.ndarray        # (T, 15) mN
+    hand: np.ndarray           # (T, 5) measured actuator angles [rad]
+    arm_joints: np.ndarray     # (T, 7) [rad]
+    arm_pose: np.ndarray       # (T, 7) flange position + quaternion wxyz (FK of arm_joints)
+    grasped: bool
+    failure: str | None
+    extra: dict = field(default_factory=dict)
+
+
+def inverse_dynamics_torque(world: World, q_des, qd_des, qdd_des, kp=400.0, kd=40.0) -> np.ndarray:
+    """Computed-torque control: tau = ID(q, qd, qdd_des + kp e + kd e_dot) (PyBullet's model)."""
+    r = world.robot
+    q, qd = r.arm_state()
+    n = world.p.getNumJoints(r.body)
+    # calculateInverseDynamics wants every movable joint of the body
+    states = world.p.getJointStates(r.body, list(range(n)))
+    movable = [j for j in range(n) if world.p.getJointInfo(r.body, j)[2] != world.p.JOINT_FIXED]
+    pos = [states[j][0] for j in movable]
+    vel = [states[j][1] for j in movable]
+    acc = [0.0] * len(movable)
+    a = qdd_des + kp * (q_des - q) + kd * (qd_des - qd)
+    for k, j in enumerate(r.arm):
+        i = movable.index(j)
+        acc[i] = float(a[k])
+    tau = world.p.calculateInverseDynamics(r.body, pos, vel, acc)
+    return np.array([tau[movable.index(j)] for j in r.arm])
+
+
+def rollout(world: World, arm_q: np.ndarray, hand: np.ndarray, sensors: TactileSensors,
+            controller: str = "position") -> dict[str, np.ndarray]:
+    """Drive the robot along joint targets ``arm_q`` (T, 7) and actuator commands ``hand`` (T, 5).
+
+    The robot must already be at ``arm_q[0]``. Between two recorded steps the arm targets are
+    interpolated linearly over the substeps. Returns (T, c) arrays: tactile [mN], hand (the
+    commands), hand_measured, arm_joints, arm_pose (PyBullet's flange pose, wxyz), time and
+    object_pose (7 per object).
+    """
+    p, r = world.p, world.robot
+    T = len(arm_q)
+    n = world.substeps
+    dt = world.dt
+    rec_dt = dt * n
+    out = {k: [] for k in ("tactile", "hand", "hand_measured", "arm_joints", "arm_pose",
+                           "object_pose")}
+    if controller == "inverse_dynamics":
+        r.release_arm_motors()
+    elif controller != "position":
+        raise ValueError(f"unknown controller {controller!r}: position or inverse_dynamics")
+    prev = np.asarray(arm_q[0], dtype=float)
+    prev_v = np.zeros(7)
+    for t in range(T):
+        target = np.asarray(arm_q[t], dtype=float)
+        v = (target - prev) / rec_dt
+        r.command_hand(hand[t])
+        for k in range(1, n + 1):
+            s = k / n
+            q_k = prev + s * (target - prev)
+            if controller == "position":
+                r.command_arm(q_k, v)
+            else:
+                v_k = prev_v + s * (v - prev_v)
+                tau = inverse_dynamics_torque(world, q_k, v_k, (v - prev_v) / rec_dt)
+                r.command_arm_torque(np.clip(tau, -r.arm_effort * 3, r.arm_effort * 3))
+            p.stepSimulation()
+            sensors.accumulate()
+        prev, prev_v = target, v
+        q, _ = r.arm_state()
+        fp = r.flange_pose()
+        out["tactile"].append(sensors.read())
+        out["hand"].append(np.asarray(hand[t], dtype=float))
+        out["hand_measured"].append(r.hand_measured())
+        out["arm_joints"].append(q)
+        out["arm_pose"].append(np.concatenate([fp[:3], xyzw_to_wxyz(fp[3:])]))
+        out["object_pose"].append(world.object_poses())
+    arrays = {k: np.array(v) for k, v in out.items()}
+    arrays["arm_pose"][:, 3:] = continuous_quats(arrays["arm_pose"][:, 3:])
+    arrays["time"] = np.arange(T) * rec_dt
+    return arrays
+
+
+def check_grasp(world: World, tactile_mN: np.ndarray, expected: list[int] | None = None,
+                unexpected: list[int] | None = None) -> str | None:
+    """None if the grasp held, else why not.
+
+    ``tactile_mN`` (15,) is the final reading. Without ``expected`` fingers (execution of an
+    unknown motion) a grasp needs the thumb and at least one other fingertip in contact.
+    """
+    s = world.scene_cfg["success"]
+    for name in world.objects:
+        dist, tilt = world.object_displacement(name)
+        if tilt > np.radians(float(s["max_tilt_deg"])):
+            return f"{name} knocked over"
+        if dist > float(s["max_displacement"]):
+            return f"{name} displaced by {dist * 100:.1f} cm"
+    force = np.linalg.norm(np.asarray(tactile_mN).reshape(5, 3), axis=1) / 1000.0
+    fmin = float(s["min_finger_force"])
+    if expected is None:
+        if force[0] < fmin or (force[1:] >= fmin).sum() < 1:
+            return "not grasped"
+        return None
+    missing = [k for k in expected if force[k] < fmin]
+    if missing:
+        return f"not grasped (no contact on fingers {missing})"
+    extra = [k for k in (unexpected or []) if force[k] >= 2 * fmin]
+    if extra:
+        return f"unexpected contact on fingers {extra}"
+    return None
+
+
+def execute(scene_cfg, arm, hand, arm_kind: str = "pose", sensor_noise="default", seed: int = 0,
+            controller: str = "position", strict: bool = False, world: World | None = None
+            ) -> ExecutionResult:
+    """Execute arm trajectory ``arm`` (T, 7) and hand trajectory ``hand`` (T, 5) in the scene.
+
+    ``arm_kind`` "pose": flange position + quaternion (w, x, y, z), normalised here, converted to
+    joints by warm-started IK; "joints": Panda joint angles. The scene is reset to the world of
+    the demonstrations and the robot teleported to the first state. An unreachable pose raises
+    ``ValueError`` with ``strict``, otherwise it comes back as ``failure`` with the rollout up to
+    that step (held there). ``controller``: "position" or "inverse_dynamics".
+    """
+    import torch
+
+    from tacpromp_torch.kinematics import forward_kinematics, inverse_kinematics
+
+    arm = np.asarray(arm.detach().cpu() if hasattr(arm, "detach") else arm, dtype=float)
+    hand = np.asarray(hand.detach().cpu() if hasattr(hand, "detach") else hand, dtype=float)
+    if arm.ndim != 2 or arm.shape[1] != 7 or hand.shape != (len(arm), 5):
+        raise ValueError(f"execute wants arm (T, 7) and hand (T, 5), got {arm.shape}, {hand.shape}")
+    own = world is None
+    if own:
+        world = World.build(scene_cfg)
+    try:
+        failure = None
+        if arm_kind == "pose":
+            from .robot import ARM_HOME
+            poses = arm.copy()
+            poses[:, 3:] /= np.linalg.norm(poses[:, 3:], axis=1, keepdims=True)
+            try:
+                q_arm = inverse_kinematics(torch.as_tensor(poses), torch.as_tensor(ARM_HOME),
+                                           restarts=16, seed=seed).numpy()
+            except ValueError as e:
+                if strict:
+                    raise
+                failure = str(e).split(":")[0]
+                step = int(failure.rsplit(" ", 1)[-1])
+                if step == 0:
+                    return ExecutionResult(np.zeros((0, 15)), np.zeros((0, 5)), np.zeros((0, 7)),
+                                           np.zeros((0, 7)), False, failure, {"message": str(e)})
+                q_arm = inverse_kinematics(torch.as_tensor(poses[:step]),
+                                           torch.as_tensor(ARM_HOME), restarts=16, seed=seed).numpy()
+                q_arm = np.concatenate([q_arm, np.repeat(q_arm[-1:], len(poses) - step, 0)])
+        elif arm_kind == "joints":
+            q_arm = arm
+        else:
+            raise ValueError(f"arm_kind must be 'pose' or 'joints', not {arm_kind!r}")
+        world.reset(q_arm[0], hand[0])
+        sensors = TactileSensors(world.robot, sensor_noise, np.random.default_rng(seed))
+        rec = rollout(world, q_arm, hand, sensors, controller)
+        if failure is None:
+            failure = check_grasp(world, rec["tactile"][-1] if _cfg_get(
+                world.scene_cfg, "check_noisy", False) else _final_force(world))
+        pose = forward_kinematics(torch.as_tensor(rec["arm_joints"])).numpy()
+        if arm_kind == "pose" and np.dot(pose[0, 3:], arm[0, 3:]) < 0:
+            pose[:, 3:] *= -1
+        return ExecutionResult(rec["tactile"], rec["hand_measured"], rec["arm_joints"], pose,
+                               failure is None, failure,
+                               {"hand_command": rec["hand"], "object_pose": rec["object_pose"],
+                                "pybullet_pose": rec["arm_pose"], "time": rec["time"]})
+    finally:
+        if own:
+            world.close()
+
+
+def _final_force(world: World) -> np.ndarray:
+    """(15,) noise-free fingertip forces [mN] now (for the success check)."""
+    s = TactileSensors(world.robot, "zero")
+    return s.raw() * 1000.0

@@ -1,0 +1,97 @@
+"""Fingertip 3-D force sensors and their noise models.
+
+Each fingertip pad hangs on the distal phalanx by a fixed joint whose force/torque sensor is
+enabled. PyBullet reports the reaction force of that joint in the pad frame (the RH8D fingertip
+frame); it equals minus the contact force on the pad (NOTES.md: agrees with the summed contact
+points within 0.01 N, friction included), so the sensor reads ``-reaction`` [N] -> mN. The pad's
+own weight (4 g, ~40 mN) is taken out (a sensor zeroed in free air).
+
+A reading is the mean over the physics steps of one recorded step (the sensor's own filtering),
+then the noise model of the scene's ``data.sensor_noise`` is applied:
+
+    reading = gain * force + bias + additive,   gain ~ N(1, multiplicative) per step and axis,
+    additive ~ N(0, additive_mN), bias ~ N(0, bias_mN) drawn once per demonstration and axis.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .robot import FINGERS
+
+
+@dataclass(frozen=True)
+class SensorNoise:
+    """Noise of a fingertip sensor: relative gain noise, additive white noise, per-run offset."""
+
+    multiplicative: float = 0.0     # std of the relative gain error per reading
+    additive_mN: float = 0.0        # std of the additive white noise [mN]
+    bias_mN: float = 0.0            # std of a constant offset per run and axis [mN]
+
+
+# "default": a noisy low-cost sensor (the paper: "imprecise and produces tactile responses with
+# very high noise"), "zero": exact forces for tests.
+NOISE_MODELS = {
+    "zero": SensorNoise(),
+    "default": SensorNoise(multiplicative=0.04, additive_mN=40.0, bias_mN=20.0),
+    "high": SensorNoise(multiplicative=0.10, additive_mN=100.0, bias_mN=50.0),
+}
+
+
+def noise_model(name_or_model) -> SensorNoise:
+    if isinstance(name_or_model, SensorNoise):
+        return name_or_model
+    try:
+        return NOISE_MODELS[str(name_or_model)]
+    except KeyError:
+        raise ValueError(f"unknown sensor noise {name_or_model!r}; known: {sorted(NOISE_MODELS)}") from None
+
+
+class TactileSensors:
+    """The five fingertip sensors of a :class:`sim.robot.Robot` (15 values, mN)."""
+
+    def __init__(self, robot, noise="default", rng: np.random.Generator | None = None):
+        self.robot = robot
+        self.noise = noise_model(noise)
+        self.rng = rng if rng is not None else np.random.default_rng(0)
+        self.bias = self.rng.normal(0.0, 1.0, 15) * self.noise.bias_mN
+        self._acc = np.zeros(15)
+        self._n = 0
+        p = robot.p
+        self._pad_mass = np.array([p.getDynamicsInfo(robot.body, j)[0] for j in robot.pads])
+        self._gravity = float(p.getPhysicsEngineParameters()["gravityAccelerationZ"])
+
+    def raw(self) -> np.ndarray:
+        """(15,) contact force on each pad [N] in its fingertip frame, now (noise free)."""
+        p, body = self.robot.p, self.robot.body
+        out = np.empty(15)
+        states = p.getJointStates(body, self.robot.pads)
+        for k, (j, s) in enumerate(zip(self.robot.pads, states)):
+            f = -np.asarray(s[2][:3])
+            # remove the pad's weight: gravity in the pad frame times its mass
+            q = p.getLinkState(body, j, computeForwardKinematics=True)[5]
+            R = np.array(p.getMatrixFromQuaternion(q)).reshape(3, 3)
+            f -= WEIGHT_SIGN * self._pad_mass[k] * (R.T @ np.array([0.0, 0.0, self._gravity]))
+            out[3 * k:3 * k + 3] = f
+        return out
+
+    def accumulate(self) -> None:
+        """Call after every physics step of a recorded step."""
+        self._acc += self.raw()
+        self._n += 1
+
+    def read(self) -> np.ndarray:
+        """(15,) reading [mN] of the recorded step: mean of the accumulated steps, plus noise."""
+        f = (self._acc / max(self._n, 1)) * 1000.0
+        self._acc[:] = 0.0
+        self._n = 0
+        n = self.noise
+        if n.multiplicative or n.additive_mN or n.bias_mN:
+            gain = 1.0 + self.rng.normal(0.0, 1.0, 15) * n.multiplicative
+            f = gain * f + self.bias + self.rng.normal(0.0, 1.0, 15) * n.additive_mN
+        return f
+
+
+WEIGHT_SIGN = 1.0
+FINGER_AXES = [f"{f}_{a}" for f in FINGERS for a in "xyz"]

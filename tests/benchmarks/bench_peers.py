@@ -302,6 +302,12 @@ class MPPytorch:
         mp = self._new_mp()
         n = self.demos.shape[0]
         chunk = self.args.mp_pytorch_chunk or n
+        if torch.get_num_threads() > 1 and chunk > 1:
+            # torch 2.13.0+cpu (MKL) hangs with "Intel oneMKL ERROR: Parameter 6 was incorrect on
+            # entry to DLASWP" in a *batched* float64 LU (torch.linalg.solve) of matrices larger
+            # than ~150 when more than one intra-op thread is used; a batch of 1 works.
+            chunk = 1
+        self.chunk_used = chunk
         ws = []
         for i in range(0, n, chunk):
             d = self.demos[i:i + chunk]
@@ -357,7 +363,7 @@ def sanity(mean, var, s_star, t):
             "min_variance": float(var.min()), "finite": bool(np.isfinite(mean).all() and np.isfinite(var).all())}
 
 
-def run_primitive(lib, args, demos, s_star, threads, results, log):
+def run_primitive(lib, args, demos, s_star, threads, results, log, checkpoint=lambda: None):
     name = lib.name
     out = results.setdefault(name, {}).setdefault(str(threads), {})
     lib.prepare(demos, s_star)
@@ -367,6 +373,11 @@ def run_primitive(lib, args, demos, s_star, threads, results, log):
         log(f"  [{name} | {threads} thr] fit ...")
         r, _ = time_op(lib.fit, reps, args.budget, warmup=fast)
         out["fit"] = r
+        if hasattr(lib, "chunk_used"):
+            r["demos_per_batch"] = lib.chunk_used
+        if hasattr(lib, "jitter"):
+            r["cholesky_jitter"] = lib.jitter
+        checkpoint()
         log(f"    fit median {r['median_s']:.4g} s (n={r['n']})")
         if hasattr(lib, "condition_w"):
             r, _ = time_op(lib.condition_w, reps, args.budget, warmup=True)
@@ -387,6 +398,7 @@ def run_primitive(lib, args, demos, s_star, threads, results, log):
         out["sample"] = r
         out["sample_shape"] = list(_to_np(smp).shape)
         log(f"    sample({args.n_samples}) median {r['median_s']:.4g} s (n={r['n']})")
+        checkpoint()
 
 
 def run_mixture(args, demos, threads, results, log, libs, k, tag):
@@ -579,6 +591,11 @@ def main(argv=None):
     ap.add_argument("--profile", action="store_true", help="cProfile ours fit/condition")
     ap.add_argument("--json", default="tests/benchmarks/results/bench_peers.json",
                     help="where to write the JSON results")
+    ap.add_argument("--child-timeout", type=float, default=3600.0,
+                    help="seconds after which one thread setting's run is killed (default 3600)")
+    ap.add_argument("--in-process", action="store_true",
+                    help="run all thread settings in this process (default: one child each)")
+    ap.add_argument("--_child-out", dest="child_out", default=None, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
 
     threads_list = [int(x) for x in args.threads.split(",") if x]
@@ -586,15 +603,70 @@ def main(argv=None):
     for x in libs:
         if x not in LIBS:
             ap.error(f"unknown library {x!r}; choose from {LIBS}")
+
+    if args.child_out is None and not args.in_process:
+        return parent(args, argv if argv is not None else sys.argv[1:], threads_list, libs)
+    return child(args, threads_list, libs)
+
+
+def log(msg):
+    print(msg, file=sys.stderr, flush=True)
+
+
+def parent(args, argv, threads_list, libs):
+    """One child process per thread setting (threads fixed from process start through
+    OMP/MKL/OPENBLAS_NUM_THREADS; a hang in one setting cannot take the others down)."""
+    import subprocess
+    import tempfile
+    results = {"machine": machine_info(), "args": vars(args), "status": {}, "children": {}}
+    log(f"machine: {results['machine']['cpu']} x{results['machine']['logical_cpus']}")
+    for thr in threads_list:
+        with tempfile.NamedTemporaryFile(suffix=".json", delete=False) as f:
+            out = f.name
+        child_argv = [a for a in argv]
+        cmd = [sys.executable, os.path.abspath(__file__), *child_argv, "--threads", str(thr),
+               "--_child-out", out]
+        env = dict(os.environ, OMP_NUM_THREADS=str(thr), MKL_NUM_THREADS=str(thr),
+                   OPENBLAS_NUM_THREADS=str(thr))
+        log(f"== threads = {thr} (child process)")
+        t0 = time.perf_counter()
+        try:
+            rc = subprocess.run(cmd, env=env, timeout=args.child_timeout).returncode
+        except subprocess.TimeoutExpired:
+            rc = "timeout"
+        results["children"][str(thr)] = {"rc": rc, "wall_s": time.perf_counter() - t0}
+        try:
+            sub = json.loads(Path(out).read_text())
+        except (OSError, ValueError):
+            sub = {}
+        finally:
+            try:
+                os.unlink(out)
+            except OSError:
+                pass
+        for key, val in sub.items():
+            if key in ("machine", "args"):
+                continue
+            if key == "status":
+                results["status"].update(val)
+            elif key == "profile_ours":
+                results["profile_ours"] = val
+            elif isinstance(val, dict):
+                results.setdefault(key, {}).update(val)
+        if rc != 0:
+            log(f"!! child for threads={thr} ended with {rc}; partial results kept")
+    return finish(args, results, threads_list)
+
+
+def child(args, threads_list, libs):
     torch.set_default_dtype(torch.float64)
-
-    def log(msg):
-        print(msg, file=sys.stderr, flush=True)
-
     demos, held_out = make_demos(args.n, args.t, seed=args.seed)
     s_star = held_out[-1, :N_TACTILE].copy()
     results = {"machine": machine_info(), "args": vars(args), "status": {}}
-    log(f"machine: {results['machine']['cpu']} x{results['machine']['logical_cpus']}")
+
+    def checkpoint():
+        if args.child_out:
+            Path(args.child_out).write_text(json.dumps(results, default=str))
 
     adapters = []
     for name, cls in (("ours", Ours), ("movement_primitives", MovementPrimitives),
@@ -626,33 +698,43 @@ def main(argv=None):
         log(f"== threads = {thr}")
         for lib in adapters:
             try:
-                run_primitive(lib, args, demos, s_star, thr, results, log)
+                run_primitive(lib, args, demos, s_star, thr, results, log, checkpoint)
             except Exception as e:  # noqa: BLE001
                 results.setdefault(lib.name, {}).setdefault(str(thr), {})["error"] = \
                     f"{type(e).__name__}: {e}"
                 log(f"!! {lib.name} failed: {traceback.format_exc()}")
+            checkpoint()
         if not args.no_mixture:
             run_mixture(args, demos, thr, results, log, libs, args.k, "paper")
+            checkpoint()
             run_mixture(args, demos, thr, results, log, libs, args.mixture_low_k, "low")
+            checkpoint()
 
-    if "ours" in libs:
-        best = {}
-        for op in ("fit", "condition", "sample", "mixture_paper"):
-            cand = {thr: _get(results, "tacpromp_torch", thr, op) for thr in threads_list}
-            cand = {k: v for k, v in cand.items() if v is not None}
-            if cand:
-                best[op] = min(cand, key=cand.get)
-        results["ours_fastest_threads"] = best
     if args.profile and "ours" in libs:
         results["profile_ours"] = profile_ours(args, demos, s_star, threads_list[0])
         for op, txt in results["profile_ours"].items():
-            log(f"---- cProfile ours {op} ----\n{txt}")
+            log(f"---- cProfile ours {op} (threads={threads_list[0]}) ----\n{txt}")
+        checkpoint()
+    if args.child_out:
+        checkpoint()
+        return results
+    return finish(args, results, threads_list)
 
+
+def finish(args, results, threads_list):
+    best = {}
+    for op in ("fit", "condition", "sample", "mixture_paper"):
+        cand = {thr: _get(results, "tacpromp_torch", thr, op) for thr in threads_list}
+        cand = {k: v for k, v in cand.items() if v is not None}
+        if cand:
+            best[op] = min(cand, key=cand.get)
+    if best:
+        results["ours_fastest_threads"] = best
     table = markdown(results, args, threads_list)
     results["markdown"] = table
     print(table)
-    if "ours_fastest_threads" in results:
-        print(f"\nfastest thread setting for tacpromp_torch per op: {results['ours_fastest_threads']}")
+    if best:
+        print(f"\nfastest thread setting for tacpromp_torch per op: {best}")
     if args.json:
         p = Path(args.json)
         p.parent.mkdir(parents=True, exist_ok=True)

@@ -7,6 +7,9 @@ defaults:
   - _self_
 
 seed: 0
+experiment: ${scene.name}
+run_dir: null            # default: Hydra's run directory (outputs/DATE/TIME)
+resume: false            # reuse the fitted models / Lightning checkpoints found in run_dir
 data:
   root: data              # cache of simulated datasets (relative to the launch directory)
   path: null              # a user's own dataset directory (format: tacpromp_torch/data.py)

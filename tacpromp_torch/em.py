@@ -27,7 +27,8 @@ from torch import Tensor
 from .conditioning import cholesky
 
 COV_MODELS = ("full", "tied", "shrunk")
-CHUNK = 16  # fits per E-step chunk
+CHUNK = 16    # fits per E-step chunk
+EMPTY = 1e-3  # a component with less responsibility than this is re-seeded
 
 
 @dataclass
@@ -65,6 +66,20 @@ def e_step(z: Tensor, mask: Tensor, gmm: GMM) -> tuple[Tensor, Tensor]:
     loglik = torch.logsumexp(joint, dim=-1)
     resp = torch.exp(joint - loglik[..., None]) * mask[..., None]
     return resp, loglik
+
+
+def reseed_empty(z: Tensor, mask: Tensor, loglik: Tensor, nk: Tensor, sz: Tensor, szz: Tensor
+                 ) -> tuple[Tensor, Tensor, Tensor]:
+    """Give every empty component (n_d < EMPTY) the statistics of the demo the mixture explains
+    worst, so the M-step re-seeds it there instead of leaving it undefined."""
+    empty = nk < EMPTY
+    worst = torch.where(mask > 0, loglik, torch.full_like(loglik, math.inf)).argmin(-1)
+    zw = z[torch.arange(z.shape[0], device=z.device), worst]                # (B, r)
+    nk = torch.where(empty, torch.ones_like(nk), nk)
+    sz = torch.where(empty[..., None], zw[:, None, :].expand_as(sz), sz)
+    szz = torch.where(empty[..., None, None],
+                      (zw[:, :, None] * zw[:, None, :])[:, None].expand_as(szz), szz)
+    return nk, sz, szz
 
 
 def _chunked_e_step(z: Tensor, mask: Tensor, gmm: GMM, chunk: int = CHUNK
@@ -143,6 +158,18 @@ def kmeans(z: Tensor, mask: Tensor, centres: Tensor, n_iter: int = 10) -> Tensor
     return torch.cdist(z, centres).argmin(-1)
 
 
+def initial_responsibilities(z: Tensor, mask: Tensor, n_components: int, seed: int) -> Tensor:
+    """Hard responsibilities (B, N, D) from k-means++ seeding and Lloyd iterations."""
+    gen = torch.Generator(device=z.device).manual_seed(seed)
+    labels = kmeans(z, mask, kmeans_plusplus(z, mask, n_components, gen))
+    return torch.nn.functional.one_hot(labels, n_components).to(z.dtype) * mask[..., None]
+
+
+def converged(mean_ll: Tensor, prev: Tensor, tol: float) -> Tensor:
+    """The stopping rule of every EM here: relative change of the mean log-likelihood < tol."""
+    return (mean_ll - prev).abs() < tol * (1 + mean_ll.abs())
+
+
 def fit_gmm(z: Tensor, mask: Tensor | None, n_components: int, *, n_init: int = 3,
             max_iter: int = 100, tol: float = 1e-6, cov_model: str = "shrunk",
             reg: float = 1e-6, kappa: float = 4.0, seed: int = 0,
@@ -165,11 +192,9 @@ def fit_gmm(z: Tensor, mask: Tensor | None, n_components: int, *, n_init: int = 
                          f"({n_components})")
     maskf = mask.to(z.dtype)
     if init_resp is None:
-        gen = torch.Generator(device=z.device).manual_seed(seed)
         zz = z.repeat_interleave(n_init, 0)
         mm = maskf.repeat_interleave(n_init, 0)
-        labels = kmeans(zz, mm, kmeans_plusplus(zz, mm, n_components, gen))
-        resp = torch.nn.functional.one_hot(labels, n_components).to(z.dtype) * mm[..., None]
+        resp = initial_responsibilities(zz, mm, n_components, seed)
     else:
         zz, mm, resp, n_init = z, maskf, init_resp * maskf[..., None], 1
     nn_ = mm.sum(-1)
@@ -189,19 +214,13 @@ def fit_gmm(z: Tensor, mask: Tensor | None, n_components: int, *, n_init: int = 
         if callback is not None:
             callback(it, current)
         nk, sz, szz = sufficient_stats(za, resp)
-        empty = nk < 1e-3
+        empty = nk < EMPTY
         if bool(empty.any()):
-            # Re-seed an empty component on the demo the mixture explains worst.
-            worst = torch.where(ma > 0, loglik, torch.full_like(loglik, math.inf)).argmin(-1)
-            zw = za[torch.arange(za.shape[0], device=z.device), worst]        # (B', r)
-            nk = torch.where(empty, torch.ones_like(nk), nk)
-            sz = torch.where(empty[..., None], zw[:, None, :].expand_as(sz), sz)
-            szz = torch.where(empty[..., None, None],
-                              (zw[:, :, None] * zw[:, None, :])[:, None].expand_as(szz), szz)
+            nk, sz, szz = reseed_empty(za, ma, loglik, nk, sz, szz)
         new = m_step(nk, sz, szz, na, cov_model=cov_model, reg=reg, kappa=kappa)
         gmm.log_weights[active], gmm.means[active], gmm.covs[active] = \
             new.log_weights, new.means, new.covs
-        done = ((mean_ll - prev[active]).abs() < tol * (1 + mean_ll.abs())) & ~empty.any(-1)
+        done = converged(mean_ll, prev[active], tol) & ~empty.any(-1)
         prev = current
         active = active[~done]
         if active.numel() == 0:

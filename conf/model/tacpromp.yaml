@@ -1,0 +1,18 @@
+# The mixture of Tactile ProMPs (section II). The single-primitive baseline (ProMPs) is the same
+# config with n_components=1: same data, same noise, same controller.
+_target_: tacpromp_torch.TacProMPMixture
+n_components: auto          # an int, or auto: chosen by LOOCV (eval.loocv)
+layout: {tactile: 15, hand: 5, arm: 7}
+noise: {tactile: 1.0e-2, hand: 1.0e-3, arm: 1.0e-4}   # Table III, normalised units
+num_basis: 50
+num_steps: 200
+basis_width: null
+ridge: 1.0e-6
+reg: 1.0e-6
+covariance: shrunk          # shrunk | full | tied (tacpromp_torch/em.py)
+shrinkage: 4.0
+orientation: auto           # the arm group's last 4 channels are a wxyz quaternion (pose data)
+n_init: 5
+max_iter: 200
+tol: 1.0e-7
+seed: ${seed}

@@ -1,0 +1,66 @@
+"""Safe, atomic checkpoints of fitted models: tensors and plain values only, loaded with
+``torch.load(weights_only=True)`` (no arbitrary pickle)."""
+from __future__ import annotations
+
+import os
+import tempfile
+from pathlib import Path
+
+import torch
+
+from .mixture import TacProMPMixture
+from .promp import TacProMP
+
+FORMAT = "tacpromp-checkpoint"
+VERSION = 1
+_CLASSES = {"TacProMP": TacProMP, "TacProMPMixture": TacProMPMixture}
+
+
+def atomic_write(path: str | os.PathLike, write) -> Path:
+    """Call ``write(tmp_path)`` then move the file into place: a crash leaves the old file."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
+    os.close(fd)
+    try:
+        write(tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return path
+
+
+def save_model(path: str | os.PathLike, model: TacProMPMixture, extra: dict | None = None) -> Path:
+    """Write a fitted model (and JSON-like ``extra`` values) to ``path`` atomically."""
+    if not model.fitted:
+        raise ValueError("refusing to save an unfitted model")
+    payload = {"format": FORMAT, "version": VERSION, "class": type(model).__name__,
+               "config": model.config(), "history": list(model.history_),
+               "state_dict": {k: v.detach().cpu() for k, v in model.state_dict().items()},
+               "extra": dict(extra or {})}
+    return atomic_write(path, lambda tmp: torch.save(payload, tmp))
+
+
+def load_checkpoint(path: str | os.PathLike, map_location="cpu") -> tuple[TacProMPMixture, dict]:
+    """Load ``(model, extra)`` from a checkpoint written by :func:`save_model`."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"no checkpoint at {path}")
+    try:
+        payload = torch.load(path, map_location=map_location, weights_only=True)
+    except Exception as e:  # truncated zip, not a torch file, unsafe content
+        raise ValueError(f"corrupt or unsafe checkpoint {path}: {e}") from None
+    if not isinstance(payload, dict) or payload.get("format") != FORMAT:
+        raise ValueError(f"{path} is not a tacpromp checkpoint")
+    cls = _CLASSES.get(payload.get("class"))
+    if cls is None:
+        raise ValueError(f"{path}: unknown model class {payload.get('class')!r}")
+    model = cls(**payload["config"])
+    model.load_state_dict(payload["state_dict"])
+    model.history_ = list(payload.get("history", []))
+    return model, payload.get("extra", {})
+
+
+def load_model(path: str | os.PathLike, map_location="cpu") -> TacProMPMixture:
+    return load_checkpoint(path, map_location)[0]

@@ -114,13 +114,13 @@ def fit(cfg: DictConfig, model: TacProMPMixture, demos, run_dir: Path, name: str
     from lightning.pytorch.callbacks import ModelCheckpoint
     from lightning.pytorch.loggers import TensorBoardLogger
 
-    from tacpromp_torch.lightning import DemoDataModule, EMModule
+    from tacpromp_torch.lightning import DemoDataModule, EMModule, strategy
 
     ckpt_dir = run_dir / "checkpoints" / f"em-{name}"
     last = ckpt_dir / "last.ckpt"
     trainer = L.Trainer(
         accelerator=cfg.trainer.accelerator, devices=cfg.trainer.devices,
-        strategy=cfg.trainer.strategy, max_epochs=model.max_iter + 1,
+        strategy=strategy(cfg.trainer.strategy), max_epochs=model.max_iter + 1,
         logger=TensorBoardLogger(str(run_dir), name="tensorboard", version=name),
         callbacks=[ModelCheckpoint(dirpath=str(ckpt_dir), save_last=True, save_top_k=0)],
         enable_progress_bar=bool(cfg.trainer.progress_bar), enable_model_summary=False,

@@ -10,12 +10,26 @@ from __future__ import annotations
 import math
 
 import lightning as L
+from lightning.pytorch.strategies import DDPStrategy
 import torch
 from torch.utils.data import DataLoader, Dataset
 
 from .em import (GMM, converged, e_step, initial_responsibilities, m_step, reseed_empty,
                  sufficient_stats, EMPTY)
 from .mixture import TacProMPMixture, as_demo_list, weight_span
+
+
+class EMDDPStrategy(DDPStrategy):
+    """DDP for the EM fit: processes exchange sufficient statistics, not gradients, so the module
+    (which has no trainable parameters) is not wrapped in DistributedDataParallel."""
+
+    def _setup_model(self, model):
+        return model
+
+
+def strategy(name: str):
+    """The Lightning strategy for an EM fit: "ddp" becomes :class:`EMDDPStrategy`."""
+    return EMDDPStrategy() if name == "ddp" else name
 
 
 class _Indices(Dataset):

@@ -9,6 +9,7 @@ import torch
 from torch import Tensor
 
 from . import conditioning as cond
+from .em import e_step, fit_gmm
 from .mixture import TacProMPMixture, weight_span
 
 
@@ -28,7 +29,8 @@ class LOOCVResult:
 
 def loocv(demos, n_components: Iterable[int], layout: Mapping[str, int] | None = None,
           noise: Mapping[str, float] | None = None, condition_on: str = "tactile",
-          at: int = -1, progress: bool = False, **model_kwargs) -> LOOCVResult:
+          at: int = -1, progress: bool = False, warm_start: bool = True,
+          **model_kwargs) -> LOOCVResult:
     """Leave each demo out in turn, fit on the rest, condition on the held-out demo's
     ``condition_on`` group at step ``at``, pick the most probable component (eq. 10) and score the
     predicted trajectory of every other group (hand and arm: the robot) against the held-out
@@ -37,6 +39,12 @@ def loocv(demos, n_components: Iterable[int], layout: Mapping[str, int] | None =
     All folds of one candidate are fit as one batch. The folds share the demos' weight span and
     the tactile min-max scaling, both fit once on all demos: the span is exact for every fold
     (each fold's covariances live inside it), while the scaling is a fixed feature transform.
+
+    ``warm_start=True`` (default) starts each fold's EM from the responsibilities of the
+    full-data fit (with its ``n_init`` restarts) minus the held-out demo, and runs EM to
+    convergence on the fold's demos alone; this is about 10x faster than ``warm_start=False``,
+    which gives every fold its own k-means++ restarts. The held-out demo influences only the
+    starting point, never the fitted statistics.
     """
     template = TacProMPMixture(1, layout, noise, **model_kwargs)
     raw, normalised = template.preprocess(demos, fit=True)
@@ -65,7 +73,14 @@ def loocv(demos, n_components: Iterable[int], layout: Mapping[str, int] | None =
         if k > n - 1:
             raise ValueError(f"{k} components cannot be fit on {n - 1} demos per fold")
         template.n_components = k
-        gmm = template._fit_mixture(z, mask=mask)
+        if warm_start and k > 1:
+            full = template._fit_mixture(z[:1])
+            resp, _ = e_step(z[:1], torch.ones_like(mask[:1], dtype=z.dtype), full)
+            gmm = fit_gmm(z, mask, k, init_resp=resp.expand(n, -1, -1), max_iter=template.max_iter,
+                          tol=template.tol, cov_model=template.covariance, reg=template.reg,
+                          kappa=template.shrinkage)
+        else:
+            gmm = template._fit_mixture(z, mask=mask)
         means = mu0 + gmm.means @ factor.T                                 # (F, k, P)
         c_hut = gmm.covs @ hu.T                                            # (F, k, r, m)
         hsh = hu @ c_hut + template.sigma2 * (obs.gram() - hu @ hu.T)

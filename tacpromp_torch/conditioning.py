@@ -147,9 +147,10 @@ def trajectory_prior_variance(basis: Tensor, U: Tensor, C: Tensor, sigma2: Tenso
     k = basis.shape[1]
     a = torch.einsum("tk,dkr->dtr", basis, U.reshape(num_channels, k, -1))   # (D, T, r)
     eye = torch.eye(C.shape[-1], device=C.device, dtype=C.dtype)
-    core = C - sigma2 * eye                                                   # (..., r, r)
-    ac = torch.einsum("dtr,...rs->...dts", a, core)
-    var = (ac * a).sum(-1).transpose(-1, -2)                                  # (..., T, D)
+    core = (C - sigma2 * eye).reshape(-1, *C.shape[-2:])                      # (n, r, r)
+    # one component at a time: the (D, T, r) product is the largest intermediate
+    var = torch.stack([((a @ c) * a).sum(-1).T for c in core])                # (n, T, D)
+    var = var.reshape(*C.shape[:-2], *var.shape[-2:])
     return var + sigma2 * (basis ** 2).sum(-1)[:, None]
 
 

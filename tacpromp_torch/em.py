@@ -28,6 +28,7 @@ from .conditioning import cholesky
 
 COV_MODELS = ("full", "tied", "shrunk")
 CHUNK = 16    # fits per E-step chunk
+MAX_ELEMENTS = 1 << 23  # largest E-step intermediate (64 MB in float64)
 EMPTY = 1e-3  # a component with less responsibility than this is re-seeded
 
 
@@ -51,12 +52,17 @@ class GMM:
 
 def component_log_prob(z: Tensor, means: Tensor, covs: Tensor) -> Tensor:
     """log N(z_i | m_d, C_d): z (B, N, r), means (B, D, r), covs (B, D, r, r) -> (B, N, D)."""
-    r = z.shape[-1]
+    b, n, r = z.shape
     chol = cholesky(covs, "component covariance")
-    diff = (z[:, None, :, :] - means[:, :, None, :]).transpose(-1, -2)     # (B, D, r, N)
-    white = torch.linalg.solve_triangular(chol, diff, upper=False)
-    maha = (white ** 2).sum(-2)                                            # (B, D, N)
     logdet = 2 * chol.diagonal(dim1=-2, dim2=-1).log().sum(-1)             # (B, D)
+    # demos in chunks: the (B, D, r, chunk) intermediate stays below MAX_ELEMENTS
+    chunk = max(1, MAX_ELEMENTS // max(1, b * means.shape[1] * r))
+    parts = []
+    for i in range(0, n, chunk):
+        diff = (z[:, None, i:i + chunk, :] - means[:, :, None, :]).transpose(-1, -2)
+        white = torch.linalg.solve_triangular(chol, diff, upper=False)     # (B, D, r, n_i)
+        parts.append((white ** 2).sum(-2))                                  # (B, D, n_i)
+    maha = torch.cat(parts, -1) if len(parts) > 1 else parts[0]
     return (-0.5 * (maha + logdet[..., None] + r * math.log(2 * math.pi))).transpose(-1, -2)
 
 

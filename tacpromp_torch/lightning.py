@@ -16,7 +16,7 @@ from torch.utils.data import DataLoader, Dataset
 
 from .em import (GMM, converged, e_step, initial_responsibilities, m_step, reseed_empty,
                  sufficient_stats, EMPTY)
-from .mixture import TacProMPMixture, as_demo_list, weight_span
+from .mixture import TacProMPMixture, as_demo_list
 
 
 class EMDDPStrategy(DDPStrategy):
@@ -82,12 +82,10 @@ class EMModule(L.LightningModule):
         self._device_dtype = (demos[0].device, demos[0].dtype)
         model.to(dtype=torch.float64)
         _, normalised = model.preprocess(demos, fit=True)
-        w = model.weights(normalised)
-        self.mu0 = w.mean(0)
-        self.factor = weight_span(w - self.mu0)
+        self.span = model.span(model.weights(normalised))
         n_init = 1 if model.n_components == 1 else model.n_init
-        self.z = ((w - self.mu0) @ self.factor)[None].expand(n_init, -1, -1).contiguous()
-        self.const = -0.5 * (w.shape[1] - self.factor.shape[1]) * math.log(2 * math.pi * model.reg)
+        self.z = self.span.z[None].expand(n_init, -1, -1).contiguous()
+        self.const = self.span.const
         ones = torch.ones(self.z.shape[:2], dtype=self.z.dtype)
         if model.n_components == 1:
             resp = ones[..., None]
@@ -164,7 +162,7 @@ class EMModule(L.LightningModule):
         final = loglik.mean(-1)
         best = int(final.argmax())
         model = self.model
-        model._store(self.mu0, self.factor, gmm, index=best)
+        model._store(self.span, gmm, index=best)
         model.history_ = list(self.history)
         model.n_iter_ = len(self.history)
         model.log_likelihood_ = float(final[best]) + self.const

@@ -8,6 +8,7 @@ probable component (eq. 10) -> posterior over trajectories in raw units.
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 from typing import Mapping, Sequence
 
 import torch
@@ -60,16 +61,35 @@ def as_demo_list(demos, num_channels: int) -> list[Tensor]:
     return out
 
 
-def weight_span(centred: Tensor) -> Tensor:
-    """Orthonormal basis U (P, r) of the row span of centred weights (N, P)."""
+def weight_span(centred: Tensor, max_rank: int | None = None) -> tuple[Tensor, Tensor]:
+    """Orthonormal basis U (P, r) of the row span of centred weights (N, P), and the variance per
+    dimension of what a rank limit discards (0 when r is the full rank).
+
+    With ``max_rank`` below the rank only the leading directions are kept, as in probabilistic
+    PCA; the discarded variance is spread over the other P - r directions.
+    """
     _, s, vh = torch.linalg.svd(centred, full_matrices=False)
     tol = s.max().clamp_min(1e-300) * max(centred.shape) * torch.finfo(centred.dtype).eps
-    r = int((s > tol).sum())
+    rank = int((s > tol).sum())
+    r = rank if max_rank is None else min(rank, max_rank)
+    n, p = centred.shape
+    extra = (s[r:rank] ** 2).sum() / (n * max(p - r, 1))
     if r == 0:  # every demo identical: keep one direction so shapes stay valid
-        u = torch.zeros(centred.shape[1], 1, dtype=centred.dtype, device=centred.device)
+        u = torch.zeros(p, 1, dtype=centred.dtype, device=centred.device)
         u[0, 0] = 1.0
-        return u
-    return vh[:r].T.contiguous()
+        return u, extra
+    return vh[:r].T.contiguous(), extra
+
+
+@dataclass
+class WeightSpan:
+    """Weights in the coordinates of their span: w = mu0 + U z (+ what a rank limit drops)."""
+
+    mu0: Tensor      # (P,)
+    factor: Tensor   # U (P, r)
+    z: Tensor        # (N, r)
+    sigma2: float    # variance of every direction outside the span
+    const: float     # what the directions outside the span add to the mean log-likelihood
 
 
 class TacProMPMixture(nn.Module):
@@ -91,6 +111,9 @@ class TacProMPMixture(nn.Module):
         scale_groups: groups min-max scaled by eq. (13) (default the tactile group).
         n_init, max_iter, tol: EM restarts (k-means++), iterations, relative tolerance.
         seed: seeds the initialisation; the same seed gives the same fit.
+        max_rank: at most this many directions of the weights' span are modelled (exact when the
+            demos span fewer, e.g. any set of <= 257 demos); beyond it the leading directions are
+            kept and the rest becomes isotropic variance, as in probabilistic PCA. None: no limit.
     """
 
     def __init__(self, n_components: int = 14, layout: Mapping[str, int] | None = None,
@@ -98,7 +121,8 @@ class TacProMPMixture(nn.Module):
                  num_steps: int = 200, basis_width: float | None = None, ridge: float = 1e-6,
                  reg: float = 1e-6, covariance: str = "shrunk", shrinkage: float = 4.0,
                  orientation: str | None = "auto", scale_groups: Sequence[str] = ("tactile",),
-                 n_init: int = 5, max_iter: int = 200, tol: float = 1e-7, seed: int = 0):
+                 n_init: int = 5, max_iter: int = 200, tol: float = 1e-7, seed: int = 0,
+                 max_rank: int | None = 256):
         super().__init__()
         for name, value, low in (("n_components", n_components, 1), ("num_basis", num_basis, 1),
                                  ("num_steps", num_steps, 2), ("n_init", n_init, 1),
@@ -117,6 +141,9 @@ class TacProMPMixture(nn.Module):
         self.num_basis, self.num_steps, self.basis_width = num_basis, num_steps, basis_width
         self.ridge, self.reg, self.covariance, self.shrinkage = ridge, reg, covariance, shrinkage
         self.n_init, self.max_iter, self.tol, self.seed = n_init, max_iter, tol, seed
+        if max_rank is not None and (not isinstance(max_rank, int) or max_rank < 1):
+            raise ValueError(f"max_rank must be None or an int >= 1, got {max_rank!r}")
+        self.max_rank = max_rank
         for g in scale_groups:
             self.layout.channels(g)  # raises on an unknown group
         self.scale_groups = tuple(scale_groups)
@@ -153,7 +180,8 @@ class TacProMPMixture(nn.Module):
                    basis_width=self.basis_width, ridge=self.ridge, reg=self.reg,
                    covariance=self.covariance, shrinkage=self.shrinkage,
                    orientation=self.orientation, scale_groups=list(self.scale_groups),
-                   n_init=self.n_init, max_iter=self.max_iter, tol=self.tol, seed=self.seed)
+                   n_init=self.n_init, max_iter=self.max_iter, tol=self.tol, seed=self.seed,
+                   max_rank=self.max_rank)
         if type(self) is TacProMPMixture:
             cfg["n_components"] = self.n_components
         return cfg
@@ -221,19 +249,28 @@ class TacProMPMixture(nn.Module):
         device, dtype = demos[0].device, demos[0].dtype
         self.to(device=device, dtype=torch.float64)
         _, normalised = self.preprocess(demos, fit=True)
-        w = self.weights(normalised)
-        mu0 = w.mean(0)
-        factor = weight_span(w - mu0)
-        z = ((w - mu0) @ factor)[None]                                        # (1, N, r)
-        const = -0.5 * (w.shape[1] - factor.shape[1]) * math.log(2 * math.pi * self.reg)
+        span = self.span(self.weights(normalised))
+        const = span.const
         cb = None if callback is None else (lambda it, ll: callback(it, float(ll[0]) + const))
-        gmm = self._fit_mixture(z, cb)
+        gmm = self._fit_mixture(span.z[None], cb)
         self.history_ = [float(h[0]) + const for h in gmm.history]
         self.n_iter_ = gmm.n_iter
         self.log_likelihood_ = float(gmm.log_likelihood[0]) + const
-        self._store(mu0, factor, gmm, index=0)
+        self._store(span, gmm, index=0)
         self.to(device=device, dtype=dtype)
         return self
+
+    def span(self, w: Tensor) -> WeightSpan:
+        """Coordinates of weights (N, P) in their span (exact up to ``max_rank``)."""
+        mu0 = w.mean(0)
+        centred = w - mu0
+        factor, extra = weight_span(centred, self.max_rank)
+        z = centred @ factor
+        sigma2 = self.reg + float(extra)
+        resid = float(((centred ** 2).sum(-1) - (z ** 2).sum(-1)).clamp_min(0).mean())
+        p, r = factor.shape
+        const = -0.5 * (p - r) * math.log(2 * math.pi * sigma2) - 0.5 * resid / sigma2
+        return WeightSpan(mu0, factor, z, sigma2, const)
 
     def _fit_mixture(self, z: Tensor, callback=None, mask: Tensor | None = None) -> GMM:
         if self.n_components == 1:   # closed form: the single Gaussian of section II-C
@@ -253,12 +290,13 @@ class TacProMPMixture(nn.Module):
                        tol=self.tol, cov_model=self.covariance, reg=self.reg,
                        kappa=self.shrinkage, seed=self.seed, callback=callback)
 
-    def _store(self, mu0: Tensor, factor: Tensor, gmm: GMM, index: int) -> None:
+    def _store(self, span: WeightSpan, gmm: GMM, index: int) -> None:
+        factor = span.factor
         self.factor = factor
-        self.mean = mu0 + gmm.means[index] @ factor.T
+        self.mean = span.mu0 + gmm.means[index] @ factor.T
         self.core = gmm.covs[index]
         self.log_weights = gmm.log_weights[index]
-        self.sigma2 = torch.tensor(self.reg, dtype=factor.dtype, device=factor.device)
+        self.sigma2 = torch.tensor(span.sigma2, dtype=factor.dtype, device=factor.device)
         self.prior_var = cond.trajectory_prior_variance(self.basis.to(factor), factor, self.core,
                                                         self.sigma2, self.num_channels)
 

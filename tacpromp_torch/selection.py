@@ -10,7 +10,7 @@ from torch import Tensor
 
 from . import conditioning as cond
 from .em import e_step, fit_gmm
-from .mixture import TacProMPMixture, weight_span
+from .mixture import TacProMPMixture
 
 
 @dataclass
@@ -49,13 +49,12 @@ def loocv(demos, n_components: Iterable[int], layout: Mapping[str, int] | None =
     template = TacProMPMixture(1, layout, noise, **model_kwargs)
     raw, normalised = template.preprocess(demos, fit=True)
     n = raw.shape[0]
-    w = template.weights(normalised)
-    mu0 = w.mean(0)
-    factor = weight_span(w - mu0)
-    z = ((w - mu0) @ factor)[None].expand(n, -1, -1).contiguous()         # (F, N, r)
+    span = template.span(template.weights(normalised))
+    mu0, factor = span.mu0, span.factor
+    z = span.z[None].expand(n, -1, -1).contiguous()                      # (F, N, r)
     mask = ~torch.eye(n, dtype=torch.bool, device=z.device)                # fold f leaves out f
     template.factor = factor
-    template.sigma2 = torch.tensor(template.reg, dtype=w.dtype, device=w.device)
+    template.sigma2 = torch.tensor(span.sigma2, dtype=z.dtype, device=z.device)
     target = raw[:, at, template.layout.channels(condition_on)]            # (F, c)
     obs, y, _, _ = template._observation({condition_on: target}, at)
     robot = [c for g in template.layout.sizes if g != condition_on

@@ -404,3 +404,17 @@ def test_joint_angles_in_a_quaternion_group_are_refused():
     with pytest.raises(ValueError, match="orientation=None"):
         TacProMP(SMALL, SMALL_NOISE, num_basis=8, num_steps=40).fit(demos)
     TacProMP(SMALL, SMALL_NOISE, num_basis=8, num_steps=40, orientation=None).fit(demos)
+
+
+def test_rank_limit_is_probabilistic_pca_of_the_weights():
+    demos, _, _ = multimodal_demos(10, 3, seed=4)
+    model = TacProMP(num_basis=6, num_steps=40, max_rank=5).fit(demos)
+    raw, normalised = model.preprocess(demos)
+    w = model.weights(normalised).numpy()
+    lam = np.linalg.eigvalsh(np.cov(w.T, bias=True))[::-1]
+    p, q = w.shape[1], 5
+    extra = lam[q:].sum() / (p - q)
+    _, cov = dense_prior(model)
+    got = np.linalg.eigvalsh(cov)[::-1]
+    np.testing.assert_allclose(got[:q], lam[:q] + model.reg, rtol=1e-8)
+    np.testing.assert_allclose(got[q:], model.reg + extra, rtol=1e-6)

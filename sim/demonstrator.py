@@ -25,8 +25,6 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-import torch
-
 from tacpromp_torch.data import Demonstration
 
 from .executor import check_grasp, rollout, _final_force
@@ -117,20 +115,43 @@ def sample_initial_pose(scene_cfg, rng) -> np.ndarray:
     return np.concatenate([p, q / np.linalg.norm(q)])
 
 
-def _ik(poses, q0, restarts=0, seed=0) -> np.ndarray:
-    from tacpromp_torch.kinematics import inverse_kinematics
-    return inverse_kinematics(torch.as_tensor(np.atleast_2d(poses)), torch.as_tensor(q0),
-                              restarts=restarts, seed=seed).numpy()
+def _ik_world(world: World):
+    def ik(poses, q0, restarts=0, seed=0) -> np.ndarray:
+        """PyBullet-kinematics IK (fast) with random restarts for a cold start."""
+        r = world.robot
+        try:
+            return r.ik(poses, q0)
+        except ValueError:
+            if restarts == 0:
+                raise
+        rng = np.random.default_rng(seed)
+        err = None
+        for _ in range(restarts):
+            try:
+                return r.ik(poses, rng.uniform(r.arm_lower, r.arm_upper))
+            except ValueError as e:
+                err = e
+        raise err
+    return ik
 
 
 def _in_contact(world: World, margin: float = 0.01) -> bool:
     r = world.robot
-    others = [world.extra["table"]] + [o.body for o in world.objects.values()]
+    others = list(world.extra["static"]) + [o.body for o in world.objects.values()]
     return any(world.p.getClosestPoints(r.body, b, margin) for b in others)
+
+
+def _path_hits(world: World, q, margin: float = 0.015) -> bool:
+    r = world.robot
+    for j, v in zip(r.arm, q):
+        world.p.resetJointState(r.body, j, float(v))
+    return any(world.p.getClosestPoints(r.body, o.body, margin) for o in world.objects.values()) \
+        or any(world.p.getClosestPoints(r.body, b, 0.0) for b in world.extra["static"])
 
 
 def plan_demo(world: World, label: int, rng) -> Plan:
     cfg = world.scene_cfg
+    _ik = _ik_world(world)
     inter = interactions(cfg)[label]
     grasp, pre, var = grasp_pose(world, inter, rng)
     tm = cfg["timing"]
@@ -166,13 +187,21 @@ def plan_demo(world: World, label: int, rng) -> Plan:
             continue
         bump_dir = rng.normal(size=3)
         bump = bump_max * rng.uniform(0, 1) * bump_dir / np.linalg.norm(bump_dir)
+        bump[2] += float(_cfg_get(cfg, "path_lift", 0.0)) * (0.5 + 0.5 * attempt / 40)
         s = min_jerk(n_transit)
+        turn = float(_cfg_get(cfg, "turn_share", 1.0))
+        s_rot = min_jerk(max(1, int(round(turn * n_transit))))
+        s_rot = np.concatenate([s_rot, np.ones(n_transit - len(s_rot))])
         transit = np.array([np.concatenate([init[:3] + si * (pre[:3] - init[:3])
                                             + math.sin(math.pi * si) * bump,
-                                            slerp(init[3:], pre[3:], si)]) for si in s])
+                                            slerp(init[3:], pre[3:], ri)])
+                            for si, ri in zip(s, s_rot)])
         try:
             q_transit = _ik(transit, q_init)
         except ValueError:
+            continue
+        # a teleoperator steers clear of the scene on the way: redraw a colliding transit
+        if any(_path_hits(world, q) for q in q_transit[::3]):
             continue
         # the transit must end on the pre-grasp IK branch for the approach to be smooth
         if np.abs(q_transit[-1] - q_pre).max() > 0.3:

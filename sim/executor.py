@@ -21,6 +21,11 @@ from .scenes import World, _cfg_get
 from .tactile import TactileSensors
 
 
+# a waypoint the IK misses by more than this is unreachable (joint limits respected)
+IK_TOL_POS = 0.005      # m
+IK_TOL_ROT = 0.05       # rad
+
+
 @dataclass
 class ExecutionResult:
     """Executed robot states and the tactile response, one row per trajectory step."""
@@ -159,12 +164,10 @@ def execute(scene_cfg, arm, hand, arm_kind: str = "pose", sensor_noise="default"
     try:
         failure = None
         if arm_kind == "pose":
-            from .robot import ARM_HOME
             poses = arm.copy()
             poses[:, 3:] /= np.linalg.norm(poses[:, 3:], axis=1, keepdims=True)
             try:
-                q_arm = inverse_kinematics(torch.as_tensor(poses), torch.as_tensor(ARM_HOME),
-                                           restarts=16, seed=seed).numpy()
+                q_arm = _track(poses, seed)
             except ValueError as e:
                 if strict:
                     raise
@@ -173,8 +176,7 @@ def execute(scene_cfg, arm, hand, arm_kind: str = "pose", sensor_noise="default"
                 if step == 0:
                     return ExecutionResult(np.zeros((0, 15)), np.zeros((0, 5)), np.zeros((0, 7)),
                                            np.zeros((0, 7)), False, failure, {"message": str(e)})
-                q_arm = inverse_kinematics(torch.as_tensor(poses[:step]),
-                                           torch.as_tensor(ARM_HOME), restarts=16, seed=seed).numpy()
+                q_arm = _track(poses[:step], seed)
                 q_arm = np.concatenate([q_arm, np.repeat(q_arm[-1:], len(poses) - step, 0)])
         elif arm_kind == "joints":
             q_arm = arm
@@ -196,6 +198,39 @@ def execute(scene_cfg, arm, hand, arm_kind: str = "pose", sensor_noise="default"
     finally:
         if own:
             world.close()
+
+
+def _track(poses: np.ndarray, seed: int, tries: int = 6) -> np.ndarray:
+    """Waypoint IK of ``poses`` (T, 7), warm-started waypoint by waypoint.
+
+    The IK branch is chosen at the end: the last pose (the grasp) is solved from the rest
+    posture and the path tracked backwards to the start. If that fails, forwards from several
+    solutions of the first pose; the one that tracks farthest gives the error."""
+    import torch
+
+    from tacpromp_torch.kinematics import inverse_kinematics
+
+    from .robot import ARM_HOME
+    try:
+        qT = inverse_kinematics(torch.as_tensor(poses[-1:]), torch.as_tensor(ARM_HOME),
+                                restarts=8, seed=seed)[0]
+        return inverse_kinematics(torch.as_tensor(poses[::-1].copy()), qT,
+                                  margin=0.0, tol_pos=IK_TOL_POS,
+                                  tol_rot=IK_TOL_ROT).numpy()[::-1].copy()
+    except ValueError:
+        pass
+    best = None
+    for k in range(tries):
+        try:
+            q0 = inverse_kinematics(torch.as_tensor(poses[:1]), torch.as_tensor(ARM_HOME),
+                                    restarts=8 * k, seed=seed + k)[0]
+            return inverse_kinematics(torch.as_tensor(poses), q0, margin=0.0, tol_pos=IK_TOL_POS,
+                                      tol_rot=IK_TOL_ROT).numpy()
+        except ValueError as e:
+            step = int(str(e).split(":")[0].rsplit(" ", 1)[-1])
+            if best is None or step > best[0]:
+                best = (step, e)
+    raise best[1]
 
 
 def _final_force(world: World) -> np.ndarray:

@@ -16,7 +16,7 @@ import numpy as np
 import pybullet as pb
 from pybullet_utils.bullet_client import BulletClient
 
-from .robot import ARM_HOME, Robot
+from .robot import ARM_PARK, Robot
 
 
 def _cfg_get(cfg, key, default=None):
@@ -27,12 +27,12 @@ def _cfg_get(cfg, key, default=None):
     return default if v is None else v
 
 
-def frustum_mesh(r_bottom: float, r_top: float, height: float, n: int = 24):
+def frustum_mesh(r_bottom: float, r_top: float, height: float, n: int = 24, phase: float = 0.0):
     """Vertices and triangle indices of a closed frustum centred on its axis (z), z in +-h/2."""
     verts = []
     for z, r in ((-height / 2, r_bottom), (height / 2, r_top)):
         for k in range(n):
-            a = 2 * math.pi * k / n
+            a = 2 * math.pi * k / n + phase
             verts.append([r * math.cos(a), r * math.sin(a), z])
     verts += [[0, 0, -height / 2], [0, 0, height / 2]]
     idx = []
@@ -60,7 +60,8 @@ def part_shapes(p, part) -> tuple[int, int]:
     if kind in ("frustum", "cylinder"):
         rb = part["radius_bottom"] if kind == "frustum" else part["radius"]
         rt = part["radius_top"] if kind == "frustum" else part["radius"]
-        v, i = frustum_mesh(rb, rt, part["height"])
+        n = int(_cfg_get(part, "sides", 24))
+        v, i = frustum_mesh(rb, rt, part["height"], n, math.pi / n if _horizontal(part) else 0.0)
         if _horizontal(part):
             v = [[c, b, -a] for a, b, c in v]
         col = p.createCollisionShape(p.GEOM_MESH, vertices=v)
@@ -92,9 +93,11 @@ def part_layout(parts) -> list[np.ndarray]:
     """Centre of every part in the object frame (origin at the bottom centre): vertical parts
     stack up along z, a horizontal part lies on the top of the stack, its root on the axis."""
     centres, z = [], 0.0
-    for q in parts:
+    for k, q in enumerate(parts):
         h = part_height(q)
-        if _horizontal(q):
+        if _horizontal(q) and k == 0:          # a lying object: centred on its position
+            centres.append(np.array([0.0, 0.0, h / 2]))
+        elif _horizontal(q):
             centres.append(np.array([float(q["height"]) / 2, 0.0, z + h / 2]))
         else:
             centres.append(np.array([0.0, 0.0, z + h / 2]))
@@ -157,11 +160,22 @@ class World:
         p.changeDynamics(table, -1, lateralFriction=0.8)
         table_top = 2 * he[2]
         objects = {}
+        static = [table]
         for o in scene_cfg["objects"]:
-            objects[o["name"]] = _make_object(p, o, table_top)
+            base = table_top
+            ped = _cfg_get(o, "pedestal")
+            if ped is not None:          # a static stand under the object
+                he_p = [float(v) / 2 for v in ped["size"]]
+                static.append(p.createMultiBody(
+                    0, p.createCollisionShape(p.GEOM_BOX, halfExtents=he_p),
+                    p.createVisualShape(p.GEOM_BOX, halfExtents=he_p, rgbaColor=[0.4, 0.4, 0.42, 1]),
+                    basePosition=[o["position"][0], o["position"][1], table_top + he_p[2]]))
+                p.changeDynamics(static[-1], -1, lateralFriction=0.8)
+                base = table_top + 2 * he_p[2]
+            objects[o["name"]] = _make_object(p, o, base)
         world = cls(scene_cfg, p, robot, objects, table_top, 1.0 / rate, int(phys["substeps"]),
-                    extra={"plane": plane, "table": table})
-        robot.reset(ARM_HOME, np.zeros(5))
+                    extra={"plane": plane, "table": table, "static": static})
+        robot.reset(ARM_PARK, np.zeros(5))
         world.settle()
         world.state_id = p.saveState()
         return world

@@ -62,28 +62,32 @@ class TactileSensors:
         self._pad_mass = np.array([p.getDynamicsInfo(robot.body, j)[0] for j in robot.pads])
         self._gravity = float(p.getPhysicsEngineParameters()["gravityAccelerationZ"])
 
-    def raw(self) -> np.ndarray:
-        """(15,) contact force on each pad [N] in its fingertip frame, now (noise free)."""
+    def _reaction(self) -> np.ndarray:
+        states = self.robot.p.getJointStates(self.robot.body, self.robot.pads)
+        return -np.array([s[2][:3] for s in states]).reshape(15)
+
+    def _weight(self) -> np.ndarray:
+        """(15,) what each pad's own weight adds to its reading, in its current orientation."""
         p, body = self.robot.p, self.robot.body
         out = np.empty(15)
-        states = p.getJointStates(body, self.robot.pads)
-        for k, (j, s) in enumerate(zip(self.robot.pads, states)):
-            f = -np.asarray(s[2][:3])
-            # remove the pad's weight: gravity in the pad frame times its mass
-            q = p.getLinkState(body, j, computeForwardKinematics=True)[5]
-            R = np.array(p.getMatrixFromQuaternion(q)).reshape(3, 3)
-            f -= WEIGHT_SIGN * self._pad_mass[k] * (R.T @ np.array([0.0, 0.0, self._gravity]))
-            out[3 * k:3 * k + 3] = f
+        g = np.array([0.0, 0.0, self._gravity])
+        for k, s in enumerate(p.getLinkStates(body, self.robot.pads)):
+            R = np.array(p.getMatrixFromQuaternion(s[5])).reshape(3, 3)
+            out[3 * k:3 * k + 3] = WEIGHT_SIGN * self._pad_mass[k] * (R.T @ g)
         return out
+
+    def raw(self) -> np.ndarray:
+        """(15,) contact force on each pad [N] in its fingertip frame, now (noise free)."""
+        return self._reaction() - self._weight()
 
     def accumulate(self) -> None:
         """Call after every physics step of a recorded step."""
-        self._acc += self.raw()
+        self._acc += self._reaction()
         self._n += 1
 
     def read(self) -> np.ndarray:
         """(15,) reading [mN] of the recorded step: mean of the accumulated steps, plus noise."""
-        f = (self._acc / max(self._n, 1)) * 1000.0
+        f = (self._acc / max(self._n, 1) - self._weight()) * 1000.0
         self._acc[:] = 0.0
         self._n = 0
         n = self.noise

@@ -22,14 +22,15 @@ table:
 # change along it) carrying a soft tapered arm on top, lying along the object's +x axis.
 objects:
   - name: toy
-    position: [0.5, 0.0]        # bottom centre on the table
+    position: [0.5, 0.0]        # bottom centre, on a stand on the table
+    pedestal: {size: [0.08, 0.08, 0.12]}
     mass: 2.0                   # a weighted base: it stands firm on the table
     friction: 1.0
     parts:
       - {name: hard, shape: frustum, radius_bottom: 0.024, radius_top: 0.016, height: 0.16,
          rgba: [0.2, 0.35, 0.8, 1.0]}
-      - {name: soft, shape: frustum, axis: x, radius_bottom: 0.016, radius_top: 0.011,
-         height: 0.075, mass: 0.04, stiffness: 700, damping: 40, rgba: [0.95, 0.75, 0.2, 1.0]}
+      - {name: soft, shape: frustum, axis: x, radius_bottom: 0.02, radius_top: 0.016,
+         height: 0.075, mass: 0.05, stiffness: 500, damping: 40, rgba: [0.95, 0.75, 0.2, 1.0]}
 
 # Random initial pose, paper Appendix C (position [m]; quaternion components, normalised after
 # drawing). Poses the IK cannot reach, or too close to the scene, are drawn again.
@@ -51,10 +52,12 @@ timing:
   close: [25, 40]
   hold: [30, 50]
 path_bump: 0.06                 # max sideways excursion of the transit path [m] (path variation)
+path_lift: 0.1                  # the transit arcs this much over the straight line [m]
+turn_share: 0.7                 # the transit's orientation change is done in this share of it
 
 success:                        # a grasp failed if the object moved or the fingertips lost it
   max_displacement: 0.03
-  max_tilt_deg: 15
+  max_tilt_deg: 20
   min_finger_force: 0.15        # [N] for every finger of the interaction's pattern
 
 # Each interaction: the part grasped, the palm's axes in the object frame at the nominal grasp
@@ -73,7 +76,7 @@ interactions:
     depth: [-0.003, 0.003]      # grasp centre shift along the palm normal
     yaw: 15                     # +- rotation of the approach about the object's vertical axis
     tilt: 5                     # +- tilt of the palm
-    standoff: [0.08, 0.12]      # pre-grasp distance along the palm normal
+    standoff: [0.10, 0.14]      # pre-grasp distance along the palm normal
     preshape: [0.0, 0.785, 0.0, 0.0, 0.0]
     close:
       thumb_flexion: [0.6, 0.8]
@@ -92,7 +95,7 @@ interactions:
     depth: [-0.003, 0.003]
     yaw: 15
     tilt: 5
-    standoff: [0.08, 0.12]
+    standoff: [0.10, 0.14]
     preshape: [0.0, 0.785, 0.0, 0.0, 0.0]
     close:
       thumb_flexion: [0.6, 0.8]
@@ -105,17 +108,17 @@ interactions:
     part: soft
     palm_x: [0.0, 0.0, 1.0]     # from the top, palm facing down
     palm_z: [1.0, 0.0, 0.0]     # index finger towards the arm's free end
-    grasp_centre: [-0.032, 0.07, 0.025]   # between index and middle: ring and little miss the arm
+    grasp_centre: [-0.036, 0.07, 0.025]   # between index and middle: ring and little miss the arm
     along: [0.002, 0.014]
     shift: [-0.004, 0.004]
     depth: [-0.003, 0.003]
     yaw: 10
     tilt: 5
-    standoff: [0.08, 0.12]
+    standoff: [0.10, 0.14]
     preshape: [0.0, 0.785, 0.0, 0.0, 0.0]
     close:
-      thumb_flexion: [0.5, 0.8]
+      thumb_flexion: [0.3, 0.6]
       thumb_abduction: [0.5, 0.7]
-      index_flexion: [0.7, 1.0]
-      middle_flexion: [0.7, 1.0]
+      index_flexion: [1.0, 1.25]
+      middle_flexion: [1.0, 1.25]
       ring_little_flexion: [0.0, 0.0]

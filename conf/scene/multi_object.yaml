@@ -1,0 +1,246 @@
+# Paper III-B: four everyday objects at distinct places on a table, eight grasps (two per
+# object, differing in approach and finger pattern). Lengths in metres, angles in degrees unless named _rad, stiffness in N/m.
+name: multi_object
+n_test: 10                      # new demonstrations for the test split (interactions drawn at random)
+
+physics:
+  rate_hz: 480                  # NOTES.md: 480 Hz held grasps reliably, 240 Hz sometimes dropped
+  substeps: 8                   # physics steps per recorded step -> 60 recorded steps per second
+  solver_iterations: 50
+  gravity: -9.81
+
+hand:
+  max_torque: 0.3               # [Nm] per finger joint motor (the force limit of the position control)
+  thumb_factor: 1.5             # the thumb's motors are this much stronger
+  pad_friction: 1.0
+
+table:
+  centre: [0.55, 0.0]
+  half_extents: [0.25, 0.45, 0.1]   # top at z = 0.2
+
+# Every object stands on a stand (the Panda's wrist keeps clear of the table in side grasps).
+objects:
+  - name: bottle              # tall bottle: body and a neck
+    position: [0.45, 0.22]
+    pedestal: {size: [0.08, 0.08, 0.12]}
+    mass: 1.5
+    friction: 1.0
+    parts:
+      - {name: body, shape: frustum, radius_bottom: 0.023, radius_top: 0.02, height: 0.13,
+         rgba: [0.15, 0.6, 0.3, 1.0]}
+      - {name: neck, shape: frustum, radius_bottom: 0.014, radius_top: 0.01, height: 0.04,
+         rgba: [0.9, 0.9, 0.9, 1.0]}
+  - name: carton              # a juice carton (box)
+    position: [0.62, 0.05]
+    pedestal: {size: [0.08, 0.08, 0.12]}
+    mass: 1.5
+    friction: 1.0
+    parts:
+      - {name: box, shape: box, size: [0.04, 0.05, 0.13], rgba: [0.9, 0.5, 0.1, 1.0]}
+  - name: mug                 # a mug with a horizontal rubber grip on top
+    position: [0.45, -0.2]
+    pedestal: {size: [0.08, 0.08, 0.12]}
+    mass: 1.5
+    friction: 1.0
+    parts:
+      - {name: cup, shape: cylinder, radius: 0.021, height: 0.12, rgba: [0.8, 0.2, 0.2, 1.0]}
+      - {name: grip, shape: frustum, axis: x, radius_bottom: 0.019, radius_top: 0.017,
+         height: 0.075, mass: 0.05, stiffness: 3000, damping: 80, rgba: [0.2, 0.2, 0.2, 1.0]}
+  - name: bar                 # a hexagonal bar lying on its stand
+    position: [0.66, -0.22]
+    pedestal: {size: [0.08, 0.08, 0.12]}
+    mass: 1.0
+    friction: 1.0
+    parts:
+      - {name: bar, shape: frustum, axis: x, sides: 6, radius_bottom: 0.021, radius_top: 0.021,
+         height: 0.15, rgba: [0.55, 0.35, 0.75, 1.0]}
+
+# Random initial pose, paper Appendix C (position [m]; quaternion components, normalised after
+# drawing). Poses the IK cannot reach, or too close to the scene, are drawn again.
+initial_pose:
+  x: [0.0, 0.3]
+  y: [0.0, 0.3]
+  z: [0.4, 0.75]
+  qw: [-0.25, 0.5]
+  qx: [-1.0, 0.75]
+  qy: [0.0, 0.5]
+  qz: [-1.0, 0.75]
+  hand: [0.0, 0.15]             # every actuator starts in [lo, hi] x its range (a relaxed hand)
+
+# Recorded steps of each phase (drawn uniformly per demo): transit to the pre-grasp pose,
+# approach, closing the hand, holding. Total 145-240 steps.
+timing:
+  transit: [60, 100]
+  approach: [30, 50]
+  close: [25, 40]
+  hold: [30, 50]
+path_bump: 0.06                 # max sideways excursion of the transit path [m] (path variation)
+path_lift: 0.1                  # the transit arcs this much over the straight line [m]
+turn_share: 0.7                 # the transit's orientation change is done in this share of it
+
+success:                        # a grasp failed if the object moved or the fingertips lost it
+  max_displacement: 0.03
+  max_tilt_deg: 20
+  min_finger_force: 0.15        # [N] for every finger of the interaction's pattern
+
+# Each interaction: the part grasped, the palm's axes in the object frame at the nominal grasp
+# (x_p: back of the palm; the grasping side is -x_p; z_p: across the palm, index side), the
+# grasp centre in the palm frame, the variations drawn per demo, and the hand pattern
+# (final actuator commands [rad], drawn in the ranges; 0 = finger left open).
+interactions:
+  # bottle: five fingers from the front; three fingers from the left high on the body
+  - name: bottle_front_5
+    object: bottle
+    part: body
+    palm_x: [-1.0, 0.0, 0.0]
+    palm_z: [0.0, 0.0, 1.0]
+    grasp_centre: [-0.036, 0.07, 0.0]
+    along: [-0.01, 0.01]
+    shift: [-0.004, 0.004]
+    depth: [-0.003, 0.003]
+    yaw: 15
+    tilt: 5
+    standoff: [0.10, 0.14]
+    preshape: [0.0, 0.785, 0.0, 0.0, 0.0]
+    close:
+      thumb_flexion: [0.6, 0.8]
+      thumb_abduction: [0.5, 0.7]
+      index_flexion: [1.2, 1.5]
+      middle_flexion: [1.2, 1.5]
+      ring_little_flexion: [1.2, 1.5]
+  - name: bottle_left_3
+    object: bottle
+    part: body
+    palm_x: [0.0, 1.0, 0.0]
+    palm_z: [0.0, 0.0, -1.0]
+    grasp_centre: [-0.036, 0.07, 0.025]
+    along: [0.022, 0.03]
+    shift: [-0.004, 0.004]
+    depth: [-0.003, 0.003]
+    yaw: 15
+    tilt: 5
+    standoff: [0.10, 0.14]
+    preshape: [0.0, 0.785, 0.0, 0.0, 0.0]
+    close:
+      thumb_flexion: [0.6, 0.8]
+      thumb_abduction: [0.5, 0.7]
+      index_flexion: [1.2, 1.5]
+      middle_flexion: [1.2, 1.5]
+      ring_little_flexion: [0.0, 0.0]
+  # carton: five fingers from the left; three fingers from the front high on the box
+  - name: carton_left_5
+    object: carton
+    part: box
+    palm_x: [0.0, 1.0, 0.0]
+    palm_z: [0.0, 0.0, 1.0]
+    grasp_centre: [-0.036, 0.07, 0.0]
+    along: [-0.01, 0.01]
+    shift: [-0.004, 0.004]
+    depth: [-0.003, 0.003]
+    yaw: 10
+    tilt: 5
+    standoff: [0.10, 0.14]
+    preshape: [0.0, 0.785, 0.0, 0.0, 0.0]
+    close:
+      thumb_flexion: [0.6, 0.8]
+      thumb_abduction: [0.5, 0.7]
+      index_flexion: [1.2, 1.5]
+      middle_flexion: [1.2, 1.5]
+      ring_little_flexion: [1.2, 1.5]
+  - name: carton_front_3
+    object: carton
+    part: box
+    palm_x: [-1.0, 0.0, 0.0]
+    palm_z: [0.0, 0.0, -1.0]
+    grasp_centre: [-0.036, 0.07, 0.025]
+    along: [0.022, 0.03]
+    shift: [-0.004, 0.004]
+    depth: [-0.003, 0.003]
+    yaw: 10
+    tilt: 5
+    standoff: [0.10, 0.14]
+    preshape: [0.0, 0.785, 0.0, 0.0, 0.0]
+    close:
+      thumb_flexion: [0.6, 0.8]
+      thumb_abduction: [0.5, 0.7]
+      index_flexion: [1.2, 1.5]
+      middle_flexion: [1.2, 1.5]
+      ring_little_flexion: [0.0, 0.0]
+  # mug: five fingers on the cup from the right; three fingers on the grip from the top
+  - name: mug_right_5
+    object: mug
+    part: cup
+    palm_x: [0.0, -1.0, 0.0]
+    palm_z: [0.0, 0.0, 1.0]
+    grasp_centre: [-0.036, 0.07, 0.0]
+    along: [-0.01, 0.01]
+    shift: [-0.004, 0.004]
+    depth: [-0.003, 0.003]
+    yaw: 15
+    tilt: 5
+    standoff: [0.10, 0.14]
+    preshape: [0.0, 0.785, 0.0, 0.0, 0.0]
+    close:
+      thumb_flexion: [0.6, 0.8]
+      thumb_abduction: [0.5, 0.7]
+      index_flexion: [1.2, 1.5]
+      middle_flexion: [1.2, 1.5]
+      ring_little_flexion: [1.2, 1.5]
+  - name: mug_top_3
+    object: mug
+    part: grip
+    palm_x: [0.0, 0.0, 1.0]
+    palm_z: [1.0, 0.0, 0.0]
+    grasp_centre: [-0.036, 0.07, 0.025]
+    along: [0.002, 0.014]
+    shift: [-0.004, 0.004]
+    depth: [-0.003, 0.003]
+    yaw: 10
+    tilt: 5
+    standoff: [0.10, 0.14]
+    preshape: [0.0, 0.785, 0.0, 0.0, 0.0]
+    close:
+      thumb_flexion: [0.3, 0.6]
+      thumb_abduction: [0.5, 0.7]
+      index_flexion: [1.0, 1.3]
+      middle_flexion: [1.0, 1.3]
+      ring_little_flexion: [0.0, 0.0]
+  # bar: five fingers around its middle from the top; three fingers at its far end
+  - name: bar_top_5
+    object: bar
+    part: bar
+    palm_x: [0.0, 0.0, 1.0]
+    palm_z: [1.0, 0.0, 0.0]
+    grasp_centre: [-0.036, 0.07, 0.0]
+    along: [-0.012, 0.012]
+    shift: [-0.004, 0.004]
+    depth: [-0.003, 0.003]
+    yaw: 10
+    tilt: 5
+    standoff: [0.10, 0.14]
+    preshape: [0.0, 0.785, 0.0, 0.0, 0.0]
+    close:
+      thumb_flexion: [0.6, 0.8]
+      thumb_abduction: [0.5, 0.7]
+      index_flexion: [1.2, 1.5]
+      middle_flexion: [1.2, 1.5]
+      ring_little_flexion: [1.2, 1.5]
+  - name: bar_end_3
+    object: bar
+    part: bar
+    palm_x: [0.0, 0.0, 1.0]
+    palm_z: [-1.0, 0.0, 0.0]
+    grasp_centre: [-0.036, 0.07, 0.025]
+    along: [0.049, 0.056]
+    shift: [-0.004, 0.004]
+    depth: [-0.003, 0.003]
+    yaw: 8
+    tilt: 5
+    standoff: [0.10, 0.14]
+    preshape: [0.0, 0.785, 0.0, 0.0, 0.0]
+    close:
+      thumb_flexion: [0.6, 0.8]
+      thumb_abduction: [0.5, 0.7]
+      index_flexion: [1.2, 1.5]
+      middle_flexion: [1.2, 1.5]
+      ring_little_flexion: [0.0, 0.0]

@@ -1,0 +1,136 @@
+"""The simulated hardness scene: robot, fingertip sensors, demonstrations, execution."""
+import numpy as np
+import pytest
+import torch
+
+pytest.importorskip("pybullet")
+pytest.importorskip("pytorch_kinematics")
+from omegaconf import OmegaConf
+
+from sim.demonstrator import demonstrate
+from sim.executor import execute
+from sim.scenes import World
+from sim.tactile import TactileSensors
+from tacpromp_torch.kinematics import forward_kinematics
+
+SCENE = "conf/scene/hardness.yaml"
+
+
+def _demo(world, label, seed=0):
+    for s in range(seed, seed + 10):        # the first successful grasp from seed on
+        demo, failure, _ = demonstrate(world, label, s, "zero")
+        if demo is not None:
+            return demo
+    raise AssertionError(f"no successful demo of interaction {label}: {failure}")
+
+
+@pytest.fixture(scope="module")
+def world():
+    torch.set_num_threads(1)
+    w = World.build(OmegaConf.load(SCENE))
+    yield w
+    w.close()
+
+
+@pytest.fixture(scope="module")
+def demos(world):
+    return [_demo(world, label) for label in range(3)]
+
+
+def _final_force(demo, finger):
+    return np.linalg.norm(demo.arrays["tactile"][-1].reshape(5, 3)[finger]) / 1000.0  # N
+
+
+def test_sensors_read_zero_in_free_air(world):
+    from sim.robot import ARM_PARK
+    world.reset(ARM_PARK, np.zeros(5))
+    s = TactileSensors(world.robot, "zero")
+    for _ in range(50):
+        world.p.stepSimulation()
+        s.accumulate()
+    assert np.abs(s.read()).max() < 20.0          # mN
+
+
+def test_demo_arrays_have_the_dataset_shapes(demos):
+    for d in demos:
+        T = len(d)
+        assert d.arrays["tactile"].shape == (T, 15)
+        assert d.arrays["hand"].shape == (T, 5)
+        assert d.arrays["arm_pose"].shape == (T, 7)
+        assert d.arrays["arm_joints"].shape == (T, 7)
+        assert d.arrays["time"].shape == (T,)
+        assert 140 <= T <= 250
+        q = d.arrays["arm_pose"][:, 3:]
+        assert np.allclose(np.linalg.norm(q, axis=1), 1.0)
+        assert ((q[1:] * q[:-1]).sum(1) > 0).all()      # sign-continuous
+
+
+def test_fk_of_recorded_joints_matches_recorded_pose(demos):
+    for d in demos:
+        fk = forward_kinematics(torch.as_tensor(d.arrays["arm_joints"])).numpy()
+        rec = d.arrays["arm_pose"]
+        assert np.abs(fk[:, :3] - rec[:, :3]).max() < 1e-3          # < 1 mm
+        dot = np.abs((fk[:, 3:] * rec[:, 3:]).sum(1)).clip(max=1.0)
+        assert (2 * np.arccos(dot)).max() < 1e-3                   # < 1e-3 rad
+
+
+def test_ring_and_little_read_zero_in_the_three_finger_grasp(demos):
+    top = demos[2]
+    assert _final_force(top, 3) < 0.05 and _final_force(top, 4) < 0.05
+    for finger in (0, 1, 2):
+        assert _final_force(top, finger) > 0.15
+
+
+def test_hard_part_gives_larger_forces_than_soft_part(demos):
+    hard = np.mean([_final_force(d, f) for d in demos[:2] for f in range(5)])
+    soft = np.mean([_final_force(demos[2], f) for f in range(3)])
+    assert hard > 1.5 * soft, (hard, soft)
+
+
+def test_same_seed_gives_identical_demos(world, demos):
+    """Bit-identical in a fresh world; after other demos in the same client, identical up to
+    the physics engine's float round-off (restoreState keeps no solver warm start)."""
+    fresh = World.build(world.scene_cfg)
+    try:
+        a, _, _ = demonstrate(fresh, demos[0].label, demos[0].seed, "default")
+    finally:
+        fresh.close()
+    fresh = World.build(world.scene_cfg)
+    try:
+        b, _, _ = demonstrate(fresh, demos[0].label, demos[0].seed, "default")
+    finally:
+        fresh.close()
+    for k, v in a.arrays.items():
+        np.testing.assert_array_equal(v, b.arrays[k])
+    again, _, _ = demonstrate(world, demos[2].label, demos[2].seed, "zero")
+    for k, v in demos[2].arrays.items():
+        np.testing.assert_allclose(v, again.arrays[k], rtol=1e-5, atol=1e-3)
+
+
+@pytest.mark.parametrize("arm_kind", ["joints", "pose"])
+def test_executing_a_demo_reproduces_its_final_tactile_response(world, demos, arm_kind):
+    """Joints: the whole demo; pose: from the pre-grasp on (the last 100 steps), through IK."""
+    errs = []
+    for d in demos:
+        start = 0 if arm_kind == "joints" else len(d) - 100
+        arm = d.arrays["arm_joints" if arm_kind == "joints" else "arm_pose"][start:]
+        r = execute(world.scene_cfg, arm, d.arrays["hand"][start:], arm_kind=arm_kind,
+                    sensor_noise="zero", world=world)
+        assert r.grasped, r.failure
+        assert r.tactile.shape == (len(d) - start, 15)
+        err = np.linalg.norm((r.tactile[-1] - d.arrays["tactile"][-1]).reshape(5, 3), axis=1)
+        errs.append(err.mean() / 1000.0)
+        fk_err = np.abs(r.arm_pose[:, :3] - d.arrays["arm_pose"][start:, :3]).max()
+        assert fk_err < 0.02
+    print(f"{arm_kind}: final tactile error, mean over fingertips [N]:", np.round(errs, 3))
+    assert max(errs) < 2.5        # N; hard grasps press ~10-20 N per fingertip
+
+
+def test_unreachable_pose_is_a_failure_or_a_value_error(world, demos):
+    arm = demos[1].arrays["arm_pose"][-100:].copy()
+    arm[-30:, 0] += 1.5                       # the last 30 poses out of reach
+    hand = demos[1].arrays["hand"][-100:]
+    r = execute(world.scene_cfg, arm, hand, world=world, sensor_noise="zero")
+    assert not r.grasped and r.failure.startswith("unreachable pose at step")
+    with pytest.raises(ValueError, match="unreachable"):
+        execute(world.scene_cfg, arm, hand, world=world, strict=True)

@@ -140,6 +140,22 @@ def component_interactions(model: TacProMPMixture, demos, labels: torch.Tensor) 
     return {int(c): int(torch.mode(labels[resp == c]).values) for c in resp.unique()}
 
 
+def _robot_errors(cfg, want: torch.Tensor, got: torch.Tensor, layout) -> dict:
+    """Eq. (12) between a test demo (T, D) and predicted trajectories (T, D), raw units."""
+    from tacpromp_torch.metrics import orientation_error, rmse
+    hand, arm = layout.slices["hand"], layout.slices["arm"]
+    out = {"hand_rad": float(rmse(want[:, hand], got[:, hand]))}
+    if cfg.data.arm == "pose":
+        out["arm_position_cm"] = 100 * float(rmse(want[:, arm][:, :3], got[:, arm][:, :3]))
+        e = orientation_error(want[:, arm][:, 3:7], got[:, arm][:, 3:7])
+        out["arm_orientation"] = float((e ** 2).mean().sqrt())
+        g = orientation_error(want[:, arm][:, 3:7], got[:, arm][:, 3:7], "geodesic")
+        out["arm_orientation_geodesic_rad"] = float((g ** 2).mean().sqrt())
+    else:
+        out["arm_joints_rad"] = float(rmse(want[:, arm], got[:, arm]))
+    return out
+
+
 def summarise(values: list[float]) -> list[float] | None:
     if not values:
         return None
@@ -152,12 +168,15 @@ def evaluate(cfg, models: dict, train_demos, train_labels, test_ds, test_demos, 
              log=print) -> dict:
     """The paper's protocol: condition on the final tactile state only, pick the most probable
     component, execute the posterior mean in simulation, compare with the test demonstration."""
-    from sim.executor import execute
-    from tacpromp_torch.kinematics import forward_kinematics
-    from tacpromp_torch.metrics import atre, orientation_error, rmse
+    from tacpromp_torch.metrics import atre
+
+    if cfg.eval.execute:
+        from sim.executor import execute
+        from tacpromp_torch.kinematics import forward_kinematics
 
     layout = models["tacpromp"].layout
     tac, hand, arm = (layout.slices[g] for g in ("tactile", "hand", "arm"))
+    executed_or_predicted = "executed in simulation" if cfg.eval.execute else "predicted"
     mapping = component_interactions(models["tacpromp"], train_demos, train_labels)
     table, per_demo = {}, []
     truth = models["tacpromp"].preprocess(test_demos)[0]          # (n, T, D) raw, resampled
@@ -171,24 +190,27 @@ def evaluate(cfg, models: dict, train_demos, train_labels, test_ds, test_demos, 
                 recognised.append(interaction == int(test_ds.demos[i].label))
             row = {"demo": i, "label": int(test_ds.demos[i].label), "model": name,
                    "component": int(post.component), "interaction": interaction}
-            if cfg.eval.execute:
+            if not cfg.eval.execute:  # score the prediction itself against the test demo
+                row.update(_robot_errors(cfg, truth[i], post.mean.detach().double().cpu(),
+                                         layout))
+                row["failure"] = None
+                rows.append(row)
+            else:
                 res = execute(cfg.scene, post.mean[:, arm].detach().cpu().numpy(),
                               post.mean[:, hand].detach().cpu().numpy(), arm_kind=cfg.data.arm,
                               sensor_noise=cfg.data.sensor_noise,
                               seed=int(test_ds.demos[i].seed), controller=cfg.eval.controller)
+                if len(res.arm_joints) == 0:  # unreachable from the first step
+                    row["failure"] = res.failure
+                    failures.append(row)
+                    per_demo.append(row)
+                    log(f"  {name:9s} test demo {i}: failure: {res.failure}")
+                    continue
                 q = torch.as_tensor(res.arm_joints, dtype=torch.float64)
-                pose = forward_kinematics(q)                          # (T, 7) pytorch-kinematics
-                want = truth[i]
-                if cfg.data.arm == "pose":
-                    row["arm_position_cm"] = 100 * float(rmse(want[:, arm][:, :3], pose[:, :3]))
-                    e = orientation_error(want[:, arm][:, 3:7], pose[:, 3:7])
-                    row["arm_orientation"] = float((e ** 2).mean().sqrt())
-                    g = orientation_error(want[:, arm][:, 3:7], pose[:, 3:7], "geodesic")
-                    row["arm_orientation_geodesic_rad"] = float((g ** 2).mean().sqrt())
-                else:
-                    row["arm_joints_rad"] = float(rmse(want[:, arm], q))
-                row["hand_rad"] = float(rmse(want[:, hand],
-                                             torch.as_tensor(res.hand, dtype=torch.float64)))
+                executed = torch.zeros_like(truth[i])
+                executed[:, arm] = forward_kinematics(q) if cfg.data.arm == "pose" else q
+                executed[:, hand] = torch.as_tensor(res.hand, dtype=torch.float64)
+                row.update(_robot_errors(cfg, truth[i], executed, layout))
                 s_real = torch.as_tensor(res.tactile[-1], dtype=torch.float64)
                 row["tactile_N"] = float(atre(s_star.double().cpu() / 1000, s_real / 1000))
                 row["failure"] = res.failure if (res.failure or not res.grasped) else None
@@ -203,7 +225,8 @@ def evaluate(cfg, models: dict, train_demos, train_labels, test_ds, test_demos, 
         entry.update(failures=len(failures), n_test=len(test_demos),
                      recognition_rate=(sum(recognised) / len(recognised)) if recognised else None)
         table[name] = entry
-    return {"table": table, "per_demo": per_demo, "component_interactions": mapping}
+    return {"table": table, "per_demo": per_demo, "component_interactions": mapping,
+            "scored": executed_or_predicted}
 
 
 def results_markdown(results: dict) -> str:
@@ -212,8 +235,9 @@ def results_markdown(results: dict) -> str:
     lines = [f"# Results: {exp}", "",
              f"Components: {results['n_components']} (chosen: {results['n_components_rule']}); "
              f"interaction recognition: {results['recognition_rate']}", "",
-             "Mean +- 2 sigma over the successful test executions; failures counted apart.", "",
-             "| measure | ProMPs (sim) | TacProMPs (sim) | ProMPs (paper) | TacProMPs (paper) |",
+             f"Robot trajectories {results['scored']}; mean +- 2 sigma over the successful test "
+             "demos, failures counted apart.", "",
+             "| measure | ProMPs (this run) | TacProMPs (this run) | ProMPs (paper) | TacProMPs (paper) |",
              "|---|---|---|---|---|"]
 
     def fmt(v):
@@ -306,7 +330,7 @@ def train(cfg: DictConfig, log=print) -> dict:
         "loocv": {"n_components": sorted(scores), "rmse_mean": [scores[n][0] for n in
                                                                  sorted(scores)],
                   "rmse_std": [scores[n][1] for n in sorted(scores)]},
-        "table": ev["table"], "per_demo": ev["per_demo"],
+        "table": ev["table"], "scored": ev["scored"], "per_demo": ev["per_demo"],
         "component_interactions": {str(k): v for k, v in ev["component_interactions"].items()},
         "n_train": len(demos), "train_dataset": str(train_path), "test_dataset": str(test_path),
         "paper": PAPER.get(str(cfg.experiment)), "timings_s": timings,

@@ -13,6 +13,7 @@ resume: false            # reuse the fitted models / Lightning checkpoints found
 data:
   root: data              # cache of simulated datasets (relative to the launch directory)
   path: null              # a user's own dataset directory (format: tacpromp_torch/data.py)
+  test_path: null         # a user's own test dataset (default: the scene's simulated test split)
   arm: pose               # pose (position + wxyz quaternion) or joints
   demos_per_interaction: 20
   workers: 2              # simulation processes

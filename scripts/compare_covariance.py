@@ -33,9 +33,9 @@ def main() -> None:
         demos = load_dataset(args.dataset).trajectories({"tactile": 15, "hand": 5, "arm": 7})
         source = args.dataset
     else:
-        from synthetic import multimodal_demos
+        from tacpromp_torch.synthetic import multimodal_demos
         demos = multimodal_demos(20, 3, seed=0)[0]
-        source = "synthetic (tests/synthetic.py, 3 modes x 20)"
+        source = "synthetic (tacpromp_torch/synthetic.py, 3 modes x 20)"
     ns = [int(x) for x in args.components.split(",")]
     print(f"demos: {len(demos)} from {source}\n")
     print("| covariance | " + " | ".join(f"n={n}" for n in ns) + " | time [s] |")

@@ -10,7 +10,7 @@ from hypothesis import given, settings, strategies as st
 from tacpromp_torch import TacProMP, TacProMPMixture, loocv_rmse
 from tacpromp_torch.basis import fit_weights, gaussian_basis, phase, resample
 from tacpromp_torch.em import fit_gmm
-from synthetic import multimodal_demos
+from tacpromp_torch.synthetic import multimodal_demos
 
 torch.set_num_threads(1)
 SMALL = {"tactile": 3, "hand": 2, "arm": 7}

@@ -13,7 +13,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
-from synthetic import multimodal_demos  # noqa: E402
+from tacpromp_torch.synthetic import multimodal_demos  # noqa: E402
 from tacpromp_torch import TacProMPMixture  # noqa: E402
 from tacpromp_torch.lightning import DemoDataModule, EMModule, strategy  # noqa: E402
 

@@ -434,7 +434,7 @@ def run_mixture(args, demos, threads, results, log, libs, k, tag):
                     warnings.simplefilter("always")
                     g = GaussianMixture(n_components=args.components, covariance_type="full",
                                         reg_covar=args.reg_covar, max_iter=args.sk_max_iter,
-                                        n_init=1, random_state=0).fit(W)
+                                        n_init=args.sk_n_init, random_state=0).fit(W)
                 info.update(converged=bool(g.converged_), n_iter=int(g.n_iter_),
                             lower_bound=float(g.lower_bound_),
                             warnings=sorted({str(x.message)[:120] for x in w}))
@@ -575,13 +575,17 @@ def main(argv=None):
     ap.add_argument("--threads", default="1,2", help="comma list of thread counts (default 1,2)")
     ap.add_argument("--libs", default=",".join(LIBS), help=f"comma list from {LIBS}")
     ap.add_argument("--ridge", type=float, default=1e-6,
-                    help="ridge coefficient of the peers' least squares (default 1e-6)")
+                    help="ridge coefficient of the peers' least squares (default 1e-6, as ours)")
     ap.add_argument("--n-samples", type=int, default=100, help="trajectories to sample (default 100)")
     ap.add_argument("--batch", type=int, default=1000,
                     help="also time ours conditioning a batch of B targets (0: skip; default 1000)")
     ap.add_argument("--components", type=int, default=14, help="mixture components (default 14)")
-    ap.add_argument("--reg-covar", type=float, default=1e-6, help="sklearn reg_covar (default 1e-6)")
-    ap.add_argument("--sk-max-iter", type=int, default=100, help="sklearn max_iter (default 100)")
+    ap.add_argument("--reg-covar", type=float, default=1e-6,
+                    help="sklearn reg_covar (default 1e-6, as TacProMPMixture's reg)")
+    ap.add_argument("--sk-max-iter", type=int, default=200,
+                    help="sklearn max_iter (default 200, as TacProMPMixture's max_iter)")
+    ap.add_argument("--sk-n-init", type=int, default=5,
+                    help="sklearn n_init (default 5, as TacProMPMixture's n_init restarts)")
     ap.add_argument("--mixture-low-k", type=int, default=5,
                     help="K of the low-dimensional mixture comparison (default 5 -> 135 dims)")
     ap.add_argument("--no-mixture", action="store_true", help="skip the mixture comparison")
@@ -609,6 +613,13 @@ def main(argv=None):
     return child(args, threads_list, libs)
 
 
+def _loadavg():
+    try:
+        return [round(x, 2) for x in os.getloadavg()]
+    except OSError:
+        return None
+
+
 def log(msg):
     print(msg, file=sys.stderr, flush=True)
 
@@ -628,13 +639,15 @@ def parent(args, argv, threads_list, libs):
                "--_child-out", out]
         env = dict(os.environ, OMP_NUM_THREADS=str(thr), MKL_NUM_THREADS=str(thr),
                    OPENBLAS_NUM_THREADS=str(thr))
-        log(f"== threads = {thr} (child process)")
+        load0 = _loadavg()
+        log(f"== threads = {thr} (child process); load average {load0}")
         t0 = time.perf_counter()
         try:
             rc = subprocess.run(cmd, env=env, timeout=args.child_timeout).returncode
         except subprocess.TimeoutExpired:
             rc = "timeout"
-        results["children"][str(thr)] = {"rc": rc, "wall_s": time.perf_counter() - t0}
+        results["children"][str(thr)] = {"rc": rc, "wall_s": time.perf_counter() - t0,
+                                         "loadavg_before": load0, "loadavg_after": _loadavg()}
         try:
             sub = json.loads(Path(out).read_text())
         except (OSError, ValueError):

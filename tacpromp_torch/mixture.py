@@ -219,11 +219,11 @@ class TacProMPMixture(nn.Module):
                                  f"unit quaternions (mean | |q| - 1 | = {float(err):.3f}); pass "
                                  f"orientation=None if that group holds joint angles")
             ref = None if fit or self.quat_ref.numel() == 0 else self.quat_ref.to(q)
-            q = make_sign_consistent(q, ref)
+            q, finals = make_sign_consistent(q, ref)
             traj = traj.clone()
             traj[..., self._quat] = q
             if fit:
-                self.quat_ref = q[0, -1].clone()
+                self.quat_ref = finals.clone()
         if fit:
             chans = [c for g in self.scale_groups for c in self.layout.channels(g)]
             self.offset, self.scale = fit_minmax(traj, chans)

@@ -49,6 +49,11 @@ from pathlib import Path
 import numpy as np
 import torch
 
+# benchmark the working tree's tacpromp_torch, whatever copy happens to be installed
+REPO_ROOT = Path(__file__).resolve().parents[2]
+if str(REPO_ROOT) not in sys.path:
+    sys.path.insert(0, str(REPO_ROOT))
+
 try:
     from threadpoolctl import threadpool_limits
 except ImportError:  # pragma: no cover - threadpoolctl comes with scikit-learn
@@ -70,7 +75,8 @@ def make_demos(n: int, t: int, d: int = N_CHANNELS, seed: int = 0, n_latent: int
     Every demo is driven by a low-dimensional latent vector, so channels are correlated and
     conditioning on the tactile channels is informative about hand and arm; each channel is a
     mean curve plus latent-weighted smooth (low-frequency sinusoid) modes plus a small
-    demo-specific smooth perturbation and 1e-3 white noise. Returns (demos, held_out) where
+    demo-specific smooth perturbation and 1e-3 white noise; the tactile channels are then
+    min-max scaled to [0, 1] over the n demos. Returns (demos, held_out) where
     held_out is one more demo from the same distribution (its final tactile values are the
     conditioning target).
     """
@@ -94,6 +100,13 @@ def make_demos(n: int, t: int, d: int = N_CHANNELS, seed: int = 0, n_latent: int
     eps = rng.normal(size=(total, d, 2 * n_freq)) * decay * 0.01
     demos = np.stack([one(u[i], eps[i]) for i in range(total)])
     demos += 1e-3 * rng.normal(size=demos.shape)
+    # tactile channels min-max scaled to [0, 1] over the training demos, so that the raw units
+    # the peers see equal the normalised units of our model (section II-F): the same tactile
+    # noise 1e-2 means the same thing for every library
+    tac = slice(0, N_TACTILE)
+    lo = demos[:n, :, tac].min(axis=(0, 1))
+    hi = demos[:n, :, tac].max(axis=(0, 1))
+    demos[:, :, tac] = (demos[:, :, tac] - lo) / (hi - lo)
     return demos[:n].copy(), demos[n].copy()
 
 
@@ -555,7 +568,18 @@ def machine_info():
             vers[p] = metadata.version(p)
         except metadata.PackageNotFoundError:
             vers[p] = None
-    return {"cpu": cpu, "logical_cpus": os.cpu_count(), "python": platform.python_version(),
+    git = None
+    try:
+        import subprocess
+        head = subprocess.run(["git", "-C", str(REPO_ROOT), "rev-parse", "--short", "HEAD"],
+                              capture_output=True, text=True, timeout=10).stdout.strip()
+        dirty = subprocess.run(["git", "-C", str(REPO_ROOT), "status", "--porcelain",
+                                "tacpromp_torch"], capture_output=True, text=True,
+                               timeout=10).stdout.strip()
+        git = {"head": head, "tacpromp_torch_uncommitted_changes": bool(dirty)}
+    except Exception:  # noqa: BLE001
+        pass
+    return {"cpu": cpu, "logical_cpus": os.cpu_count(), "git": git, "python": platform.python_version(),
             "platform": platform.platform(), "versions": vers,
             "date_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
 
@@ -689,6 +713,9 @@ def child(args, threads_list, libs):
         try:
             adapters.append(cls(args))
             results["status"][name] = "ok"
+            if name == "ours":
+                import tacpromp_torch
+                results["status"]["ours_path"] = tacpromp_torch.__file__
         except Exception as e:  # noqa: BLE001
             msg = f"{type(e).__name__}: {e}"
             results["status"][name] = f"unavailable ({msg})"

@@ -35,6 +35,9 @@ from .scenes import World, _cfg_get
 from .tactile import TactileSensors
 
 
+MAX_DRAWS = 60          # initial poses drawn before a plan is given up
+
+
 class PlanningError(RuntimeError):
     """No reachable initial pose / path was found for a demonstration."""
 
@@ -149,6 +152,34 @@ def _path_hits(world: World, q, margin: float = 0.015) -> bool:
         or any(world.p.getClosestPoints(r.body, b, 0.0) for b in world.extra["static"])
 
 
+def _nominal_pre_grasp_joints(world: World, label: int) -> np.ndarray:
+    """Joint angles of the interaction's pre-grasp without variation (an IK warm start that
+    does not depend on the demo), computed once per world."""
+    cache = world.extra.setdefault("nominal_pre_grasp", {})
+    if label not in cache:
+        inter = interactions(world.scene_cfg)[label]
+        point, R_obj = world.part_frame(inter["object"], inter["part"])
+        R = R_obj @ nominal_palm_rotation(inter)
+        pf, Rf = flange_from_palm(point - R @ np.asarray(inter["grasp_centre"], dtype=float), R)
+        pre = pose7(pf + float(np.mean(inter["standoff"])) * R[:, 0], Rf)
+        # among IK solutions from many starts, the collision-free one nearest the rest posture
+        rng = np.random.default_rng(label)
+        r = world.robot
+        starts = [ARM_HOME] + [ARM_HOME + rng.normal(size=7) * 0.6 for _ in range(15)] + \
+            [rng.uniform(r.arm_lower, r.arm_upper) for _ in range(24)]
+        best, best_cost = ARM_HOME, np.inf
+        for q0 in starts:
+            try:
+                q = r.ik(pre, q0)[0]
+            except ValueError:
+                continue
+            cost = float(np.sum((q - ARM_HOME) ** 2)) + (100.0 if _path_hits(world, q) else 0.0)
+            if cost < best_cost:
+                best, best_cost = q, cost
+        cache[label] = best
+    return cache[label]
+
+
 def plan_demo(world: World, label: int, rng) -> Plan:
     cfg = world.scene_cfg
     _ik = _ik_world(world)
@@ -173,13 +204,14 @@ def plan_demo(world: World, label: int, rng) -> Plan:
     approach = np.array([np.concatenate([pre[:3] + si * (grasp[:3] - pre[:3]), grasp[3:]])
                          for si in s])
     # IK of the pre-grasp + approach, seeded by a few postures, then a reachable initial pose
-    q_pre = _ik(pre, ARM_HOME, restarts=16, seed=int(rng.integers(1 << 30)))[0]
+    q_pre = _ik(pre, _nominal_pre_grasp_joints(world, label), restarts=16,
+                seed=int(rng.integers(1 << 30)))[0]
     q_approach = _ik(approach, q_pre)
     bump_max = float(_cfg_get(cfg, "path_bump", 0.0))
-    for attempt in range(40):
+    for attempt in range(MAX_DRAWS):
         init = sample_initial_pose(cfg, rng)
         try:
-            q_init = _ik(init, q_pre, restarts=8, seed=int(rng.integers(1 << 30)))[0]
+            q_init = _ik(init, q_pre, restarts=2, seed=int(rng.integers(1 << 30)))[0]
         except ValueError:
             continue
         world.robot.reset(q_init, h0)
@@ -187,7 +219,7 @@ def plan_demo(world: World, label: int, rng) -> Plan:
             continue
         bump_dir = rng.normal(size=3)
         bump = bump_max * rng.uniform(0, 1) * bump_dir / np.linalg.norm(bump_dir)
-        bump[2] += float(_cfg_get(cfg, "path_lift", 0.0)) * (0.5 + 0.5 * attempt / 40)
+        bump[2] += float(_cfg_get(cfg, "path_lift", 0.0)) * (0.5 + attempt / MAX_DRAWS)
         s = min_jerk(n_transit)
         turn = float(_cfg_get(cfg, "turn_share", 1.0))
         s_rot = min_jerk(max(1, int(round(turn * n_transit))))
@@ -199,7 +231,12 @@ def plan_demo(world: World, label: int, rng) -> Plan:
         try:
             q_transit = _ik(transit, q_init)
         except ValueError:
-            continue
+            # the straight Cartesian transit leaves the reachable set: move in joint space
+            # (minimum jerk from q_init to q_pre, bent by a random joint offset)
+            dq = rng.normal(size=7) * float(_cfg_get(cfg, "joint_bump", 0.15))
+            q_transit = np.array([q_init + si * (q_pre - q_init) + math.sin(math.pi * si) * dq
+                                  for si in s])
+            q_transit = np.clip(q_transit, world.robot.arm_lower + 0.01, world.robot.arm_upper - 0.01)
         # a teleoperator steers clear of the scene on the way: redraw a colliding transit
         if any(_path_hits(world, q) for q in q_transit[::3]):
             continue
@@ -208,7 +245,7 @@ def plan_demo(world: World, label: int, rng) -> Plan:
             q_approach = _ik(approach, q_transit[-1])
         break
     else:
-        raise PlanningError("no reachable initial pose in 40 draws")
+        raise PlanningError(f"no reachable initial pose in {MAX_DRAWS} draws")
     arm_q = np.concatenate([q_init[None], q_transit, q_approach,
                             np.repeat(q_approach[-1:], n_close + n_hold, 0)])
     hand = [h0]

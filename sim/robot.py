@@ -353,7 +353,7 @@ class Robot:
         eye = np.eye(6)
         for t, pose in enumerate(poses):
             R_t = quat_to_matrix(pose[3:])
-            for _ in range(iters if t else max(iters, 200)):
+            for _ in range(iters if t else max(iters, 120)):
                 for j, v in zip(self.arm, q):
                     p.resetJointState(body, j, float(v))
                 s = p.getLinkState(body, self.flange, computeForwardKinematics=True)

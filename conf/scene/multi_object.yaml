@@ -21,7 +21,7 @@ table:
 # Every object stands on a stand (the Panda's wrist keeps clear of the table in side grasps).
 objects:
   - name: bottle              # tall bottle: body and a neck
-    position: [0.45, 0.22]
+    position: [0.45, 0.25]
     pedestal: {size: [0.08, 0.08, 0.12]}
     mass: 1.5
     friction: 1.0
@@ -30,15 +30,17 @@ objects:
          rgba: [0.15, 0.6, 0.3, 1.0]}
       - {name: neck, shape: frustum, radius_bottom: 0.014, radius_top: 0.01, height: 0.04,
          rgba: [0.9, 0.9, 0.9, 1.0]}
-  - name: carton              # a juice carton (box)
-    position: [0.62, 0.05]
+  - name: carton              # a carton with chamfered edges (an octagonal prism)
+    position: [0.65, 0.05]
     pedestal: {size: [0.08, 0.08, 0.12]}
-    mass: 1.5
+    mass: 2.0
     friction: 1.0
     parts:
-      - {name: box, shape: box, size: [0.04, 0.05, 0.13], rgba: [0.9, 0.5, 0.1, 1.0]}
-  - name: mug                 # a mug with a horizontal rubber grip on top
-    position: [0.45, -0.2]
+      - {name: box, shape: frustum, sides: 8, radius_bottom: 0.022, radius_top: 0.022, height: 0.13,
+         rgba: [0.9, 0.5, 0.1, 1.0]}
+  - name: mug                 # a mug with a horizontal rubber grip on top, turned to the robot
+    position: [0.45, -0.15]
+    yaw_deg: 180
     pedestal: {size: [0.08, 0.08, 0.12]}
     mass: 1.5
     friction: 1.0
@@ -46,14 +48,14 @@ objects:
       - {name: cup, shape: cylinder, radius: 0.021, height: 0.12, rgba: [0.8, 0.2, 0.2, 1.0]}
       - {name: grip, shape: frustum, axis: x, radius_bottom: 0.019, radius_top: 0.017,
          height: 0.075, mass: 0.05, stiffness: 3000, damping: 80, rgba: [0.2, 0.2, 0.2, 1.0]}
-  - name: bar                 # a hexagonal bar lying on its stand
-    position: [0.66, -0.22]
-    pedestal: {size: [0.08, 0.08, 0.12]}
-    mass: 1.0
+  - name: bar                 # a heavy hexagonal bar lying across a narrow stand
+    position: [0.6, -0.35]
+    pedestal: {size: [0.03, 0.06, 0.06]}
+    mass: 3.0
     friction: 1.0
     parts:
       - {name: bar, shape: frustum, axis: x, sides: 6, radius_bottom: 0.021, radius_top: 0.021,
-         height: 0.15, rgba: [0.55, 0.35, 0.75, 1.0]}
+         height: 0.2, rgba: [0.55, 0.35, 0.75, 1.0]}
 
 # Random initial pose, paper Appendix C (position [m]; quaternion components, normalised after
 # drawing). Poses the IK cannot reach, or too close to the scene, are drawn again.
@@ -79,7 +81,7 @@ path_lift: 0.1                  # the transit arcs this much over the straight l
 turn_share: 0.7                 # the transit's orientation change is done in this share of it
 
 success:                        # a grasp failed if the object moved or the fingertips lost it
-  max_displacement: 0.03
+  max_displacement: 0.04
   max_tilt_deg: 20
   min_finger_force: 0.15        # [N] for every finger of the interaction's pattern
 
@@ -127,11 +129,11 @@ interactions:
       index_flexion: [1.2, 1.5]
       middle_flexion: [1.2, 1.5]
       ring_little_flexion: [0.0, 0.0]
-  # carton: five fingers from the left; three fingers from the front high on the box
-  - name: carton_left_5
+  # carton: from the front, five fingers around it or three fingers high on it
+  - name: carton_front_5
     object: carton
     part: box
-    palm_x: [0.0, 1.0, 0.0]
+    palm_x: [-1.0, 0.0, 0.0]
     palm_z: [0.0, 0.0, 1.0]
     grasp_centre: [-0.036, 0.07, 0.0]
     along: [-0.01, 0.01]
@@ -170,8 +172,8 @@ interactions:
   - name: mug_right_5
     object: mug
     part: cup
-    palm_x: [0.0, -1.0, 0.0]
-    palm_z: [0.0, 0.0, 1.0]
+    palm_x: [0.0, 1.0, 0.0]     # object frame (turned 180 deg): from the right
+    palm_z: [0.0, 0.0, -1.0]    # index down: the fingers point back at the robot
     grasp_centre: [-0.036, 0.07, 0.0]
     along: [-0.01, 0.01]
     shift: [-0.004, 0.004]
@@ -205,14 +207,14 @@ interactions:
       index_flexion: [1.0, 1.3]
       middle_flexion: [1.0, 1.3]
       ring_little_flexion: [0.0, 0.0]
-  # bar: five fingers around its middle from the top; three fingers at its far end
+  # bar: from the top, five fingers on its far half or three fingers at its near end
   - name: bar_top_5
     object: bar
     part: bar
     palm_x: [0.0, 0.0, 1.0]
-    palm_z: [1.0, 0.0, 0.0]
+    palm_z: [-1.0, 0.0, 0.0]
     grasp_centre: [-0.036, 0.07, 0.0]
-    along: [-0.012, 0.012]
+    along: [0.05, 0.06]
     shift: [-0.004, 0.004]
     depth: [-0.003, 0.003]
     yaw: 10
@@ -229,9 +231,9 @@ interactions:
     object: bar
     part: bar
     palm_x: [0.0, 0.0, 1.0]
-    palm_z: [-1.0, 0.0, 0.0]
+    palm_z: [1.0, 0.0, 0.0]
     grasp_centre: [-0.036, 0.07, 0.025]
-    along: [0.049, 0.056]
+    along: [-0.082, -0.076]
     shift: [-0.004, 0.004]
     depth: [-0.003, 0.003]
     yaw: 8

@@ -120,3 +120,44 @@ def test_dataset_whose_channels_do_not_match_the_layout(tmp_path):
     save_dataset(tmp_path / "ds", demos * 3)
     with pytest.raises(ValueError, match="tactile"):
         train_mod.train(make_cfg(tmp_path, f"data.path={tmp_path / 'ds'}"))
+
+
+def test_unknown_experiment_names_the_available_ones(tmp_path):
+    from hydra.errors import MissingConfigException
+    with initialize_config_dir(version_base="1.3", config_dir=str(ROOT / "conf")):
+        with pytest.raises(MissingConfigException, match="hardness"):
+            compose("config", overrides=["+exp=hardnes"])
+
+
+def test_corrupt_dataset_is_reported(tmp_path):
+    from tacpromp_torch import Demonstration, load_dataset, save_dataset
+    demos = [Demonstration({"tactile": np.zeros((5, 15))}, 0, 0)] * 2
+    path = save_dataset(tmp_path / "ds", demos)
+    (path / "meta.json").write_text("{not json")
+    with pytest.raises(ValueError, match="corrupt"):
+        load_dataset(path)
+    path = save_dataset(tmp_path / "ds2", demos)
+    (path / "demos" / "00001.npz").write_bytes(b"garbage")
+    with pytest.raises(ValueError, match="corrupt"):
+        load_dataset(path)
+
+
+def test_command_line_error_is_one_line(tmp_path):
+    import subprocess
+    proc = subprocess.run([sys.executable, str(ROOT / "train.py"),
+                           f"data.path={tmp_path / 'nothing'}", f"hydra.run.dir={tmp_path / 'h'}"],
+                          capture_output=True, text=True, cwd=tmp_path, timeout=300)
+    assert proc.returncode == 2
+    err = [line for line in proc.stderr.splitlines() if line.startswith("error:")]
+    assert len(err) == 1 and "no dataset directory" in err[0]
+
+
+def test_saving_a_dataset_never_leaves_half_a_dataset(tmp_path):
+    from tacpromp_torch import Demonstration, load_dataset, save_dataset
+    good = [Demonstration({"tactile": np.zeros((5, 15))}, 0, 0)] * 2
+    path = save_dataset(tmp_path / "ds", good)
+    bad = good + [Demonstration({"tactile": np.full((5, 15), np.nan)}, 0, 0)]
+    with pytest.raises(ValueError, match="NaN"):
+        save_dataset(path, bad)
+    assert len(load_dataset(path)) == 2            # the old dataset is intact
+    assert [p.name for p in tmp_path.iterdir()] == ["ds"]   # no temporary left behind

@@ -21,7 +21,6 @@ from omegaconf import DictConfig, OmegaConf
 
 from tacpromp_torch import load_dataset
 from tacpromp_torch.checkpoint import atomic_write, load_checkpoint
-from tacpromp_torch.metrics import atre, orientation_error, rmse
 
 
 def infer(cfg: DictConfig, log=print) -> dict:
@@ -54,23 +53,13 @@ def infer(cfg: DictConfig, log=print) -> dict:
         f"{out['component']} (p = {float(post.component_probs.max()):.3f})")
     if cfg.execute or cfg.render:
         from sim.executor import execute
-        from tacpromp_torch.kinematics import forward_kinematics
         res = execute(cfg.scene, out["mean"][:, arm], out["mean"][:, hand], arm_kind=arm_kind,
                       sensor_noise=cfg.data.sensor_noise, seed=int(ds.demos[i].seed),
                       controller=cfg.eval.controller)
-        errors = {"failure": res.failure, "grasped": bool(res.grasped)}
+        truth = model.preprocess([demos[i]])[0][0]
+        errors = _train.score_execution(arm_kind, truth, s_star, res, model.layout)
+        errors["grasped"] = bool(res.grasped)
         if len(res.arm_joints):
-            truth = model.preprocess([demos[i]])[0][0]
-            q = torch.as_tensor(res.arm_joints, dtype=torch.float64)
-            real_hand = torch.as_tensor(res.hand, dtype=torch.float64)
-            errors["tactile_N"] = float(atre(s_star.double().cpu() / 1000,
-                                             torch.as_tensor(res.tactile[-1]) / 1000))
-            errors["hand_rad"] = float(rmse(truth[:, hand], real_hand))
-            if arm_kind == "pose":
-                pose = forward_kinematics(q)
-                errors["arm_position_cm"] = 100 * float(rmse(truth[:, arm][:, :3], pose[:, :3]))
-                e = orientation_error(truth[:, arm][:, 3:7], pose[:, 3:7])
-                errors["arm_orientation"] = float((e ** 2).mean().sqrt())
             out["executed_tactile_mN"] = res.tactile
             out["executed_arm_joints"] = res.arm_joints
             out["executed_hand"] = res.hand

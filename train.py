@@ -8,7 +8,6 @@ test demonstrations executed in simulation -> results.json, results.md, figures,
 from __future__ import annotations
 
 import json
-import math
 import sys
 import time
 from pathlib import Path
@@ -140,12 +139,12 @@ def component_interactions(model: TacProMPMixture, demos, labels: torch.Tensor) 
     return {int(c): int(torch.mode(labels[resp == c]).values) for c in resp.unique()}
 
 
-def _robot_errors(cfg, want: torch.Tensor, got: torch.Tensor, layout) -> dict:
+def _robot_errors(arm_kind: str, want: torch.Tensor, got: torch.Tensor, layout) -> dict:
     """Eq. (12) between a test demo (T, D) and predicted trajectories (T, D), raw units."""
     from tacpromp_torch.metrics import orientation_error, rmse
     hand, arm = layout.slices["hand"], layout.slices["arm"]
     out = {"hand_rad": float(rmse(want[:, hand], got[:, hand]))}
-    if cfg.data.arm == "pose":
+    if arm_kind == "pose":
         out["arm_position_cm"] = 100 * float(rmse(want[:, arm][:, :3], got[:, arm][:, :3]))
         e = orientation_error(want[:, arm][:, 3:7], got[:, arm][:, 3:7])
         out["arm_orientation"] = float((e ** 2).mean().sqrt())
@@ -153,6 +152,28 @@ def _robot_errors(cfg, want: torch.Tensor, got: torch.Tensor, layout) -> dict:
         out["arm_orientation_geodesic_rad"] = float((g ** 2).mean().sqrt())
     else:
         out["arm_joints_rad"] = float(rmse(want[:, arm], got[:, arm]))
+    return out
+
+
+def score_execution(arm_kind: str, want: torch.Tensor, s_star: torch.Tensor, res, layout) -> dict:
+    """Errors of an executed motion against the demo it should reproduce: eq. (12) on the robot
+    (arm pose from pytorch-kinematics FK of the executed joints), eq. (11) on the final tactile
+    state [N], and the failure, if any (unreachable pose, object not held)."""
+    from tacpromp_torch.kinematics import forward_kinematics
+    from tacpromp_torch.metrics import atre
+
+    failure = res.failure or (None if res.grasped else "object not grasped")
+    if len(res.arm_joints) == 0:              # unreachable from the first step
+        return {"failure": failure}
+    hand, arm = layout.slices["hand"], layout.slices["arm"]
+    q = torch.as_tensor(res.arm_joints, dtype=torch.float64)
+    executed = torch.zeros_like(want)
+    executed[:, arm] = forward_kinematics(q) if arm_kind == "pose" else q
+    executed[:, hand] = torch.as_tensor(res.hand, dtype=torch.float64)
+    out = _robot_errors(arm_kind, want, executed, layout)
+    s_real = torch.as_tensor(res.tactile[-1], dtype=torch.float64)
+    out["tactile_N"] = float(atre(s_star.double().cpu() / 1000, s_real / 1000))
+    out["failure"] = failure
     return out
 
 
@@ -168,11 +189,8 @@ def evaluate(cfg, models: dict, train_demos, train_labels, test_ds, test_demos, 
              log=print) -> dict:
     """The paper's protocol: condition on the final tactile state only, pick the most probable
     component, execute the posterior mean in simulation, compare with the test demonstration."""
-    from tacpromp_torch.metrics import atre
-
     if cfg.eval.execute:
         from sim.executor import execute
-        from tacpromp_torch.kinematics import forward_kinematics
 
     layout = models["tacpromp"].layout
     tac, hand, arm = (layout.slices[g] for g in ("tactile", "hand", "arm"))
@@ -191,7 +209,7 @@ def evaluate(cfg, models: dict, train_demos, train_labels, test_ds, test_demos, 
             row = {"demo": i, "label": int(test_ds.demos[i].label), "model": name,
                    "component": int(post.component), "interaction": interaction}
             if not cfg.eval.execute:  # score the prediction itself against the test demo
-                row.update(_robot_errors(cfg, truth[i], post.mean.detach().double().cpu(),
+                row.update(_robot_errors(cfg.data.arm, truth[i], post.mean.detach().double().cpu(),
                                          layout))
                 row["failure"] = None
                 rows.append(row)
@@ -200,22 +218,7 @@ def evaluate(cfg, models: dict, train_demos, train_labels, test_ds, test_demos, 
                               post.mean[:, hand].detach().cpu().numpy(), arm_kind=cfg.data.arm,
                               sensor_noise=cfg.data.sensor_noise,
                               seed=int(test_ds.demos[i].seed), controller=cfg.eval.controller)
-                if len(res.arm_joints) == 0:  # unreachable from the first step
-                    row["failure"] = res.failure
-                    failures.append(row)
-                    per_demo.append(row)
-                    log(f"  {name:9s} test demo {i}: failure: {res.failure}")
-                    continue
-                q = torch.as_tensor(res.arm_joints, dtype=torch.float64)
-                executed = torch.zeros_like(truth[i])
-                executed[:, arm] = forward_kinematics(q) if cfg.data.arm == "pose" else q
-                executed[:, hand] = torch.as_tensor(res.hand, dtype=torch.float64)
-                row.update(_robot_errors(cfg, truth[i], executed, layout))
-                s_real = torch.as_tensor(res.tactile[-1], dtype=torch.float64)
-                row["tactile_N"] = float(atre(s_star.double().cpu() / 1000, s_real / 1000))
-                row["failure"] = res.failure if (res.failure or not res.grasped) else None
-                if row["failure"] and not res.failure:
-                    row["failure"] = "object not grasped"
+                row.update(score_execution(cfg.data.arm, truth[i], s_star, res, layout))
                 (failures if row["failure"] else rows).append(row)
             per_demo.append(row)
             log(f"  {name:9s} test demo {i}: interaction {row['label']} -> component "

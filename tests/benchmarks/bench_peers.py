@@ -518,7 +518,7 @@ def markdown(results, args, threads_list):
     lines.append(f"N={args.n} demos, T={args.t} steps, {N_CHANNELS} channels, K={args.k} "
                  f"basis functions, float64, ridge {args.ridge:g}\n")
     lines.append("| operation | threads | tacpromp_torch | movement_primitives | mp_pytorch | "
-                 "mp / ours | mp_pytorch / ours |")
+                 "movement_primitives / ours | mp_pytorch / ours |")
     lines.append("|---|---|---|---|---|---|---|")
     for op, label in ops:
         for thr in threads_list:
@@ -624,7 +624,16 @@ def main(argv=None):
     ap.add_argument("--in-process", action="store_true",
                     help="run all thread settings in this process (default: one child each)")
     ap.add_argument("--_child-out", dest="child_out", default=None, help=argparse.SUPPRESS)
+    ap.add_argument("--from-json", default=None,
+                    help="only print the tables of an earlier run's JSON (no timing)")
     args = ap.parse_args(argv)
+    if args.from_json:
+        results = json.loads(Path(args.from_json).read_text())
+        old = argparse.Namespace(**results["args"])
+        thr = [int(x) for x in old.threads.split(",") if x]
+        print(markdown(results, old, thr))
+        print(f"\nmachine: {results['machine']}\nchildren: {results.get('children')}")
+        return results
 
     threads_list = [int(x) for x in args.threads.split(",") if x]
     libs = [x.strip() for x in args.libs.split(",") if x.strip()]

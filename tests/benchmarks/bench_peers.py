@@ -376,6 +376,9 @@ def sanity(mean, var, s_star, t):
             "min_variance": float(var.min()), "finite": bool(np.isfinite(mean).all() and np.isfinite(var).all())}
 
 
+_POSTERIORS: dict = {}
+
+
 def run_primitive(lib, args, demos, s_star, threads, results, log, checkpoint=lambda: None):
     name = lib.name
     out = results.setdefault(name, {}).setdefault(str(threads), {})
@@ -399,8 +402,19 @@ def run_primitive(lib, args, demos, s_star, threads, results, log, checkpoint=la
         r, (mean, var) = time_op(lib.condition, reps, args.budget, warmup=True)
         out["condition"] = r
         out["condition_sanity"] = sanity(mean, var, s_star, args.t)
+        mean_np, var_np = _to_np(mean), _to_np(var)
+        _POSTERIORS[(name, threads)] = (mean_np, var_np)
+        ref = _POSTERIORS.get(("tacpromp_torch", threads))
+        if ref is not None and name != "tacpromp_torch":
+            # same demos, same target, same noise; the bases differ (widths), so expect
+            # agreement to a fraction of the demos' spread, not to rounding
+            out["condition_vs_ours"] = {
+                "rms_mean_diff": float(np.sqrt(((mean_np - ref[0]) ** 2).mean())),
+                "max_abs_mean_diff": float(np.abs(mean_np - ref[0]).max()),
+                "median_var_ratio": float(np.median(var_np / np.maximum(ref[1], 1e-300))),
+                "demo_spread_rms": float(np.sqrt(demos.var(axis=0).mean()))}
         log(f"    condition (+ traj mean/var) median {r['median_s']:.4g} s (n={r['n']}) "
-            f"sanity {out['condition_sanity']}")
+            f"sanity {out['condition_sanity']} vs ours {out.get('condition_vs_ours')}")
         if fast and args.batch:
             lib.s_batch = torch.as_tensor(
                 s_star[None, :] + 0.01 * np.random.default_rng(1).normal(size=(args.batch, N_TACTILE)))

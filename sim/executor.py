@@ -212,8 +212,10 @@ def _track(poses: np.ndarray, seed: int, tries: int = 6) -> np.ndarray:
 
     from .robot import ARM_HOME
     try:
-        qT = inverse_kinematics(torch.as_tensor(poses[-1:]), torch.as_tensor(ARM_HOME),
-                                restarts=8, seed=seed)[0]
+        # the branch nearest the rest posture, as the demonstrator picks its grasp posture
+        home = torch.as_tensor(ARM_HOME)
+        qT = inverse_kinematics(torch.as_tensor(poses[-1:]), home, restarts=24, seed=seed,
+                                restart_scale=0.6, prefer=home)[0]
         return inverse_kinematics(torch.as_tensor(poses[::-1].copy()), qT,
                                   margin=0.0, tol_pos=IK_TOL_POS,
                                   tol_rot=IK_TOL_ROT).numpy()[::-1].copy()

@@ -19,6 +19,7 @@ import hashlib
 import json
 import multiprocessing as mp
 import os
+import re
 import sys
 import time
 from collections import Counter
@@ -91,6 +92,13 @@ def _run_job(args) -> dict:
                        f"{Counter(failures).most_common(3)}")
 
 
+def _reason(failure: str) -> str:
+    """A failure message without its numbers: 'mug displaced by 3.2 cm' -> 'mug displaced'."""
+    f = failure.split(" (")[0].split(":")[0]
+    f = re.sub(r" by [0-9.]+ cm$", "", f)
+    return re.sub(r" at step \d+$", "", f)
+
+
 def generate(cfg, split: str, progress: bool = True) -> tuple[list, dict]:
     """Simulate the demonstrations of ``split``; returns (demos, info)."""
     from tqdm import tqdm
@@ -120,7 +128,7 @@ def generate(cfg, split: str, progress: bool = True) -> tuple[list, dict]:
     bar.close()
     results.sort(key=lambda r: r["index"])
     failures = [f for r in results for f in r["failures"]]
-    reasons = Counter(f.split(" (")[0] for f in failures)
+    reasons = Counter(_reason(f) for f in failures)
     attempts = len(results) + len(failures)
     info = {"generator": "sim.record", "scene": scene["name"], "split": split,
             "interactions": [x["name"] for x in scene["interactions"]],

@@ -20,9 +20,9 @@ DEFAULT_CAMERA = {"distance": 0.55, "yaw": 60.0, "pitch": -30.0}
 
 
 def render_world(world: World, size=(480, 360), target=None, distance=None, yaw=None,
-                 pitch=None) -> np.ndarray:
+                 pitch=None, eye=None) -> np.ndarray:
     """(H, W, 3) uint8 image of ``world`` now. The camera looks at ``target`` (default: the
-    middle of the objects)."""
+    middle of the objects) from ``eye`` if given, else from ``distance``, ``yaw``, ``pitch``."""
     p = world.p
     if target is None:
         pts = [p.getBasePositionAndOrientation(o.body)[0] for o in world.objects.values()]
@@ -31,8 +31,11 @@ def render_world(world: World, size=(480, 360), target=None, distance=None, yaw=
     cam.update({k: v for k, v in (("distance", distance), ("yaw", yaw), ("pitch", pitch))
                 if v is not None})
     w, h = size
-    view = p.computeViewMatrixFromYawPitchRoll([float(x) for x in target], cam["distance"],
-                                               cam["yaw"], cam["pitch"], 0.0, 2)
+    if eye is not None:
+        view = p.computeViewMatrix([float(x) for x in eye], [float(x) for x in target], [0, 0, 1])
+    else:
+        view = p.computeViewMatrixFromYawPitchRoll([float(x) for x in target], cam["distance"],
+                                                   cam["yaw"], cam["pitch"], 0.0, 2)
     proj = p.computeProjectionMatrixFOV(50.0, w / h, 0.02, 5.0)
     _, _, rgb, _, _ = p.getCameraImage(w, h, view, proj, renderer=p.ER_TINY_RENDERER,
                                        lightDirection=[0.4, -0.6, 1.0], shadow=0)
@@ -104,3 +107,36 @@ def render_gif(scene_cfg, run, path, every: int = 4, fps: int = 15, world: World
     else:
         imageio.mimwrite(path, frames, duration=1.0 / fps, loop=0)
     return path
+
+
+def interaction_camera(world: World, inter, distance: float = 0.36) -> dict:
+    """A camera on the grasped part, from the side of the hand away from the arm."""
+    point, R_obj = world.part_frame(inter["object"], inter["part"])
+    back = R_obj @ np.asarray(inter["palm_x"], dtype=float)        # towards the arm
+    side = np.cross(back, [0.0, 0.0, 1.0])
+    if np.linalg.norm(side) < 1e-6:                                  # top grasp: from the front
+        side = np.array([-1.0, -0.6, 0.0])
+    if side[0] > 0:                                                  # prefer the robot's side
+        side = -side
+    d = side / np.linalg.norm(side) - 0.35 * back + np.array([0.0, 0.0, 0.55])
+    return {"target": point, "eye": point + distance * d / np.linalg.norm(d)}
+
+
+def interaction_pictures(scene_cfg, dataset, out_dir, size=(320, 240)) -> list[Path]:
+    """One PNG per interaction: the last step of the first demo of each label in ``dataset``."""
+    import imageio.v2 as imageio
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    world = World.build(scene_cfg)
+    paths = []
+    try:
+        for label, inter in enumerate(scene_cfg["interactions"]):
+            demo = next(d for d in dataset.demos if d.label == label)
+            _pose_world(world, _arrays(demo), -1)
+            img = render_world(world, size=size, **interaction_camera(world, inter))
+            path = out_dir / f"{scene_cfg['name']}_{label}_{inter['name']}.png"
+            imageio.imwrite(path, img)
+            paths.append(path)
+    finally:
+        world.close()
+    return paths

@@ -334,7 +334,7 @@ class Robot:
         return np.array([s[0] for s in self.p.getJointStates(self.body, js)])
 
     # ---- planning IK (PyBullet's own kinematics, fast; execution uses tacpromp_torch.kinematics)
-    def ik(self, poses, q0, tol_pos: float = 1e-3, tol_rot: float = 1e-2, iters: int = 30,
+    def ik(self, poses, q0, tol_pos: float = 1e-3, tol_rot: float = 2e-2, iters: int = 30,
            damping: float = 0.02, margin: float = 0.01) -> np.ndarray:
         """Joint angles (T, 7) reaching flange ``poses`` (T, 7) [position, wxyz], waypoint by
         waypoint, warm-started, clamped to the joint limits. Moves the robot (reset after)!
@@ -381,7 +381,7 @@ class Robot:
         return out
 
     # ---- control ---------------------------------------------------------------------------
-    def command_arm(self, q, qd=None, gain: float = 0.3) -> None:
+    def command_arm(self, q, qd=None, gain: float = 0.8) -> None:
         """Joint position control of the arm (PyBullet's motor: PD on position and velocity)."""
         qd = np.zeros(7) if qd is None else qd
         self.p.setJointMotorControlArray(

@@ -62,6 +62,13 @@ def part_shapes(p, part) -> tuple[int, int]:
         rt = part["radius_top"] if kind == "frustum" else part["radius"]
         n = int(_cfg_get(part, "sides", 24))
         v, i = frustum_mesh(rb, rt, part["height"], n, math.pi / n if _horizontal(part) else 0.0)
+        for ax, key in ((0, "flat_x"), (1, "flat_y")):   # a D-shaped section: cut flat at
+            f = _cfg_get(part, key)                 # f x the ring radius (f < 0: the -x/-y side)
+            if f is not None:
+                v = [[*u[:ax], max(u[ax], f * r) if f < 0 else min(u[ax], f * r), *u[ax + 1:]]
+                     for u, r in zip(v, [rb] * n + [rt] * n + [rb, rt])]
+        aspect = float(_cfg_get(part, "aspect", 1.0))   # elliptic section: y radius = aspect x r
+        v = [[a, b * aspect, c] for a, b, c in v]
         if _horizontal(part):
             v = [[c, b, -a] for a, b, c in v]
         col = p.createCollisionShape(p.GEOM_MESH, vertices=v)
@@ -247,6 +254,8 @@ def _make_object(p, o, table_top: float) -> SceneObject:
     masses = [given.get(k, 0.0) for k in range(len(parts))]
     for k, h in zip(rest, heights):
         masses[k] = (total_mass - sum(given.values())) * h / sum(heights)
+    if bool(_cfg_get(o, "fixed", False)):      # clamped to its stand: a static body
+        masses = [0.0] * len(parts)
     pos = np.array([o["position"][0], o["position"][1], table_top])
     yaw = math.radians(float(_cfg_get(o, "yaw_deg", 0.0)))
     quat = p.getQuaternionFromEuler([0, 0, yaw])

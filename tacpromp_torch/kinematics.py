@@ -138,13 +138,17 @@ def _split_pose(poses: torch.Tensor):
 
 def inverse_kinematics(poses: torch.Tensor, q_init: torch.Tensor, *, tol_pos: float = 1e-3,
                        tol_rot: float = 1e-2, iters: int = 30, damping: float = 0.02,
-                       margin: float = 0.01, restarts: int = 0, seed: int = 0) -> torch.Tensor:
+                       margin: float = 0.01, restarts: int = 0, seed: int = 0,
+                       restart_scale: float | None = None,
+                       prefer: torch.Tensor | None = None) -> torch.Tensor:
     """Joint angles that reach flange ``poses`` (T, 7) [position, wxyz], waypoint by waypoint.
 
     Pseudo-inverse (damped least-squares) IK on the pytorch-kinematics Jacobian: waypoint t is
     warm-started from the solution of waypoint t-1 (the first from ``q_init`` (7,)), every
     iterate is clamped to the joint limits (shrunk by ``margin``), so solutions respect them.
-    ``restarts`` > 0 adds random starts for the first waypoint (the best is kept).
+    ``restarts`` > 0 adds random starts for the first waypoint: uniform in the joint limits, or
+    ``q_init`` + N(0, ``restart_scale``^2). The most accurate is kept, or with ``prefer`` (7,)
+    the solution nearest to it among those within tolerance (this picks the IK branch).
 
     Raises ``ValueError("unreachable pose at step t ...")`` when a waypoint's error stays above
     ``tol_pos`` [m] / ``tol_rot`` [rad]. Returns (T, 7) in the dtype of ``poses``.
@@ -169,12 +173,22 @@ def inverse_kinematics(poses: torch.Tensor, q_init: torch.Tensor, *, tol_pos: fl
             n_iter = max(iters, 100)
             if restarts > 0:
                 g = torch.Generator().manual_seed(seed)
-                r = torch.rand(restarts, 7, generator=g, dtype=dtype).to(device)
-                starts = torch.cat([q, lim[:, 0] + r * (lim[:, 1] - lim[:, 0])], dim=0)
+                if restart_scale is None:
+                    r = torch.rand(restarts, 7, generator=g, dtype=dtype).to(device)
+                    extra = lim[:, 0] + r * (lim[:, 1] - lim[:, 0])
+                else:
+                    r = torch.randn(restarts, 7, generator=g, dtype=dtype).to(device)
+                    extra = torch.minimum(torch.maximum(q + restart_scale * r, lim[:, 0]), lim[:, 1])
+                starts = torch.cat([q, extra], dim=0)
         B = len(starts)
         qs, err = _dls(chain, starts, tp[t].expand(B, 3), tR[t].expand(B, 3, 3), lim, n_iter,
                        damping, tol_pos * 0.05, tol_rot * 0.05)
         score = err[:, :3].norm(dim=-1) + 0.1 * err[:, 3:].norm(dim=-1)
+        if t == 0 and prefer is not None:
+            ok = (err[:, :3].norm(dim=-1) <= tol_pos) & (err[:, 3:].norm(dim=-1) <= tol_rot)
+            if bool(ok.any()):
+                pref = torch.as_tensor(prefer, dtype=dtype, device=device).reshape(1, 7)
+                score = torch.where(ok, (qs - pref).norm(dim=-1), torch.full_like(score, 1e9))
         k = int(score.argmin())
         e_p, e_r = float(err[k, :3].norm()), float(err[k, 3:].norm())
         if e_p > tol_pos or e_r > tol_rot:

@@ -123,7 +123,12 @@ def test_executing_a_demo_reproduces_its_final_tactile_response(world, demos, ar
         fk_err = np.abs(r.arm_pose[:, :3] - d.arrays["arm_pose"][start:, :3]).max()
         assert fk_err < 0.02
     print(f"{arm_kind}: final tactile error, mean over fingertips [N]:", np.round(errs, 3))
-    assert max(errs) < 2.5        # N; hard grasps press ~10-20 N per fingertip
+    # N; hard grasps press 15-20 N per fingertip. Replaying the joints is close; through IK
+    # the arm may take another branch and one finger may settle differently (friction).
+    if arm_kind == "joints":
+        assert max(errs) < 1.0
+    else:
+        assert np.median(errs) < 1.0 and max(errs) < 4.0
 
 
 def test_unreachable_pose_is_a_failure_or_a_value_error(world, demos):

@@ -18,19 +18,22 @@ table:
   centre: [0.55, 0.0]
   half_extents: [0.25, 0.45, 0.1]   # top at z = 0.2
 
-# The toy: a hard frustum body (a tapered handle: the finger closure and the contact directions
-# change along it) carrying a soft tapered arm on top, lying along the object's +x axis.
+# The toy: a hard tapered body of elliptic section (where the grasp lands, along the body and
+# around it, changes the finger closure and the contact directions) carrying a soft tapered arm
+# on top, lying along the object's +x axis (its section flattened too: aspect = y/x radius;
+# for a horizontal part y/z).
 objects:
   - name: toy
     position: [0.5, 0.0]        # bottom centre, on a stand on the table
     pedestal: {size: [0.08, 0.08, 0.12]}
-    mass: 2.0                   # a weighted base: it stands firm on the table
+    fixed: true                 # clamped to its stand (the grasps do not lift it)
+    mass: 2.0
     friction: 1.0
     parts:
-      - {name: hard, shape: frustum, radius_bottom: 0.024, radius_top: 0.016, height: 0.16,
+      - {name: hard, shape: frustum, radius_bottom: 0.027, radius_top: 0.015, height: 0.16, aspect: 0.7,
          rgba: [0.2, 0.35, 0.8, 1.0]}
       - {name: soft, shape: frustum, axis: x, radius_bottom: 0.02, radius_top: 0.016,
-         height: 0.075, mass: 0.05, stiffness: 500, damping: 40, rgba: [0.95, 0.75, 0.2, 1.0]}
+         height: 0.075, mass: 0.05, stiffness: 400, damping: 40, rgba: [0.95, 0.75, 0.2, 1.0]}
 
 # Random initial pose, paper Appendix C (position [m]; quaternion components, normalised after
 # drawing). Poses the IK cannot reach, or too close to the scene, are drawn again.
@@ -117,8 +120,8 @@ interactions:
     standoff: [0.10, 0.14]
     preshape: [0.0, 0.785, 0.0, 0.0, 0.0]
     close:
-      thumb_flexion: [0.3, 0.6]
+      thumb_flexion: [0.3, 0.5]
       thumb_abduction: [0.5, 0.7]
-      index_flexion: [1.0, 1.25]
-      middle_flexion: [1.0, 1.25]
+      index_flexion: [0.95, 1.2]
+      middle_flexion: [0.95, 1.2]
       ring_little_flexion: [0.0, 0.0]

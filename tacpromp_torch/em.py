@@ -171,6 +171,40 @@ def initial_responsibilities(z: Tensor, mask: Tensor, n_components: int, seed: i
     return torch.nn.functional.one_hot(labels, n_components).to(z.dtype) * mask[..., None]
 
 
+def restarts(z: Tensor, mask: Tensor, n_components: int, n_init: int, seed: int,
+             features: Tensor | None = None) -> tuple[Tensor, Tensor, Tensor, int]:
+    """Starting points of EM for each of B fits: z (B, N, r) -> (z, mask, resp) repeated per
+    restart (B * n_restarts, ...) and n_restarts.
+
+    ``n_init`` restarts come from k-means++ on the weight coordinates. With ``features``
+    (B, N, f), e.g. the demos' standardised final states, ``n_init`` more come from k-means++ on
+    those: Euclidean k-means on the weights is drawn to the largest variance, which in grasping
+    demos is often a nuisance (random start poses, contact timing), while the final state tells
+    grasps apart. The likelihood alone then picks the winner, so the extra starts can only find a
+    better optimum of the same objective.
+    """
+    zz = z.repeat_interleave(n_init, 0)
+    mm = mask.repeat_interleave(n_init, 0)
+    resp = initial_responsibilities(zz, mm, n_components, seed)
+    if features is None:
+        return zz, mm, resp, n_init
+    ff = features.repeat_interleave(n_init, 0)
+    resp_f = initial_responsibilities(ff, mm, n_components, seed + 1)
+    b, n, r = z.shape
+    both = lambda a, c: torch.stack([a.view(b, n_init, *a.shape[1:]),  # noqa: E731
+                                     c.view(b, n_init, *c.shape[1:])], 1).flatten(0, 2)
+    return both(zz, zz), both(mm, mm), both(resp, resp_f), 2 * n_init
+
+
+def best_restart(loglik: Tensor) -> Tensor:
+    """Index of the best restart per fit, loglik (B, n): the first within 1e-9 (relative) of the
+    maximum, so restarts that reach the same optimum (up to a relabelling) do not compete on
+    rounding noise, and a sum in another order (another process count) picks the same one."""
+    top = loglik.max(-1, keepdim=True).values
+    near = loglik >= top - 1e-9 * (1 + top.abs())
+    return near.to(torch.int8).argmax(-1)
+
+
 def converged(mean_ll: Tensor, prev: Tensor, tol: float) -> Tensor:
     """The stopping rule of every EM here: relative change of the mean log-likelihood < tol."""
     return (mean_ll - prev).abs() < tol * (1 + mean_ll.abs())
@@ -180,12 +214,13 @@ def fit_gmm(z: Tensor, mask: Tensor | None, n_components: int, *, n_init: int = 
             max_iter: int = 100, tol: float = 1e-6, cov_model: str = "shrunk",
             reg: float = 1e-6, kappa: float = 4.0, seed: int = 0,
             callback: Callable[[int, Tensor], None] | None = None,
-            init_resp: Tensor | None = None) -> GMM:
+            init_resp: Tensor | None = None, init_features: Tensor | None = None) -> GMM:
     """Fit a mixture to each of the B point sets z (B, N, r) (demos with mask False left out).
 
-    ``n_init`` k-means++ restarts per fit run as one batch; the restart with the highest final
-    log-likelihood wins. ``init_resp`` (B, N, D) starts EM from given responsibilities instead.
-    Returns a GMM with batch B.
+    ``n_init`` k-means++ restarts per fit run as one batch; with ``init_features`` (B, N, f)
+    another ``n_init`` restarts are seeded by k-means++ on those features (see ``restarts``). The
+    restart with the highest final log-likelihood wins. ``init_resp`` (B, N, D) starts EM from
+    given responsibilities instead. Returns a GMM with batch B.
     """
     if cov_model not in COV_MODELS:
         raise ValueError(f"unknown covariance model {cov_model!r}; choose from {COV_MODELS}")
@@ -198,9 +233,7 @@ def fit_gmm(z: Tensor, mask: Tensor | None, n_components: int, *, n_init: int = 
                          f"({n_components})")
     maskf = mask.to(z.dtype)
     if init_resp is None:
-        zz = z.repeat_interleave(n_init, 0)
-        mm = maskf.repeat_interleave(n_init, 0)
-        resp = initial_responsibilities(zz, mm, n_components, seed)
+        zz, mm, resp, n_init = restarts(z, maskf, n_components, n_init, seed, init_features)
     else:
         zz, mm, resp, n_init = z, maskf, init_resp * maskf[..., None], 1
     nn_ = mm.sum(-1)
@@ -235,6 +268,6 @@ def fit_gmm(z: Tensor, mask: Tensor | None, n_components: int, *, n_init: int = 
     final = (loglik * mm).sum(-1) / nn_
     gmm.log_likelihood, gmm.history, gmm.n_iter = final, history, it
     if n_init > 1:
-        best = final.view(b, n_init).argmax(-1) + torch.arange(b, device=z.device) * n_init
+        best = best_restart(final.view(b, n_init)) + torch.arange(b, device=z.device) * n_init
         gmm = gmm.select(best)
     return gmm

@@ -14,7 +14,7 @@ from lightning.pytorch.strategies import DDPStrategy
 import torch
 from torch.utils.data import DataLoader, Dataset
 
-from .em import (GMM, converged, e_step, initial_responsibilities, m_step, reseed_empty,
+from .em import (GMM, best_restart, converged, e_step, m_step, reseed_empty, restarts,
                  sufficient_stats, EMPTY)
 from .mixture import TacProMPMixture, as_demo_list
 
@@ -83,14 +83,16 @@ class EMModule(L.LightningModule):
         model.to(dtype=torch.float64)
         _, normalised = model.preprocess(demos, fit=True)
         self.span = model.span(model.weights(normalised))
-        n_init = 1 if model.n_components == 1 else model.n_init
-        self.z = self.span.z[None].expand(n_init, -1, -1).contiguous()
         self.const = self.span.const
-        ones = torch.ones(self.z.shape[:2], dtype=self.z.dtype)
+        one = torch.ones(1, self.span.z.shape[0], dtype=self.span.z.dtype)
         if model.n_components == 1:
-            resp = ones[..., None]
-        else:
-            resp = initial_responsibilities(self.z, ones, model.n_components, model.seed)
+            n_init, resp = 1, one[..., None]
+        else:  # the same starting points as TacProMPMixture.fit
+            feats = model.init_features(normalised)
+            _, _, resp, n_init = restarts(self.span.z[None], one, model.n_components,
+                                          model.n_init, model.seed,
+                                          None if feats is None else feats[None])
+        self.z = self.span.z[None].expand(n_init, -1, -1).contiguous()
         gmm = self._m_step(*sufficient_stats(self.z, resp))
         self.register_buffer("em_log_weights", gmm.log_weights)
         self.register_buffer("em_means", gmm.means)
@@ -160,7 +162,7 @@ class EMModule(L.LightningModule):
         gmm = GMM(self.em_log_weights, self.em_means, self.em_covs)
         _, loglik = e_step(self.z, torch.ones(self.z.shape[:2], dtype=self.z.dtype), gmm)
         final = loglik.mean(-1)
-        best = int(final.argmax())
+        best = int(best_restart(final[None])[0])
         model = self.model
         model._store(self.span, gmm, index=best)
         model.history_ = list(self.history)

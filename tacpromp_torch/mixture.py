@@ -114,6 +114,9 @@ class TacProMPMixture(nn.Module):
         max_rank: at most this many directions of the weights' span are modelled (exact when the
             demos span fewer, e.g. any set of <= 257 demos); beyond it the leading directions are
             kept and the rest becomes isotropic variance, as in probabilistic PCA. None: no limit.
+        init: EM starting points: ``"both"`` (default) runs ``n_init`` k-means++ starts on the
+            weights and ``n_init`` on the demos' final states, and keeps the most likely fit;
+            ``"weights"`` only the former (see ``em.restarts``).
     """
 
     def __init__(self, n_components: int = 14, layout: Mapping[str, int] | None = None,
@@ -122,7 +125,7 @@ class TacProMPMixture(nn.Module):
                  reg: float = 1e-6, covariance: str = "shrunk", shrinkage: float = 4.0,
                  orientation: str | None = "auto", scale_groups: Sequence[str] = ("tactile",),
                  n_init: int = 5, max_iter: int = 200, tol: float = 1e-7, seed: int = 0,
-                 max_rank: int | None = 256):
+                 max_rank: int | None = 256, init: str = "both"):
         super().__init__()
         for name, value, low in (("n_components", n_components, 1), ("num_basis", num_basis, 1),
                                  ("num_steps", num_steps, 2), ("n_init", n_init, 1),
@@ -144,6 +147,9 @@ class TacProMPMixture(nn.Module):
         if max_rank is not None and (not isinstance(max_rank, int) or max_rank < 1):
             raise ValueError(f"max_rank must be None or an int >= 1, got {max_rank!r}")
         self.max_rank = max_rank
+        if init not in ("both", "weights"):
+            raise ValueError(f"init must be 'both' or 'weights', got {init!r}")
+        self.init = init
         for g in scale_groups:
             self.layout.channels(g)  # raises on an unknown group
         self.scale_groups = tuple(scale_groups)
@@ -181,7 +187,7 @@ class TacProMPMixture(nn.Module):
                    covariance=self.covariance, shrinkage=self.shrinkage,
                    orientation=self.orientation, scale_groups=list(self.scale_groups),
                    n_init=self.n_init, max_iter=self.max_iter, tol=self.tol, seed=self.seed,
-                   max_rank=self.max_rank)
+                   max_rank=self.max_rank, init=self.init)
         if type(self) is TacProMPMixture:
             cfg["n_components"] = self.n_components
         return cfg
@@ -252,7 +258,7 @@ class TacProMPMixture(nn.Module):
         span = self.span(self.weights(normalised))
         const = span.const
         cb = None if callback is None else (lambda it, ll: callback(it, float(ll[0]) + const))
-        gmm = self._fit_mixture(span.z[None], cb)
+        gmm = self._fit_mixture(span.z[None], cb, features=self.init_features(normalised)[None])
         self.history_ = [float(h[0]) + const for h in gmm.history]
         self.n_iter_ = gmm.n_iter
         self.log_likelihood_ = float(gmm.log_likelihood[0]) + const
@@ -272,7 +278,15 @@ class TacProMPMixture(nn.Module):
         const = -0.5 * (p - r) * math.log(2 * math.pi * sigma2) - 0.5 * resid / sigma2
         return WeightSpan(mu0, factor, z, sigma2, const)
 
-    def _fit_mixture(self, z: Tensor, callback=None, mask: Tensor | None = None) -> GMM:
+    def init_features(self, normalised: Tensor) -> Tensor | None:
+        """Standardised final states (N, D) of normalised demos, seeding half the EM starts."""
+        if self.init != "both":
+            return None
+        final = normalised[:, -1, :]
+        return (final - final.mean(0)) / final.std(0).clamp_min(1e-9)
+
+    def _fit_mixture(self, z: Tensor, callback=None, mask: Tensor | None = None,
+                     features: Tensor | None = None) -> GMM:
         if self.n_components == 1:   # closed form: the single Gaussian of section II-C
             if mask is None:
                 mask = torch.ones(z.shape[:2], dtype=z.dtype, device=z.device)
@@ -288,7 +302,8 @@ class TacProMPMixture(nn.Module):
             return gmm
         return fit_gmm(z, mask, self.n_components, n_init=self.n_init, max_iter=self.max_iter,
                        tol=self.tol, cov_model=self.covariance, reg=self.reg,
-                       kappa=self.shrinkage, seed=self.seed, callback=callback)
+                       kappa=self.shrinkage, seed=self.seed, callback=callback,
+                       init_features=features)
 
     def _store(self, span: WeightSpan, gmm: GMM, index: int) -> None:
         factor = span.factor

@@ -53,6 +53,8 @@ def loocv(demos, n_components: Iterable[int], layout: Mapping[str, int] | None =
     mu0, factor = span.mu0, span.factor
     z = span.z[None].expand(n, -1, -1).contiguous()                      # (F, N, r)
     mask = ~torch.eye(n, dtype=torch.bool, device=z.device)                # fold f leaves out f
+    feats = template.init_features(normalised)
+    feats = None if feats is None else feats[None].expand(n, -1, -1).contiguous()
     template.factor = factor
     template.sigma2 = torch.tensor(span.sigma2, dtype=z.dtype, device=z.device)
     target = raw[:, at, template.layout.channels(condition_on)]            # (F, c)
@@ -73,13 +75,13 @@ def loocv(demos, n_components: Iterable[int], layout: Mapping[str, int] | None =
             raise ValueError(f"{k} components cannot be fit on {n - 1} demos per fold")
         template.n_components = k
         if warm_start and k > 1:
-            full = template._fit_mixture(z[:1])
+            full = template._fit_mixture(z[:1], features=None if feats is None else feats[:1])
             resp, _ = e_step(z[:1], torch.ones_like(mask[:1], dtype=z.dtype), full)
             gmm = fit_gmm(z, mask, k, init_resp=resp.expand(n, -1, -1), max_iter=template.max_iter,
                           tol=template.tol, cov_model=template.covariance, reg=template.reg,
                           kappa=template.shrinkage)
         else:
-            gmm = template._fit_mixture(z, mask=mask)
+            gmm = template._fit_mixture(z, mask=mask, features=feats)
         means = mu0 + gmm.means @ factor.T                                 # (F, k, P)
         c_hut = gmm.covs @ hu.T                                            # (F, k, r, m)
         hsh = hu @ c_hut + template.sigma2 * (obs.gram() - hu @ hu.T)

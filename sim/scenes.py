@@ -65,8 +65,11 @@ def part_shapes(p, part) -> tuple[int, int]:
         for ax, key in ((0, "flat_x"), (1, "flat_y")):   # a D-shaped section: cut flat at
             f = _cfg_get(part, key)                 # f x the ring radius (f < 0: the -x/-y side)
             if f is not None:
+                f = float(f)
                 v = [[*u[:ax], max(u[ax], f * r) if f < 0 else min(u[ax], f * r), *u[ax + 1:]]
                      for u, r in zip(v, [rb] * n + [rt] * n + [rb, rt])]
+        lean = float(_cfg_get(part, "lean_x", 0.0))   # a leaning body: its top end shifted
+        v = [[a + lean * (c > 0), b, c] for a, b, c in v]   # this much along x [m]
         aspect = float(_cfg_get(part, "aspect", 1.0))   # elliptic section: y radius = aspect x r
         v = [[a, b * aspect, c] for a, b, c in v]
         if _horizontal(part):

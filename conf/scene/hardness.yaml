@@ -22,6 +22,10 @@ table:
 # around it, changes the finger closure and the contact directions) carrying a soft tapered arm
 # on top, lying along the object's +x axis (its section flattened too: aspect = y/x radius;
 # for a horizontal part y/z).
+# Like the real toy, the hard body is irregular, not rotationally symmetric: its section is
+# D-shaped, cut flat on the +x side at flat_x x the radius, and it leans towards +x (its top
+# lean_x [m] off the axis). The left and right grasps, 180 deg apart about the vertical axis,
+# thus press on differently shaped and inclined surfaces and feel different (issue 3).
 objects:
   - name: toy
     position: [0.5, 0.0]        # bottom centre, on a stand on the table
@@ -31,7 +35,7 @@ objects:
     friction: 1.0
     parts:
       - {name: hard, shape: frustum, radius_bottom: 0.027, radius_top: 0.015, height: 0.16, aspect: 0.7,
-         rgba: [0.2, 0.35, 0.8, 1.0]}
+         flat_x: 0.15, lean_x: 0.01, rgba: [0.2, 0.35, 0.8, 1.0]}
       - {name: soft, shape: frustum, axis: x, radius_bottom: 0.02, radius_top: 0.016,
          height: 0.075, mass: 0.05, stiffness: 400, damping: 40, rgba: [0.95, 0.75, 0.2, 1.0]}
 

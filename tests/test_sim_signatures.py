@@ -1,0 +1,81 @@
+"""The hardness scene's three interactions leave different tactile signatures (issue 3).
+
+The real toy is irregular: its left and right grasps touch different surfaces. In the
+simulation the hard body is therefore not rotationally symmetric (conf/scene/hardness.yaml:
+``flat_x``, ``lean_x``), so the left and right grasps, which are 180 deg apart about the
+vertical axis, must be told apart from the final fingertip forces alone, while the forces still
+vary within an interaction with where the grasp lands.
+"""
+import numpy as np
+import pytest
+import torch
+
+pytest.importorskip("pybullet")
+pytest.importorskip("pytorch_kinematics")
+from omegaconf import OmegaConf
+
+from sim.demonstrator import demonstrate
+from sim.scenes import World
+
+SCENE = "conf/scene/hardness.yaml"
+PER_INTERACTION = 4
+
+
+def _demos(world, label, n):
+    out, seed = [], 1000 * label
+    while len(out) < n:
+        demo, failure, _ = demonstrate(world, label, seed, "zero")
+        seed += 1
+        if demo is not None:
+            out.append(demo)
+        assert seed < 1000 * label + 3 * n + 5, f"interaction {label} fails too often: {failure}"
+    return out
+
+
+@pytest.fixture(scope="module")
+def finals():
+    """(final tactile states (N, 15) [mN], labels (N,))."""
+    torch.set_num_threads(1)
+    world = World.build(OmegaConf.load(SCENE))
+    try:
+        demos = [d for label in range(3) for d in _demos(world, label, PER_INTERACTION)]
+    finally:
+        world.close()
+    return (np.array([d.arrays["tactile"][-1] for d in demos]),
+            np.array([d.label for d in demos]))
+
+
+def _loo_nearest_centroid(X, y) -> float:
+    Z = (X - X.mean(0)) / (X.std(0) + 1e-9)       # every channel standardised
+    classes = np.unique(y)
+    hits = 0
+    for i in range(len(y)):
+        rest = np.arange(len(y)) != i
+        cents = np.array([Z[rest & (y == c)].mean(0) for c in classes])
+        hits += classes[np.argmin(((cents - Z[i]) ** 2).sum(1))] == y[i]
+    return hits / len(y)
+
+
+def test_three_interactions_are_separable_by_touch(finals):
+    X, y = finals
+    acc = _loo_nearest_centroid(X, y)
+    print("LOO nearest-centroid accuracy, three interactions:", acc)
+    assert acc >= 0.9
+
+
+def test_left_and_right_grasps_feel_different(finals):
+    X, y = finals
+    m = y < 2
+    acc = _loo_nearest_centroid(X[m], y[m])
+    print("LOO nearest-centroid accuracy, left_hard vs right_hard:", acc)
+    assert acc >= 0.9
+
+
+def test_forces_still_vary_within_an_interaction(finals):
+    X, y = finals
+    F = np.linalg.norm(X.reshape(len(X), 5, 3), axis=2) / 1000.0       # N per fingertip
+    for label in (0, 1):
+        assert F[y == label].std(0).max() > 0.3, F[y == label]
+    hard = F[y < 2].mean()
+    soft = F[y == 2][:, :3].mean()
+    assert hard > 1.5 * soft, (hard, soft)

@@ -105,7 +105,8 @@ def rollout(world: World, arm_q: np.ndarray, hand: np.ndarray, sensors: TactileS
         out["arm_pose"].append(np.concatenate([fp[:3], xyzw_to_wxyz(fp[3:])]))
         out["object_pose"].append(world.object_poses())
     arrays = {k: np.array(v) for k, v in out.items()}
-    arrays["arm_pose"][:, 3:] = continuous_quats(arrays["arm_pose"][:, 3:])
+    q = arrays["arm_pose"][:, 3:]
+    arrays["arm_pose"][:, 3:] = continuous_quats(q / np.linalg.norm(q, axis=1, keepdims=True))
     arrays["time"] = np.arange(T) * rec_dt
     return arrays
 

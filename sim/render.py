@@ -114,12 +114,23 @@ def interaction_camera(world: World, inter, distance: float = 0.36) -> dict:
     point, R_obj = world.part_frame(inter["object"], inter["part"])
     back = R_obj @ np.asarray(inter["palm_x"], dtype=float)        # towards the arm
     side = np.cross(back, [0.0, 0.0, 1.0])
-    if np.linalg.norm(side) < 1e-6:                                  # top grasp: from the front
-        side = np.array([-1.0, -0.6, 0.0])
-    if side[0] > 0:                                                  # prefer the robot's side
-        side = -side
-    d = side / np.linalg.norm(side) - 0.35 * back + np.array([0.0, 0.0, 0.55])
-    return {"target": point, "eye": point + distance * d / np.linalg.norm(d)}
+    if np.linalg.norm(side) < 1e-6:            # top grasp: from across the part's axis
+        side = np.cross(R_obj @ np.asarray(inter["palm_z"], dtype=float), [0.0, 0.0, 1.0])
+        side = side - 0.4 * np.array([1.0, 0.0, 0.0])
+    others = [o.base_position for name, o in world.objects.items() if name != inter["object"]]
+
+    def eye(s):
+        d = s / np.linalg.norm(s) - 0.35 * back + np.array([0.0, 0.0, 0.55])
+        return point + distance * d / np.linalg.norm(d)
+
+    def clearance(e):       # how far the eye's line of sight stays from the other objects
+        return min([np.linalg.norm((e - o)[:2]) for o in others] + [1.0])
+
+    candidates = [eye(side), eye(-side)]
+    if abs(back[2]) < 0.5:  # side grasps: prefer the camera on the robot's side of the hand
+        candidates.sort(key=lambda e: e[0])
+        return {"target": point, "eye": candidates[0]}
+    return {"target": point, "eye": max(candidates, key=clearance)}
 
 
 def interaction_pictures(scene_cfg, dataset, out_dir, size=(320, 240)) -> list[Path]:

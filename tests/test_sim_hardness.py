@@ -70,8 +70,11 @@ def test_fk_of_recorded_joints_matches_recorded_pose(demos):
         fk = forward_kinematics(torch.as_tensor(d.arrays["arm_joints"])).numpy()
         rec = d.arrays["arm_pose"]
         assert np.abs(fk[:, :3] - rec[:, :3]).max() < 1e-3          # < 1 mm
-        dot = np.abs((fk[:, 3:] * rec[:, 3:]).sum(1)).clip(max=1.0)
-        assert (2 * np.arccos(dot)).max() < 1e-3                   # < 1e-3 rad
+        assert np.allclose(np.linalg.norm(rec[:, 3:], axis=1), 1.0, atol=1e-12)
+        # rotation angle between the two, robust near zero: 2 asin(|vector part of q_fk^-1 q|)
+        w1, v1, w2, v2 = fk[:, 3], fk[:, 4:], rec[:, 3], rec[:, 4:]
+        vec = w1[:, None] * v2 - w2[:, None] * v1 - np.cross(v1, v2)
+        assert (2 * np.arcsin(np.linalg.norm(vec, axis=1).clip(max=1.0))).max() < 1e-3
 
 
 def test_ring_and_little_read_zero_in_the_three_finger_grasp(demos):
@@ -139,3 +142,13 @@ def test_unreachable_pose_is_a_failure_or_a_value_error(world, demos):
     assert not r.grasped and r.failure.startswith("unreachable pose at step")
     with pytest.raises(ValueError, match="unreachable"):
         execute(world.scene_cfg, arm, hand, world=world, strict=True)
+
+
+@pytest.mark.slow
+def test_inverse_dynamics_controller_tracks_a_demo(world, demos):
+    d = demos[0]
+    r = execute(world.scene_cfg, d.arrays["arm_joints"], d.arrays["hand"], arm_kind="joints",
+                sensor_noise="zero", controller="inverse_dynamics", world=world)
+    err = np.abs(r.arm_pose[:, :3] - d.arrays["arm_pose"][:, :3]).max()
+    print(f"inverse dynamics: max flange position error {err * 1000:.1f} mm, {r.failure}")
+    assert err < 0.02

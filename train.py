@@ -290,7 +290,8 @@ def train(cfg: DictConfig, log=print) -> dict:
         if cfg.data.arm == "joints":
             model_kw["orientation"] = None
         lo = loocv(demos, range(1, top + 1), dict(cfg.model.layout), dict(cfg.model.noise),
-                   progress=bool(cfg.trainer.progress_bar), **model_kw)
+                   progress=bool(cfg.trainer.progress_bar), method=cfg.eval.loocv.method,
+                   **model_kw)
         scores = lo.summary()
     timings["loocv_s"] = time.perf_counter() - t0
     if n_cfg == "auto":

@@ -438,3 +438,13 @@ def test_grasps_180_degrees_apart_keep_one_sign_each():
     # new demos follow the nearest reference
     new, _ = make_sign_consistent(-q[7:8], ref)
     assert float(new[0, -1] @ ref[7]) > 0
+
+
+def test_loocv_update_is_close_to_refitting_every_fold(multimodal):
+    from tacpromp_torch.selection import loocv
+    train = multimodal[0][::2]
+    kw = dict(num_basis=15, num_steps=50)
+    upd = loocv(train, [1, 3], method="update", **kw).summary()
+    ref = loocv(train, [1, 3], method="refit", **kw).summary()
+    assert upd[1][0] == pytest.approx(ref[1][0], rel=1e-9)        # exact for one component
+    assert upd[3][0] == pytest.approx(ref[3][0], rel=0.05)

@@ -33,7 +33,8 @@ PAPER = {  # Tables I and II of the paper: mean, 2 sigma
                                   "tactile_N": [1.295, 0.784]}},
 }
 MEASURES = ("arm_position_cm", "arm_orientation", "arm_orientation_geodesic_rad", "hand_rad",
-            "tactile_N")
+            "tactile_N", "arm_position_cm_traj", "arm_orientation_traj",
+            "arm_orientation_geodesic_rad_traj", "hand_rad_traj")
 
 
 class ConfigError(ValueError):
@@ -140,18 +141,27 @@ def component_interactions(model: TacProMPMixture, demos, labels: torch.Tensor) 
 
 
 def _robot_errors(arm_kind: str, want: torch.Tensor, got: torch.Tensor, layout) -> dict:
-    """Eq. (12) between a test demo (T, D) and predicted trajectories (T, D), raw units."""
+    """Eq. (12) between a test demo (T, D) and the executed or predicted trajectories (T, D).
+
+    Eq. (12) sums over t..t', the same limits as eq. (11), where they are the selected
+    (conditioned) points: here the final step. Those are the plain keys; the ``*_traj`` keys are
+    the same measures over the whole trajectory, whose first part (the transit from a random
+    initial pose that touch says nothing about) weighs on both methods alike.
+    """
     from tacpromp_torch.metrics import orientation_error, rmse
     hand, arm = layout.slices["hand"], layout.slices["arm"]
-    out = {"hand_rad": float(rmse(want[:, hand], got[:, hand]))}
-    if arm_kind == "pose":
-        out["arm_position_cm"] = 100 * float(rmse(want[:, arm][:, :3], got[:, arm][:, :3]))
-        e = orientation_error(want[:, arm][:, 3:7], got[:, arm][:, 3:7])
-        out["arm_orientation"] = float((e ** 2).mean().sqrt())
-        g = orientation_error(want[:, arm][:, 3:7], got[:, arm][:, 3:7], "geodesic")
-        out["arm_orientation_geodesic_rad"] = float((g ** 2).mean().sqrt())
-    else:
-        out["arm_joints_rad"] = float(rmse(want[:, arm], got[:, arm]))
+    out = {}
+    for suffix, steps in (("", slice(-1, None)), ("_traj", slice(None))):
+        w, g = want[steps], got[steps]
+        out["hand_rad" + suffix] = float(rmse(w[:, hand], g[:, hand]))
+        if arm_kind == "pose":
+            out["arm_position_cm" + suffix] = 100 * float(rmse(w[:, arm][:, :3], g[:, arm][:, :3]))
+            e = orientation_error(w[:, arm][:, 3:7], g[:, arm][:, 3:7])
+            out["arm_orientation" + suffix] = float((e ** 2).mean().sqrt())
+            e = orientation_error(w[:, arm][:, 3:7], g[:, arm][:, 3:7], "geodesic")
+            out["arm_orientation_geodesic_rad" + suffix] = float((e ** 2).mean().sqrt())
+        else:
+            out["arm_joints_rad" + suffix] = float(rmse(w[:, arm], g[:, arm]))
     return out
 
 
@@ -239,7 +249,8 @@ def results_markdown(results: dict) -> str:
              f"Components: {results['n_components']} (chosen: {results['n_components_rule']}); "
              f"interaction recognition: {results['recognition_rate']}", "",
              f"Robot trajectories {results['scored']}; mean +- 2 sigma over the successful test "
-             "demos, failures counted apart.", "",
+             "demos, failures counted apart. Eq. (12) at the conditioned (final) step; `_traj`: "
+             "over the whole trajectory (the paper's numbers stand beside the first).", "",
              "| measure | ProMPs (this run) | TacProMPs (this run) | ProMPs (paper) | TacProMPs (paper) |",
              "|---|---|---|---|---|"]
 

@@ -56,7 +56,11 @@ def infer(cfg: DictConfig, log=print) -> dict:
         res = execute(cfg.scene, out["mean"][:, arm], out["mean"][:, hand], arm_kind=arm_kind,
                       sensor_noise=cfg.data.sensor_noise, seed=int(ds.demos[i].seed),
                       controller=cfg.eval.controller)
+        arrays = ds.demos[i].arrays
         truth = model.preprocess([demos[i]])[0][0]
+        if "hand_measured" in arrays:  # compare robot states with robot states
+            truth = model.preprocess(ds.trajectories(
+                dict(model.layout.sizes), {**sources, "hand": "hand_measured"})[i:i + 1])[0][0]
         errors = _train.score_execution(arm_kind, truth, s_star, res, model.layout)
         errors["grasped"] = bool(res.grasped)
         if len(res.arm_joints):

@@ -208,6 +208,14 @@ def evaluate(cfg, models: dict, train_demos, train_labels, test_ds, test_demos, 
     mapping = component_interactions(models["tacpromp"], train_demos, train_labels)
     table, per_demo = {}, []
     truth = models["tacpromp"].preprocess(test_demos)[0]          # (n, T, D) raw, resampled
+    # An executed motion is compared with the robot states the test demo reached: where the demo
+    # records measured hand angles besides the hand commands the model learns, those.
+    measured = truth
+    if cfg.eval.execute and all("hand_measured" in d.arrays for d in test_ds.demos):
+        sources = {"arm": "arm_pose" if cfg.data.arm == "pose" else "arm_joints",
+                   "hand": "hand_measured"}
+        measured = models["tacpromp"].preprocess(
+            test_ds.trajectories(dict(layout.sizes), sources))[0]
     for name, model in models.items():
         rows, failures, recognised = [], [], []
         for i, demo in enumerate(test_demos):
@@ -228,7 +236,7 @@ def evaluate(cfg, models: dict, train_demos, train_labels, test_ds, test_demos, 
                               post.mean[:, hand].detach().cpu().numpy(), arm_kind=cfg.data.arm,
                               sensor_noise=cfg.data.sensor_noise,
                               seed=int(test_ds.demos[i].seed), controller=cfg.eval.controller)
-                row.update(score_execution(cfg.data.arm, truth[i], s_star, res, layout))
+                row.update(score_execution(cfg.data.arm, measured[i], s_star, res, layout))
                 (failures if row["failure"] else rows).append(row)
             per_demo.append(row)
             log(f"  {name:9s} test demo {i}: interaction {row['label']} -> component "

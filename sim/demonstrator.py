@@ -165,6 +165,7 @@ def _nominal_pre_grasp_joints(world: World, label: int) -> np.ndarray:
         # among IK solutions from many starts, the collision-free one nearest the rest posture
         rng = np.random.default_rng(label)
         r = world.robot
+        r.reset(ARM_HOME, np.zeros(5))      # the same hand for the collision checks, always
         starts = [ARM_HOME] + [ARM_HOME + rng.normal(size=7) * 0.6 for _ in range(15)] + \
             [rng.uniform(r.arm_lower, r.arm_upper) for _ in range(24)]
         best, best_cost = ARM_HOME, np.inf

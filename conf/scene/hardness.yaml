@@ -12,7 +12,7 @@ physics:
 hand:
   max_torque: 0.3               # [Nm] per finger joint motor (the force limit of the position control)
   thumb_factor: 1.5             # the thumb's motors are this much stronger
-  pad_friction: 1.0
+  pad_friction: 0.5             # lower friction: the final grasp state depends less on its history
 
 table:
   centre: [0.55, 0.0]
@@ -37,7 +37,7 @@ objects:
       - {name: hard, shape: frustum, radius_bottom: 0.027, radius_top: 0.015, height: 0.16, aspect: 0.7,
          flat_x: 0.15, lean_x: 0.01, rgba: [0.2, 0.35, 0.8, 1.0]}
       - {name: soft, shape: frustum, axis: x, radius_bottom: 0.02, radius_top: 0.016,
-         height: 0.075, mass: 0.05, stiffness: 400, damping: 40, rgba: [0.95, 0.75, 0.2, 1.0]}
+         height: 0.075, mass: 0.05, stiffness: 300, damping: 40, rgba: [0.95, 0.75, 0.2, 1.0]}
 
 # Random initial pose, paper Appendix C (position [m]; quaternion components, normalised after
 # drawing). Poses the IK cannot reach, or too close to the scene, are drawn again.
@@ -126,6 +126,6 @@ interactions:
     close:
       thumb_flexion: [0.3, 0.5]
       thumb_abduction: [0.5, 0.7]
-      index_flexion: [0.95, 1.2]
-      middle_flexion: [0.95, 1.2]
+      index_flexion: [0.9, 1.15]
+      middle_flexion: [0.9, 1.15]
       ring_little_flexion: [0.0, 0.0]

@@ -12,7 +12,7 @@ physics:
 hand:
   max_torque: 0.3               # [Nm] per finger joint motor (the force limit of the position control)
   thumb_factor: 1.5             # the thumb's motors are this much stronger
-  pad_friction: 1.0
+  pad_friction: 0.5             # lower friction: the final grasp state depends less on its history
 
 table:
   centre: [0.55, 0.0]

@@ -391,10 +391,13 @@ def make_figures(cfg, models, demos, lo, n_components, run_dir: Path, loggers) -
                 writer.add_scalar("loocv/rmse_std", s, n)
         arm0 = models["tacpromp"].layout.slices["arm"].start
         if 1 in lo.predictions and n_components in lo.predictions:
-            figs["loocv_predictions_arm_x"] = plotting.loocv_predictions(
+            # Fig. 6 on the position coordinate where the grasps differ most
+            axis = int(lo.ground_truth[:, -1, arm0:arm0 + 3].var(0).argmax())
+            name = "xyz"[axis]
+            figs["loocv_predictions_arm"] = plotting.loocv_predictions(
                 lo.ground_truth, {"single Gaussian (ProMPs)": lo.predictions[1],
                                   f"mixture of {n_components} (TacProMPs)":
-                                  lo.predictions[n_components]}, arm0, "arm x [m]")
+                                  lo.predictions[n_components]}, arm0 + axis, f"arm {name} [m]")
     model = models["tacpromp"]
     raw = model.preprocess(demos)[0]
     target = raw[0, -1, model.layout.slices["tactile"]]

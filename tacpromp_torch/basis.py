@@ -42,6 +42,8 @@ def resample(demos: Sequence[Tensor] | Tensor, num_steps: int) -> Tensor:
     """Map each demo (T_i, D) to phase [0, 1] and resample it linearly to ``num_steps``: (N, T, D)."""
     if isinstance(demos, Tensor) and demos.ndim == 3 and demos.shape[1] == num_steps:
         return demos
+    if all(d.shape[0] == num_steps for d in demos):
+        return torch.stack(list(demos))
     out = []
     for demo in demos:
         t_i = demo.shape[0]

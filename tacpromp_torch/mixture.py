@@ -36,6 +36,11 @@ def as_demo_list(demos, num_channels: int) -> list[Tensor]:
         if demos.ndim != 3:
             raise ValueError(f"demonstrations must be (N, T, {num_channels}), got shape "
                              f"{tuple(demos.shape)}")
+        if demos.shape[0] == 0:
+            raise ValueError("no demonstrations given")
+        if demos.is_floating_point() and demos.shape[2] == num_channels and \
+                demos.shape[1] >= 2 and bool(torch.isfinite(demos).all()):
+            return list(demos)        # one check for the whole batch
         demos = list(demos)
     elif isinstance(demos, (list, tuple)):
         demos = [torch.as_tensor(d) for d in demos]

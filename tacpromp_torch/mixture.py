@@ -73,11 +73,22 @@ def weight_span(centred: Tensor, max_rank: int | None = None) -> tuple[Tensor, T
     With ``max_rank`` below the rank only the leading directions are kept, as in probabilistic
     PCA; the discarded variance is spread over the other P - r directions.
     """
+    n, p = centred.shape
+    if max_rank is not None and 2 * (max_rank + 16) < min(n, p):
+        # many demos: a randomised SVD of the leading directions (seeded: deterministic), the
+        # discarded variance from the Frobenius norm, never a full SVD of (N, P)
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(0)
+            _, s, v = torch.svd_lowrank(centred, q=max_rank + 16, niter=4)
+        s, vh = s[:max_rank], v[:, :max_rank].T
+        r = rank = int((s > s.max() * 1e-12).sum())
+        s, vh = s[:r], vh[:r]
+        extra = ((centred ** 2).sum() - (s ** 2).sum()).clamp_min(0) / (n * max(p - r, 1))
+        return vh.T.contiguous(), extra
     _, s, vh = torch.linalg.svd(centred, full_matrices=False)
     tol = s.max().clamp_min(1e-300) * max(centred.shape) * torch.finfo(centred.dtype).eps
     rank = int((s > tol).sum())
     r = rank if max_rank is None else min(rank, max_rank)
-    n, p = centred.shape
     extra = (s[r:rank] ** 2).sum() / (n * max(p - r, 1))
     if r == 0:  # every demo identical: keep one direction so shapes stay valid
         u = torch.zeros(p, 1, dtype=centred.dtype, device=centred.device)

@@ -79,3 +79,38 @@ def test_forces_still_vary_within_an_interaction(finals):
     hard = F[y < 2].mean()
     soft = F[y == 2][:, :3].mean()
     assert hard > 1.5 * soft, (hard, soft)
+
+
+# ---- multi_object: eight grasps of four objects of different shape, size and compliance ------
+MULTI_SCENE = "conf/scene/multi_object.yaml"
+MULTI_PER_INTERACTION = 6
+
+
+@pytest.fixture(scope="module")
+def multi_finals():
+    """multi_object: (final tactile states (N, 15) [mN], labels (N,)), zero sensor noise."""
+    torch.set_num_threads(1)
+    world = World.build(OmegaConf.load(MULTI_SCENE))
+    try:
+        demos = [d for label in range(8) for d in _demos(world, label, MULTI_PER_INTERACTION)]
+    finally:
+        world.close()
+    return (np.array([d.arrays["tactile"][-1] for d in demos]),
+            np.array([d.label for d in demos]))
+
+
+@pytest.mark.slow
+def test_multi_object_grasps_are_separable_by_touch(multi_finals):
+    from sklearn.discriminant_analysis import LinearDiscriminantAnalysis
+    from sklearn.model_selection import LeaveOneOut, cross_val_score
+    X, y = multi_finals
+    nc = _loo_nearest_centroid(X, y)
+    lda = cross_val_score(LinearDiscriminantAnalysis(solver="lsqr", shrinkage="auto"), X, y,
+                          cv=LeaveOneOut()).mean()
+    print("LOO accuracy, eight multi_object grasps: nearest centroid", nc, "LDA", lda)
+    assert lda >= 0.85 and nc >= 0.75
+    F = np.linalg.norm(X.reshape(len(X), 5, 3), axis=2) / 1000.0       # N per fingertip
+    three = np.isin(y, [1, 3, 5, 7])
+    assert (F[three][:, 3:] < 0.05).all(), F[three]
+    assert (F[~three] > 0.15).all(), F[~three]
+    assert F.max() < 40.0, F.max()      # no contact spikes (penetration)

@@ -20,24 +20,29 @@ table:
 
 # Every object stands on a stand (the Panda's wrist keeps clear of the table in side grasps).
 objects:
-  - name: bottle              # tall bottle: body and a neck
+  # Sizes differ as real objects do (a thick bottle, a wide carton, a thin bar): the fingers
+  # close to different angles and touch with different parts of the fingertip; the carton is
+  # squeezable and the mug's grip rubber (soft parts read lower, as in the hardness scene).
+  - name: bottle              # a thick bottle: body and a neck
     position: [0.45, 0.25]
     pedestal: {size: [0.08, 0.08, 0.12]}
     mass: 1.5
     friction: 1.0
     parts:
-      - {name: body, shape: frustum, radius_bottom: 0.023, radius_top: 0.02, height: 0.13,
+      - {name: body, shape: frustum, radius_bottom: 0.031, radius_top: 0.028, height: 0.13,
          rgba: [0.15, 0.6, 0.3, 1.0]}
       - {name: neck, shape: frustum, radius_bottom: 0.014, radius_top: 0.01, height: 0.04,
          rgba: [0.9, 0.9, 0.9, 1.0]}
-  - name: carton              # a carton with chamfered edges (an octagonal prism)
+  - name: carton              # a wide squeezable carton with chamfered edges (an octagonal prism,
+                              # 1.5x as deep across the fingers), on a rigid bottom plate
     position: [0.65, 0.05]
     pedestal: {size: [0.08, 0.08, 0.12]}
     mass: 2.0
     friction: 1.0
     parts:
+      - {name: base, shape: box, size: [0.042, 0.064, 0.006], mass: 0.1, rgba: [0.9, 0.5, 0.1, 1.0]}
       - {name: box, shape: frustum, sides: 8, radius_bottom: 0.022, radius_top: 0.022, height: 0.13,
-         rgba: [0.9, 0.5, 0.1, 1.0]}
+         aspect: 1.5, stiffness: 800, damping: 40, rgba: [0.9, 0.5, 0.1, 1.0]}
   - name: mug                 # a mug with a horizontal rubber grip on top, turned to the robot
     position: [0.45, -0.15]
     yaw_deg: 180
@@ -47,15 +52,15 @@ objects:
     parts:
       - {name: cup, shape: cylinder, radius: 0.021, height: 0.12, rgba: [0.8, 0.2, 0.2, 1.0]}
       - {name: grip, shape: frustum, axis: x, radius_bottom: 0.019, radius_top: 0.017,
-         height: 0.075, mass: 0.05, stiffness: 3000, damping: 80, rgba: [0.2, 0.2, 0.2, 1.0]}
-  - name: bar                 # a heavy hexagonal bar lying across a narrow stand
+         height: 0.075, mass: 0.05, stiffness: 1500, damping: 50, rgba: [0.2, 0.2, 0.2, 1.0]}
+  - name: bar                 # a heavy, thin and long hexagonal bar lying across a narrow stand
     position: [0.6, -0.35]
     pedestal: {size: [0.03, 0.06, 0.06]}
     mass: 3.0
     friction: 1.0
     parts:
-      - {name: bar, shape: frustum, axis: x, sides: 6, radius_bottom: 0.021, radius_top: 0.021,
-         height: 0.2, rgba: [0.55, 0.35, 0.75, 1.0]}
+      - {name: bar, shape: frustum, axis: x, sides: 6, radius_bottom: 0.014, radius_top: 0.014,
+         height: 0.24, rgba: [0.55, 0.35, 0.75, 1.0]}
 
 # Random initial pose, paper Appendix C (position [m]; quaternion components, normalised after
 # drawing). Poses the IK cannot reach, or too close to the scene, are drawn again.
@@ -96,7 +101,7 @@ interactions:
     part: body
     palm_x: [-1.0, 0.0, 0.0]
     palm_z: [0.0, 0.0, 1.0]
-    grasp_centre: [-0.036, 0.07, 0.0]
+    grasp_centre: [-0.044, 0.07, 0.0]     # the thick body stands farther from the palm
     along: [-0.01, 0.01]
     shift: [-0.004, 0.004]
     depth: [-0.003, 0.003]
@@ -115,7 +120,7 @@ interactions:
     part: body
     palm_x: [0.0, 1.0, 0.0]
     palm_z: [0.0, 0.0, -1.0]
-    grasp_centre: [-0.036, 0.07, 0.025]
+    grasp_centre: [-0.044, 0.07, 0.025]
     along: [0.022, 0.03]
     shift: [-0.004, 0.004]
     depth: [-0.003, 0.003]
@@ -145,20 +150,20 @@ interactions:
     preshape: [0.0, 0.785, 0.0, 0.0, 0.0]
     close:
       thumb_flexion: [0.6, 0.8]
-      thumb_abduction: [0.5, 0.7]
+      thumb_abduction: [0.8, 1.0]       # the thumb opposed more, around the wide face
       index_flexion: [1.2, 1.5]
       middle_flexion: [1.2, 1.5]
       ring_little_flexion: [1.2, 1.5]
   - name: carton_front_3
     object: carton
     part: box
-    palm_x: [-1.0, 0.0, 0.0]
+    palm_x: [-0.924, 0.383, 0.0]   # from the front-right, onto a chamfer (22.5 deg)
     palm_z: [0.0, 0.0, -1.0]
     grasp_centre: [-0.036, 0.07, 0.025]
     along: [0.022, 0.03]
     shift: [-0.004, 0.004]
     depth: [-0.003, 0.003]
-    yaw: 10
+    yaw: 6
     tilt: 5
     standoff: [0.10, 0.14]
     preshape: [0.0, 0.785, 0.0, 0.0, 0.0]
@@ -184,7 +189,7 @@ interactions:
     preshape: [0.0, 0.785, 0.0, 0.0, 0.0]
     close:
       thumb_flexion: [0.6, 0.8]
-      thumb_abduction: [0.5, 0.7]
+      thumb_abduction: [0.65, 0.78]     # the thumb opposed more on the narrow cup
       index_flexion: [1.2, 1.5]
       middle_flexion: [1.2, 1.5]
       ring_little_flexion: [1.2, 1.5]
@@ -204,8 +209,8 @@ interactions:
     close:
       thumb_flexion: [0.3, 0.6]
       thumb_abduction: [0.5, 0.7]
-      index_flexion: [1.0, 1.3]
-      middle_flexion: [1.0, 1.3]
+      index_flexion: [0.9, 1.1]         # a light squeeze of the rubber grip
+      middle_flexion: [0.9, 1.1]
       ring_little_flexion: [0.0, 0.0]
   # bar: from the top, five fingers on its far half or three fingers at its near end
   - name: bar_top_5
@@ -213,8 +218,8 @@ interactions:
     part: bar
     palm_x: [0.0, 0.0, 1.0]
     palm_z: [-1.0, 0.0, 0.0]
-    grasp_centre: [-0.036, 0.07, 0.0]
-    along: [0.05, 0.06]
+    grasp_centre: [-0.032, 0.07, 0.0]     # the thin bar lies closer to the palm
+    along: [0.062, 0.07]              # on the longer bar, clear of its stand
     shift: [-0.004, 0.004]
     depth: [-0.003, 0.003]
     yaw: 10
@@ -232,8 +237,8 @@ interactions:
     part: bar
     palm_x: [0.0, 0.0, 1.0]
     palm_z: [1.0, 0.0, 0.0]
-    grasp_centre: [-0.036, 0.07, 0.025]
-    along: [-0.082, -0.076]
+    grasp_centre: [-0.032, 0.07, 0.025]
+    along: [-0.102, -0.096]
     shift: [-0.004, 0.004]
     depth: [-0.003, 0.003]
     yaw: 8

@@ -243,6 +243,9 @@ def evaluate(cfg, models: dict, train_demos, train_labels, test_ds, test_demos, 
                 f"{row['component']}" + (f" ({interaction})" if interaction is not None else "")
                 + (f", failure: {row['failure']}" if row.get("failure") else ""))
         entry = {m: summarise([r[m] for r in rows if m in r]) for m in MEASURES}
+        # the same over every execution, failed ones included (the paper's Table II ProMPs*)
+        entry["all"] = {m: summarise([r[m] for r in rows + failures if m in r])
+                        for m in MEASURES}
         entry.update(failures=len(failures), n_test=len(test_demos),
                      recognition_rate=(sum(recognised) / len(recognised)) if recognised else None)
         table[name] = entry
@@ -273,6 +276,11 @@ def results_markdown(results: dict) -> str:
     t = results["table"]
     lines.append(f"| failures | {t['promp']['failures']}/{t['promp']['n_test']} | "
                  f"{t['tacpromp']['failures']}/{t['tacpromp']['n_test']} | | |")
+    lines += ["", "Every execution, failed ones included:", "",
+              "| measure | ProMPs (this run) | TacProMPs (this run) |", "|---|---|---|"]
+    for m in MEASURES:
+        lines.append(f"| {m} | {fmt(t['promp']['all'].get(m))} | "
+                     f"{fmt(t['tacpromp']['all'].get(m))} |")
     lo = results["loocv"]
     if lo["n_components"]:
         lines += ["", "LOOCV RMSE (hand + arm, raw units):", "",

@@ -1,7 +1,7 @@
 loocv:
   enabled: true
   max_components: 20        # candidates 1..max_components
-  tolerance: 0.05           # auto rule: the smallest n within 5% of the best LOOCV RMSE
+  tolerance: 0.02           # auto rule: the smallest n within 2% of the best LOOCV RMSE
   method: update            # update (fast leave-one-out update of the full fit) | refit (EM per fold)
 n_test: ${scene.n_test}     # new test demonstrations (fresh seeds)
 controller: position        # position | inverse_dynamics (sim/executor.py)

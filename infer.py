@@ -84,9 +84,11 @@ def _render(cfg, res, run_dir: Path) -> list[str]:
     from sim import render
     paths = []
     png, gif = run_dir / "inferred_final.png", run_dir / "inferred.gif"
-    render.render_execution_png(cfg.scene, res, str(png))
+    if len(res.arm_joints) == 0:   # nothing was executed (unreachable from the start)
+        return paths
+    render.render_png(cfg.scene, res, step=-1, path=png)
     paths.append(str(png))
-    render.render_execution_gif(cfg.scene, res, str(gif))
+    render.render_gif(cfg.scene, res, gif)
     paths.append(str(gif))
     return paths
 

@@ -81,8 +81,11 @@ def test_checkpoint_reload_gives_the_same_posterior(trained):
 def test_infer_writes_the_inferred_trajectory(trained):
     tmp, _, _ = trained
     cfg = make_cfg(tmp, f"checkpoint={tmp / 'run' / 'tacpromp.ckpt'}", "target.index=1",
-                   "output=inf.npz", config="infer")
+                   "output=inf.npz", "execute=true", "render=true", config="infer")
     out = infer_mod.infer(cfg, log=lambda *a: None)
+    assert "arm_position_cm" in out["errors"] or out["errors"]["failure"]
+    for picture in out.get("pictures", []):
+        assert Path(picture).stat().st_size > 1000
     with np.load(out["output"], allow_pickle=False) as z:
         assert z["mean"].shape == (50, 27) and z["variance"].shape == (50, 27)
         assert np.isfinite(z["mean"]).all()

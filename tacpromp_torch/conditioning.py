@@ -98,17 +98,14 @@ class Conditioned:
     prior_obs_mean: Tensor  # H mu             (..., m)
 
 
-def observation_moments(mean: Tensor, U: Tensor, C: Tensor, sigma2: Tensor | float,
-                        obs: ObservationModel) -> Conditioned:
-    """Cross covariance Sigma H^T and the Cholesky factor of the innovation covariance (eq. 7)."""
-    hu = obs.project_factor(U)                                      # (m, r)
-    c_hut = C @ hu.T                                                 # (..., r, m)
-    hsh = hu @ c_hut + sigma2 * (obs.gram() - hu @ hu.T)             # (..., m, m)
+def innovation_cholesky(hu: Tensor, c_hut: Tensor, sigma2: Tensor | float,
+                        obs: ObservationModel) -> Tensor:
+    """chol(H Sigma H^T + Sigma_y*) of eqs. (7) and (10), from H U (m, r) and C (H U)^T
+    (..., r, m): H Sigma H^T = (HU) C (HU)^T + sigma2 (H H^T - (HU)(HU)^T)."""
+    hsh = hu @ c_hut + sigma2 * (obs.gram() - hu @ hu.T)
     innov_cov = hsh + torch.diag_embed(obs.noise_diag())
-    innov_cov = 0.5 * (innov_cov + innov_cov.transpose(-1, -2))
-    chol = cholesky(innov_cov, "innovation covariance H Sigma H^T + Sigma_y*")
-    cross = U @ c_hut + sigma2 * (obs.transpose_dense() - U @ hu.T)  # (..., P, m)
-    return Conditioned(cross, chol, obs.project_mean(mean))
+    return cholesky(0.5 * (innov_cov + innov_cov.transpose(-1, -2)),
+                    "innovation covariance H Sigma H^T + Sigma_y*")
 
 
 def log_marginal(moments: Conditioned, y: Tensor) -> Tensor:

@@ -460,10 +460,7 @@ class TacProMPMixture(nn.Module):
         obs, y, batch, _ = self._observation(observations, at)
         hu = obs.project_factor(self.factor)                                  # (m, r)
         c_hut = self.core @ hu.T                                              # (C, r, m)
-        hsh = hu @ c_hut + self.sigma2 * (obs.gram() - hu @ hu.T)
-        innov_cov = hsh + torch.diag_embed(obs.noise_diag())
-        chol = cond.cholesky(0.5 * (innov_cov + innov_cov.transpose(-1, -2)),
-                             "innovation covariance H Sigma H^T + Sigma_y*")
+        chol = cond.innovation_cholesky(hu, c_hut, self.sigma2, obs)         # (C, m, m)
         prior_obs = obs.project_mean(self.mean)                               # (C, m)
         moments_all = cond.Conditioned(None, chol, prior_obs)
         yb = y.reshape(-1, y.shape[-1])                                       # (n, m)

@@ -28,7 +28,7 @@ from pathlib import Path
 import numpy as np
 
 MAX_ATTEMPTS = 25
-_WORLD = None
+_SCENE, _NOMINAL = None, {}   # per worker process: the scene config, shared nominal IK
 
 
 def _plain(cfg) -> dict:
@@ -70,20 +70,29 @@ def jobs(cfg, split: str) -> list[tuple[int, int]]:
 
 
 def _init_worker(scene_cfg: dict) -> None:
-    global _WORLD
+    global _SCENE, _NOMINAL
     import torch
     torch.set_num_threads(1)
-    from .scenes import World
-    _WORLD = World.build(scene_cfg)
+    _SCENE, _NOMINAL = scene_cfg, {}
 
 
 def _run_job(args) -> dict:
     index, label, seed, split, noise = args
     from .demonstrator import demonstrate
+    from .scenes import World
     failures = []
     for attempt in range(MAX_ATTEMPTS):
         s = demo_seed(seed, split, index, attempt)
-        demo, failure, _ = demonstrate(_WORLD, label, s, noise)
+        # A fresh world for every attempt (0.1 s): restoreState leaves solver state behind, and
+        # grasps are chaotic enough that a client's history changed some demos (29 of 160
+        # multi_object demos differed between two runs with 2 workers). The nominal pre-grasp
+        # IK (a function of the scene alone) is shared between the worlds of one worker.
+        world = World.build(_SCENE)
+        world.extra["nominal_pre_grasp"] = _NOMINAL
+        try:
+            demo, failure, _ = demonstrate(world, label, s, noise)
+        finally:
+            world.close()
         if demo is not None:
             return {"index": index, "label": label, "seed": s, "arrays": demo.arrays,
                     "failures": failures}

@@ -58,3 +58,24 @@ def test_ensure_dataset_writes_a_loadable_dataset_once(tmp_path, capsys):
     assert (path / "meta.json").stat().st_mtime == mtime
     traj = ds.trajectories({"tactile": 15, "hand": 5, "arm": 7})
     assert traj[0].shape[1] == 27
+
+
+def test_datasets_do_not_depend_on_the_number_of_workers(tmp_path):
+    """Each attempt runs in a fresh world: which worker ran what before cannot change a demo."""
+    from hydra import compose, initialize_config_dir
+    from sim.record import ensure_dataset
+    from tacpromp_torch import load_dataset
+    from pathlib import Path
+    conf = str(Path(__file__).resolve().parents[1] / "conf")
+    paths = []
+    for workers in (2, 1):
+        with initialize_config_dir(version_base="1.3", config_dir=conf):
+            cfg = compose("config", overrides=[
+                "+exp=multi_object", f"data.root={tmp_path / str(workers)}",
+                "data.demos_per_interaction=2", "scene.n_test=1", f"data.workers={workers}"])
+        paths.append(ensure_dataset(cfg, "train", progress=False))
+    a, b = (load_dataset(p) for p in paths)
+    for x, y in zip(a.demos, b.demos):
+        assert x.seed == y.seed
+        for key in ("tactile", "arm_joints", "hand"):
+            np.testing.assert_array_equal(x.arrays[key], y.arrays[key])

@@ -21,9 +21,12 @@ from .scenes import World, _cfg_get
 from .tactile import TactileSensors
 
 
-# a waypoint the IK misses by more than this is unreachable (joint limits respected)
+# a waypoint the IK misses by more than this is not reached (joint limits respected) ...
 IK_TOL_POS = 0.005      # m
 IK_TOL_ROT = 0.05       # rad
+# ... and by more than this, unreachable: the execution stops there and fails
+IK_GIVE_UP_POS = 0.03   # m
+IK_GIVE_UP_ROT = 0.3    # rad
 
 
 @dataclass
@@ -147,9 +150,13 @@ def execute(scene_cfg, arm, hand, arm_kind: str = "pose", sensor_noise="default"
 
     ``arm_kind`` "pose": flange position + quaternion (w, x, y, z), normalised here, converted to
     joints by warm-started IK; "joints": Panda joint angles. The scene is reset to the world of
-    the demonstrations and the robot teleported to the first state. An unreachable pose raises
-    ``ValueError`` with ``strict``, otherwise it comes back as ``failure`` with the rollout up to
-    that step (held there). ``controller``: "position" or "inverse_dynamics".
+    the demonstrations and the robot teleported to the first state. Poses are tracked best
+    effort: a waypoint the joint limits keep out of reach by at most ``IK_GIVE_UP_POS`` /
+    ``IK_GIVE_UP_ROT`` is approached as near as the IK gets (``extra["ik_error"]`` (T, 2) holds
+    every waypoint's miss [m, rad]); a farther one is unreachable and comes back as ``failure``
+    with the rollout up to that step (held there). With ``strict`` any waypoint missed by more
+    than ``IK_TOL_POS`` / ``IK_TOL_ROT`` raises ``ValueError``. ``controller``: "position" or
+    "inverse_dynamics".
     """
     import torch
 
@@ -163,22 +170,31 @@ def execute(scene_cfg, arm, hand, arm_kind: str = "pose", sensor_noise="default"
     if own:
         world = World.build(scene_cfg)
     try:
-        failure = None
+        failure, extra = None, {}
         if arm_kind == "pose":
             poses = arm.copy()
             poses[:, 3:] /= np.linalg.norm(poses[:, 3:], axis=1, keepdims=True)
-            try:
-                q_arm = _track(poses, seed)
-            except ValueError as e:
-                if strict:
-                    raise
-                failure = str(e).split(":")[0]
-                step = int(failure.rsplit(" ", 1)[-1])
+            q_arm, ik_err = _track(poses, seed)
+            extra["ik_error"] = ik_err
+            missed = (ik_err[:, 0] > IK_TOL_POS) | (ik_err[:, 1] > IK_TOL_ROT)
+            lost = np.flatnonzero((ik_err[:, 0] > IK_GIVE_UP_POS) | (ik_err[:, 1] > IK_GIVE_UP_ROT))
+            if strict and missed.any():
+                t = int(np.flatnonzero(missed)[0])
+                miss = (f"IK error {ik_err[t, 0] * 1000:.1f} mm / {ik_err[t, 1]:.3f} rad"
+                        if np.isfinite(ik_err[t]).all() else "no IK track reaches it")
+                raise ValueError(f"unreachable pose at step {t}: position {poses[t, :3].tolist()}, "
+                                 f"{miss} (joint limits respected)")
+            if len(lost):
+                step = int(lost[0])
+                failure = f"unreachable pose at step {step}"
+                extra["message"] = (f"{failure}: " + (
+                    "no IK track reaches it" if not np.isfinite(ik_err[step]).all() else
+                    f"IK error {ik_err[step, 0] * 1000:.1f} mm / {ik_err[step, 1]:.3f} rad")
+                    + " (joint limits respected)")
                 if step == 0:
                     return ExecutionResult(np.zeros((0, 15)), np.zeros((0, 5)), np.zeros((0, 7)),
-                                           np.zeros((0, 7)), False, failure, {"message": str(e)})
-                q_arm = _track(poses[:step], seed)
-                q_arm = np.concatenate([q_arm, np.repeat(q_arm[-1:], len(poses) - step, 0)])
+                                           np.zeros((0, 7)), False, failure, extra)
+                q_arm[step:] = q_arm[step - 1]          # held at the last reachable waypoint
         elif arm_kind == "joints":
             q_arm = arm
         else:
@@ -194,46 +210,75 @@ def execute(scene_cfg, arm, hand, arm_kind: str = "pose", sensor_noise="default"
             pose[:, 3:] *= -1
         return ExecutionResult(rec["tactile"], rec["hand_measured"], rec["arm_joints"], pose,
                                failure is None, failure,
-                               {"hand_command": rec["hand"], "object_pose": rec["object_pose"],
+                               {**extra, "hand_command": rec["hand"],
+                                "object_pose": rec["object_pose"],
                                 "pybullet_pose": rec["arm_pose"], "time": rec["time"]})
     finally:
         if own:
             world.close()
 
 
-def _track(poses: np.ndarray, seed: int, tries: int = 6) -> np.ndarray:
-    """Waypoint IK of ``poses`` (T, 7), warm-started waypoint by waypoint.
+def _track(poses: np.ndarray, seed: int, tries: int = 6, retries: int = 0
+           ) -> tuple[np.ndarray, np.ndarray]:
+    """Waypoint IK of ``poses`` (T, 7), warm-started waypoint by waypoint, best effort.
 
-    The IK branch is chosen at the end: the last pose (the grasp) is solved from the rest
-    posture and the path tracked backwards to the start. If that fails, forwards from several
-    solutions of the first pose; the one that tracks farthest gives the error."""
+    Returns joints (T, 7) and each waypoint's IK miss (T, 2) [m, rad]. The IK branch is chosen at
+    the end: the last pose (the grasp) is solved from the rest posture and the path tracked
+    backwards to the start. If that misses a waypoint, forwards from several solutions of the
+    first pose, each given up at its first miss. The first track that reaches every waypoint is
+    returned, else the one that goes farthest before a waypoint it misses by more than
+    ``IK_GIVE_UP_*`` (then: fewest misses): on the backward track a waypoint out of reach (joint
+    limits) is approached as near as the IK gets, as a Cartesian controller would.
+
+    The grasp posture is the solution nearest the rest posture among those that reach the grasp
+    to 1 mm / 0.01 rad, or where none does, to the path's tolerance (a posterior mean may lie a
+    few degrees outside what the joint limits allow even where every demonstration reached its
+    own). ``retries`` (restarts around a stuck waypoint, see ``inverse_kinematics``) are off by
+    default: what they find may lie on another branch, which the arm would swing to within one
+    step (2.2 rad, measured on a multi_object test motion)."""
     import torch
 
     from tacpromp_torch.kinematics import inverse_kinematics
 
     from .robot import ARM_HOME
-    try:
-        # the branch nearest the rest posture, as the demonstrator picks its grasp posture
-        home = torch.as_tensor(ARM_HOME)
-        qT = inverse_kinematics(torch.as_tensor(poses[-1:]), home, restarts=24, seed=seed,
-                                restart_scale=0.6, prefer=home)[0]
-        return inverse_kinematics(torch.as_tensor(poses[::-1].copy()), qT,
-                                  margin=0.0, tol_pos=IK_TOL_POS,
-                                  tol_rot=IK_TOL_ROT).numpy()[::-1].copy()
-    except ValueError:
-        pass
+    kw = dict(margin=0.0, tol_pos=IK_TOL_POS, tol_rot=IK_TOL_ROT, retries=retries,
+              on_miss="nearest", return_error=True, seed=seed)
+    scale = np.array([IK_TOL_POS, IK_TOL_ROT])
+    give_up = np.array([IK_GIVE_UP_POS, IK_GIVE_UP_ROT])
     best = None
-    for k in range(tries):
-        try:
-            q0 = inverse_kinematics(torch.as_tensor(poses[:1]), torch.as_tensor(ARM_HOME),
-                                    restarts=8 * k, seed=seed + k)[0]
-            return inverse_kinematics(torch.as_tensor(poses), q0, margin=0.0, tol_pos=IK_TOL_POS,
-                                      tol_rot=IK_TOL_ROT).numpy()
-        except ValueError as e:
-            step = int(str(e).split(":")[0].rsplit(" ", 1)[-1])
-            if best is None or step > best[0]:
-                best = (step, e)
-    raise best[1]
+
+    def consider(q, err):
+        """Keep the track that goes farthest before a lost waypoint, then misses fewest."""
+        nonlocal best
+        err = err.numpy()
+        lost = np.flatnonzero((err > give_up).any(axis=1))
+        miss = err / scale
+        key = (-(lost[0] if len(lost) else len(err)), int((miss > 1).any(axis=1).sum()),
+               float(np.nan_to_num(miss, posinf=1e30).max()))
+        if best is None or key < best[0]:
+            best = (key, q.numpy().copy(), err.copy())
+        return key[1] == 0
+
+    # the branch nearest the rest posture, as the demonstrator picks its grasp posture
+    home = torch.as_tensor(ARM_HOME)
+    grasp = dict(restarts=24, seed=seed, restart_scale=0.6, prefer=home, on_miss="nearest",
+                 return_error=True)
+    qT, eT = inverse_kinematics(torch.as_tensor(poses[-1:]), home, **grasp)
+    if not bool((eT <= torch.tensor([1e-3, 1e-2], dtype=eT.dtype)).all()):
+        # not reached to 1 mm / 0.01 rad (the joint limits): among those within the path's
+        # tolerance instead
+        qT, _ = inverse_kinematics(torch.as_tensor(poses[-1:]), home, tol_pos=IK_TOL_POS,
+                                   tol_rot=IK_TOL_ROT, **grasp)
+    qT = qT[0]
+    q, err = inverse_kinematics(torch.as_tensor(poses[::-1].copy()), qT, **kw)
+    if consider(q.flip(0), err.flip(0)):
+        return best[1], best[2]
+    for k in range(tries):        # these stop at their first miss
+        q0 = inverse_kinematics(torch.as_tensor(poses[:1]), torch.as_tensor(ARM_HOME),
+                                restarts=8 * k, seed=seed + k, on_miss="nearest")[0]
+        if consider(*inverse_kinematics(torch.as_tensor(poses), q0, **{**kw, "on_miss": "stop"})):
+            break
+    return best[1], best[2]
 
 
 def _final_force(world: World) -> np.ndarray:

@@ -109,6 +109,9 @@ def _pose_error(m: torch.Tensor, target_p: torch.Tensor, target_R: torch.Tensor)
     e_p = target_p - m[:, :3, 3]
     R_err = target_R @ m[:, :3, :3].transpose(-1, -2)
     e_r = pk.matrix_to_axis_angle(R_err)
+    # the shorter way round: an angle above pi is the same rotation about -axis by 2 pi - angle
+    angle = e_r.norm(dim=-1, keepdim=True)
+    e_r = torch.where(angle > torch.pi, e_r * (1 - 2 * torch.pi / angle.clamp(min=1e-12)), e_r)
     return torch.cat([e_p, e_r], dim=-1)
 
 
@@ -140,7 +143,8 @@ def inverse_kinematics(poses: torch.Tensor, q_init: torch.Tensor, *, tol_pos: fl
                        tol_rot: float = 1e-2, iters: int = 30, damping: float = 0.02,
                        margin: float = 0.01, restarts: int = 0, seed: int = 0,
                        restart_scale: float | None = None,
-                       prefer: torch.Tensor | None = None) -> torch.Tensor:
+                       prefer: torch.Tensor | None = None, retries: int = 0,
+                       on_miss: str = "raise", return_error: bool = False):
     """Joint angles that reach flange ``poses`` (T, 7) [position, wxyz], waypoint by waypoint.
 
     Pseudo-inverse (damped least-squares) IK on the pytorch-kinematics Jacobian: waypoint t is
@@ -150,9 +154,21 @@ def inverse_kinematics(poses: torch.Tensor, q_init: torch.Tensor, *, tol_pos: fl
     ``q_init`` + N(0, ``restart_scale``^2). The most accurate is kept, or with ``prefer`` (7,)
     the solution nearest to it among those within tolerance (this picks the IK branch).
 
-    Raises ``ValueError("unreachable pose at step t ...")`` when a waypoint's error stays above
-    ``tol_pos`` [m] / ``tol_rot`` [rad]. Returns (T, 7) in the dtype of ``poses``.
+    A waypoint whose error stays above ``tol_pos`` [m] / ``tol_rot`` [rad] (the warm start is
+    stuck, typically on a joint limit) is retried from ``retries`` starts around the warm start
+    (N(0, 0.3^2) rad per joint); of those within tolerance the one nearest the warm start is
+    kept, so the path stays on its branch (with the first waypoint's solution as one more
+    start; a run of misses is retried at every fifth waypoint only). If it is still missed: ``on_miss="raise"`` raises
+    ``ValueError("unreachable pose at step t ...")``; ``on_miss="nearest"`` keeps the closest
+    solution and goes on (best-effort tracking, as a Cartesian controller does);
+    ``on_miss="stop"`` ends the track there: the joints stay at the last waypoint reached and
+    the errors of the missed waypoint and all after it are ``inf``.
+
+    Returns (T, 7) in the dtype of ``poses``; with ``return_error`` also (T, 2): each waypoint's
+    position [m] and rotation [rad] error.
     """
+    if on_miss not in ("raise", "nearest", "stop"):
+        raise ValueError(f"on_miss must be 'raise', 'nearest' or 'stop', not {on_miss!r}")
     poses = torch.as_tensor(poses)
     if not poses.is_floating_point():
         poses = poses.to(torch.float64)
@@ -166,6 +182,10 @@ def inverse_kinematics(poses: torch.Tensor, q_init: torch.Tensor, *, tol_pos: fl
     q = torch.minimum(torch.maximum(q, lim[:, 0]), lim[:, 1])
     tp, tR = _split_pose(poses)
     out = torch.empty(len(poses), 7, dtype=dtype, device=device)
+    errors = torch.empty(len(poses), 2, dtype=dtype, device=device)
+    g_retry = torch.Generator().manual_seed(seed + 1)
+    stuck = 0                   # waypoints missed in a row
+    q_first = q                 # the first waypoint's solution, once there is one
     for t in range(len(poses)):
         starts = q
         n_iter = iters
@@ -191,9 +211,36 @@ def inverse_kinematics(poses: torch.Tensor, q_init: torch.Tensor, *, tol_pos: fl
                 score = torch.where(ok, (qs - pref).norm(dim=-1), torch.full_like(score, 1e9))
         k = int(score.argmin())
         e_p, e_r = float(err[k, :3].norm()), float(err[k, 3:].norm())
-        if e_p > tol_pos or e_r > tol_rot:
+        missed = e_p > tol_pos or e_r > tol_rot
+        if missed and retries > 0 and stuck % 5 == 0:
+            r = torch.randn(retries, 7, generator=g_retry, dtype=dtype).to(device)
+            extra = torch.minimum(torch.maximum(q + 0.3 * r, lim[:, 0]), lim[:, 1])
+            extra = torch.cat([extra, q_first], dim=0)
+            qr, er = _dls(chain, extra, tp[t].expand(retries + 1, 3),
+                          tR[t].expand(retries + 1, 3, 3),
+                          lim, max(iters, 100), damping, tol_pos * 0.05, tol_rot * 0.05)
+            ok = (er[:, :3].norm(dim=-1) <= tol_pos) & (er[:, 3:].norm(dim=-1) <= tol_rot)
+            if bool(ok.any()):
+                far = torch.full((retries + 1,), 1e9, dtype=dtype, device=device)
+                dist = torch.where(ok, (qr - q).norm(dim=-1), far)
+                j = int(dist.argmin())
+                qs, err, k = qr, er, j
+                e_p, e_r = float(err[k, :3].norm()), float(err[k, 3:].norm())
+        # a run of missed waypoints is one obstruction (the path is smooth): retried at every
+        # fifth waypoint only
+        stuck = stuck + 1 if (e_p > tol_pos or e_r > tol_rot) else 0
+        if (e_p > tol_pos or e_r > tol_rot) and on_miss == "stop":
+            out[t:] = q[0]
+            errors[t:] = float("inf")
+            break
+        if (e_p > tol_pos or e_r > tol_rot) and on_miss == "raise":
             raise ValueError(f"unreachable pose at step {t}: position {poses[t, :3].tolist()}, "
                              f"IK error {e_p * 1000:.1f} mm / {e_r:.3f} rad (joint limits respected)")
         q = qs[k:k + 1]
+        if t == 0:
+            q_first = q
         out[t] = q[0]
-    return out[0] if squeeze else out
+        errors[t, 0], errors[t, 1] = e_p, e_r
+    if squeeze:
+        out, errors = out[0], errors[0]
+    return (out, errors) if return_error else out

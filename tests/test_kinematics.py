@@ -79,6 +79,39 @@ def test_ik_unreachable_pose_raises_value_error():
         inverse_kinematics(far, q0, restarts=2)
 
 
+def test_ik_best_effort_reports_each_waypoints_true_miss():
+    """on_miss="nearest" goes on past unreachable waypoints; the misses it reports are the
+    pose errors of its joints (checked by FK here), reachable waypoints are still met, and
+    nothing leaves the joint limits."""
+    q0 = torch.tensor([0.0, -0.3, 0.0, -2.2, 0.0, 2.0, 0.785], dtype=torch.float64)
+    start = forward_kinematics(q0[None])[0]
+    path = start.repeat(40, 1)
+    path[:, 0] += torch.cat([torch.linspace(0, 0.1, 20), torch.linspace(0.1, 1.2, 10),
+                             torch.linspace(0.1, 0.0, 10)])       # steps 20-29 out of reach
+    with pytest.raises(ValueError, match="unreachable pose at step 2"):
+        inverse_kinematics(path, q0, retries=4)
+    q, err = inverse_kinematics(path, q0, retries=4, on_miss="nearest", return_error=True)
+    got = forward_kinematics(q)
+    e_pos = (got[:, :3] - path[:, :3]).norm(dim=-1)
+    dot = (got[:, 3:] * path[:, 3:]).sum(-1).abs().clamp(max=1.0)
+    e_rot = 2 * torch.acos(dot)
+    assert torch.allclose(err[:, 0], e_pos, atol=1e-9)
+    assert torch.allclose(err[:, 1], e_rot, atol=1e-5)
+    assert (err[23:30, 0] > 0.1).all()                  # 0.47-1.1 m beyond the start
+    reach = torch.ones(40, dtype=torch.bool)
+    reach[20:35] = False                                  # back on the path within 5 waypoints
+    assert err[reach, 0].max() < 1e-3 and err[reach, 1].max() < 1e-2
+    lim = joint_limits()
+    assert ((q >= lim[:, 0]) & (q <= lim[:, 1])).all()
+    qs, es = inverse_kinematics(path, q0, on_miss="stop", return_error=True)
+    first = int(torch.isinf(es[:, 0]).nonzero()[0])
+    assert 20 <= first <= 23 and torch.isinf(es[first:]).all()
+    assert torch.equal(qs[:first], inverse_kinematics(path[:first], q0))
+    assert (qs[first:] == qs[first - 1]).all()
+    with pytest.raises(ValueError, match="on_miss"):
+        inverse_kinematics(path, q0, on_miss="skip")
+
+
 def test_core_package_imports_without_pytorch_kinematics():
     code = ("import sys, tacpromp_torch; "
             "assert 'pytorch_kinematics' not in sys.modules, 'imported pytorch_kinematics'")

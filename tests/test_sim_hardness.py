@@ -8,7 +8,7 @@ pytest.importorskip("pytorch_kinematics")
 from omegaconf import OmegaConf
 
 from sim.demonstrator import demonstrate
-from sim.executor import execute
+from sim.executor import IK_TOL_POS, IK_TOL_ROT, execute
 from sim.scenes import World
 from sim.tactile import TactileSensors
 from tacpromp_torch.kinematics import forward_kinematics
@@ -121,6 +121,9 @@ def test_executing_a_demo_reproduces_its_final_tactile_response(world, demos, ar
                     sensor_noise="zero", world=world)
         assert r.grasped, r.failure
         assert r.tactile.shape == (len(d) - start, 15)
+        if arm_kind == "pose":   # the demo's own poses are reachable: every waypoint met
+            assert r.extra["ik_error"].shape == (len(d) - start, 2)
+            assert (r.extra["ik_error"] <= [IK_TOL_POS, IK_TOL_ROT]).all()
         err = np.linalg.norm((r.tactile[-1] - d.arrays["tactile"][-1]).reshape(5, 3), axis=1)
         errs.append(err.mean() / 1000.0)
         fk_err = np.abs(r.arm_pose[:, :3] - d.arrays["arm_pose"][start:, :3]).max()
@@ -139,7 +142,12 @@ def test_unreachable_pose_is_a_failure_or_a_value_error(world, demos):
     arm[-30:, 0] += 1.5                       # the last 30 poses out of reach
     hand = demos[1].arrays["hand"][-100:]
     r = execute(world.scene_cfg, arm, hand, world=world, sensor_noise="zero")
-    assert not r.grasped and r.failure.startswith("unreachable pose at step")
+    assert not r.grasped and r.failure == "unreachable pose at step 70"
+    assert (r.extra["ik_error"][:70] <= [IK_TOL_POS, IK_TOL_ROT]).all()
+    assert (r.extra["ik_error"][70:, 0] > 1.0).all()
+    # the arm is held at the last reachable waypoint: it comes to rest there
+    assert len(r.arm_joints) == 100
+    assert np.abs(np.diff(r.arm_joints[85:], axis=0)).max() < 1e-3
     with pytest.raises(ValueError, match="unreachable"):
         execute(world.scene_cfg, arm, hand, world=world, strict=True)
 

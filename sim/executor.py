@@ -153,9 +153,12 @@ def execute(scene_cfg, arm, hand, arm_kind: str = "pose", sensor_noise="default"
     the demonstrations and the robot teleported to the first state. Poses are tracked best
     effort: a waypoint the joint limits keep out of reach by at most ``IK_GIVE_UP_POS`` /
     ``IK_GIVE_UP_ROT`` is approached as near as the IK gets (``extra["ik_error"]`` (T, 2) holds
-    every waypoint's miss [m, rad]); a farther one is unreachable and comes back as ``failure``
-    with the rollout up to that step (held there). With ``strict`` any waypoint missed by more
-    than ``IK_TOL_POS`` / ``IK_TOL_ROT`` raises ``ValueError``. ``controller``: "position" or
+    every waypoint's miss [m, rad]). A stretch missed by more on the way is bridged in joint
+    space between the waypoints reached on either side (``extra["bridged"]``: [a, b) runs), as
+    a motion planner falls back to a joint move; if the stretch reaches the end (the grasp), the
+    pose is unreachable and comes back as ``failure`` with the arm held at the last waypoint
+    reached. With ``strict`` any waypoint missed by more than ``IK_TOL_POS`` / ``IK_TOL_ROT``
+    raises ``ValueError``. ``controller``: "position" or
     "inverse_dynamics".
     """
     import torch
@@ -184,8 +187,10 @@ def execute(scene_cfg, arm, hand, arm_kind: str = "pose", sensor_noise="default"
                         if np.isfinite(ik_err[t]).all() else "no IK track reaches it")
                 raise ValueError(f"unreachable pose at step {t}: position {poses[t, :3].tolist()}, "
                                  f"{miss} (joint limits respected)")
-            if len(lost):
-                step = int(lost[0])
+            runs = _runs(lost)
+            if runs and runs[-1][1] == len(poses):
+                # the grasp end is out of reach: held at the last waypoint reached before it
+                step = runs[-1][0]
                 failure = f"unreachable pose at step {step}"
                 extra["message"] = (f"{failure}: " + (
                     "no IK track reaches it" if not np.isfinite(ik_err[step]).all() else
@@ -194,7 +199,17 @@ def execute(scene_cfg, arm, hand, arm_kind: str = "pose", sensor_noise="default"
                 if step == 0:
                     return ExecutionResult(np.zeros((0, 15)), np.zeros((0, 5)), np.zeros((0, 7)),
                                            np.zeros((0, 7)), False, failure, extra)
-                q_arm[step:] = q_arm[step - 1]          # held at the last reachable waypoint
+                q_arm[step:] = q_arm[step - 1]
+                runs = runs[:-1]
+            # a stretch of the path out of reach on the way: bridged in joint space between the
+            # waypoints reached on either side (from the first one reached, if it is the start)
+            for a, b in runs:
+                if a == 0:
+                    q_arm[:b] = q_arm[b]
+                else:
+                    s_ = np.linspace(0.0, 1.0, b - a + 2)[1:-1, None]
+                    q_arm[a:b] = (1 - s_) * q_arm[a - 1] + s_ * q_arm[b]
+            extra["bridged"] = runs
         elif arm_kind == "joints":
             q_arm = arm
         else:
@@ -218,6 +233,18 @@ def execute(scene_cfg, arm, hand, arm_kind: str = "pose", sensor_noise="default"
             world.close()
 
 
+def _runs(steps: np.ndarray) -> list[tuple[int, int]]:
+    """Consecutive runs [a, b) of the sorted indices ``steps``."""
+    runs = []
+    for t in steps:
+        t = int(t)
+        if runs and runs[-1][1] == t:
+            runs[-1] = (runs[-1][0], t + 1)
+        else:
+            runs.append((t, t + 1))
+    return runs
+
+
 def _track(poses: np.ndarray, seed: int, tries: int = 6, retries: int = 0
            ) -> tuple[np.ndarray, np.ndarray]:
     """Waypoint IK of ``poses`` (T, 7), warm-started waypoint by waypoint, best effort.
@@ -225,10 +252,12 @@ def _track(poses: np.ndarray, seed: int, tries: int = 6, retries: int = 0
     Returns joints (T, 7) and each waypoint's IK miss (T, 2) [m, rad]. The IK branch is chosen at
     the end: the last pose (the grasp) is solved from the rest posture and the path tracked
     backwards to the start. If that misses a waypoint, forwards from several solutions of the
-    first pose, each given up at its first miss. The first track that reaches every waypoint is
-    returned, else the one that goes farthest before a waypoint it misses by more than
-    ``IK_GIVE_UP_*`` (then: fewest misses): on the backward track a waypoint out of reach (joint
-    limits) is approached as near as the IK gets, as a Cartesian controller would.
+    first pose, each given up at its first miss; where the backward track lost the start of the
+    path, the farthest of these gives the start. The first track that reaches every waypoint is
+    returned, else the one that reaches the grasp and loses (misses by more than
+    ``IK_GIVE_UP_*``) the fewest waypoints, then misses fewest: on the backward track a
+    waypoint out of reach (joint limits) is approached as near as the IK gets, as a Cartesian
+    controller would.
 
     The grasp posture is the solution nearest the rest posture among those that reach the grasp
     to 1 mm / 0.01 rad, or where none does, to the path's tolerance (a posterior mean may lie a
@@ -248,16 +277,16 @@ def _track(poses: np.ndarray, seed: int, tries: int = 6, retries: int = 0
     best = None
 
     def consider(q, err):
-        """Keep the track that goes farthest before a lost waypoint, then misses fewest."""
+        """Keep the track that reaches the grasp, then loses fewest waypoints, misses fewest."""
         nonlocal best
         err = err.numpy()
         lost = np.flatnonzero((err > give_up).any(axis=1))
         miss = err / scale
-        key = (-(lost[0] if len(lost) else len(err)), int((miss > 1).any(axis=1).sum()),
-               float(np.nan_to_num(miss, posinf=1e30).max()))
+        key = (bool(len(lost)) and lost[-1] == len(err) - 1, len(lost),
+               int((miss > 1).any(axis=1).sum()), float(np.nan_to_num(miss, posinf=1e30).max()))
         if best is None or key < best[0]:
             best = (key, q.numpy().copy(), err.copy())
-        return key[1] == 0
+        return key[2] == 0
 
     # the branch nearest the rest posture, as the demonstrator picks its grasp posture
     home = torch.as_tensor(ARM_HOME)
@@ -270,14 +299,29 @@ def _track(poses: np.ndarray, seed: int, tries: int = 6, retries: int = 0
         qT, _ = inverse_kinematics(torch.as_tensor(poses[-1:]), home, tol_pos=IK_TOL_POS,
                                    tol_rot=IK_TOL_ROT, **grasp)
     qT = qT[0]
-    q, err = inverse_kinematics(torch.as_tensor(poses[::-1].copy()), qT, **kw)
-    if consider(q.flip(0), err.flip(0)):
+    q_b, e_b = inverse_kinematics(torch.as_tensor(poses[::-1].copy()), qT, **kw)
+    q_b, e_b = q_b.flip(0), e_b.flip(0)
+    if consider(q_b, e_b):
         return best[1], best[2]
-    for k in range(tries):        # these stop at their first miss
+    forward = None            # (waypoints reached, joints, errors) of the farthest forward track
+    for k in range(tries):    # these stop at their first miss
         q0 = inverse_kinematics(torch.as_tensor(poses[:1]), torch.as_tensor(ARM_HOME),
                                 restarts=8 * k, seed=seed + k, on_miss="nearest")[0]
-        if consider(*inverse_kinematics(torch.as_tensor(poses), q0, **{**kw, "on_miss": "stop"})):
-            break
+        q_f, e_f = inverse_kinematics(torch.as_tensor(poses), q0, **{**kw, "on_miss": "stop"})
+        if consider(q_f, e_f):
+            return best[1], best[2]
+        reached = int(torch.isfinite(e_f[:, 0]).sum())
+        if forward is None or reached > forward[0]:
+            forward = (reached, q_f, e_f)
+    # the backward track lost the start of the path (it never found its way back after a stretch
+    # out of reach): the start from the farthest forward track, if a lost stretch is left
+    # between the two to bridge
+    lost_b = (e_b.numpy() > give_up).any(axis=1)
+    if forward is not None and lost_b[0]:
+        b0 = int(np.argmin(lost_b)) if not lost_b.all() else len(lost_b)
+        s = forward[0]
+        if 0 < s < b0:
+            consider(torch.cat([forward[1][:s], q_b[s:]]), torch.cat([forward[2][:s], e_b[s:]]))
     return best[1], best[2]
 
 

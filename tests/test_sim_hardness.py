@@ -152,6 +152,19 @@ def test_unreachable_pose_is_a_failure_or_a_value_error(world, demos):
         execute(world.scene_cfg, arm, hand, world=world, strict=True)
 
 
+def test_a_stretch_out_of_reach_on_the_way_is_bridged_in_joint_space(world, demos):
+    d = demos[1]
+    arm = d.arrays["arm_pose"][-100:].copy()
+    arm[20:30, 0] += 1.5                      # ten poses of the approach out of reach
+    r = execute(world.scene_cfg, arm, d.arrays["hand"][-100:], world=world, sensor_noise="zero")
+    assert r.extra["bridged"] == [(20, 30)]
+    assert (r.extra["ik_error"][20:30, 0] > 1.0).all()
+    assert (np.delete(r.extra["ik_error"], np.s_[20:30], axis=0) <= [IK_TOL_POS, IK_TOL_ROT]).all()
+    assert r.grasped, r.failure             # the rest of the demo's own path still grasps
+    # the executed flange leaves the bridged poses alone: it stays within the arm's reach
+    assert np.abs(r.arm_pose[20:30, 0] - arm[20:30, 0]).min() > 1.0
+
+
 @pytest.mark.slow
 def test_inverse_dynamics_controller_tracks_a_demo(world, demos):
     d = demos[0]

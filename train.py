@@ -13,6 +13,7 @@ import time
 from pathlib import Path
 
 import hydra
+import numpy as np
 import torch
 from omegaconf import DictConfig, OmegaConf
 
@@ -184,6 +185,12 @@ def score_execution(arm_kind: str, want: torch.Tensor, s_star: torch.Tensor, res
     s_real = torch.as_tensor(res.tactile[-1], dtype=torch.float64)
     out["tactile_N"] = float(atre(s_star.double().cpu() / 1000, s_real / 1000))
     out["failure"] = failure
+    # where a failure began: objects moved (first step), path stretches bridged, worst IK miss
+    out["object_moved"] = res.extra.get("object_moved", {})
+    out["bridged"] = [list(r) for r in res.extra.get("bridged", [])]
+    if "ik_error" in res.extra:
+        finite = res.extra["ik_error"][np.isfinite(res.extra["ik_error"]).all(axis=1)]
+        out["ik_miss_max"] = finite.max(axis=0).tolist() if len(finite) else None
     return out
 
 
@@ -281,6 +288,18 @@ def results_markdown(results: dict) -> str:
     for m in MEASURES:
         lines.append(f"| {m} | {fmt(t['promp']['all'].get(m))} | "
                      f"{fmt(t['tacpromp']['all'].get(m))} |")
+    rows = [r for r in results.get("per_demo", []) if r.get("failure")
+            or (r.get("interaction") is not None and r["interaction"] != r["label"])]
+    if rows:
+        lines += ["", "Failed or misrecognised executions (where each began):", "",
+                  "| model | test demo | interaction -> recognised | failure | objects moved "
+                  "(first step) | bridged stretches | Delta_a^p (cm) |", "|---|---|---|---|---|---|---|"]
+        for r in rows:
+            moved = ", ".join(f"{k} {v}" for k, v in r.get("object_moved", {}).items()) or "-"
+            lines.append(f"| {r['model']} | {r['demo']} | {r['label']} -> "
+                         f"{'-' if r.get('interaction') is None else r['interaction']} | "
+                         f"{r.get('failure') or '-'} | {moved} | {r.get('bridged') or '-'} | "
+                         f"{r.get('arm_position_cm', float('nan')):.2f} |")
     lo = results["loocv"]
     if lo["n_components"]:
         lines += ["", "LOOCV RMSE (hand + arm, raw units):", "",

@@ -56,7 +56,7 @@ def main(argv=None) -> None:
                      "seconds": time.perf_counter() - t0})
         print(json.dumps(rows[-1]))
     ok = [r for r in rows if r["failure"] is None]
-    print(f"{len(ok)}/{len(rows)} grasped; final position error {np.mean([r['final_position_cm'] for r in ok]):.2f} cm, "
+    print(f"{len(ok)}/{len(rows)} grasped; final position error {10 * np.mean([r['final_position_cm'] for r in ok]):.2f} mm, "
           f"tactile {np.mean([r['final_tactile_N'] for r in ok]):.2f} N per fingertip (grasped ones)")
 
 

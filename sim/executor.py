@@ -220,6 +220,7 @@ def execute(scene_cfg, arm, hand, arm_kind: str = "pose", sensor_noise="default"
         if failure is None:
             failure = check_grasp(world, rec["tactile"][-1] if _cfg_get(
                 world.scene_cfg, "check_noisy", False) else _final_force(world))
+        extra["object_moved"] = _first_moved(world, rec["object_pose"])
         pose = forward_kinematics(torch.as_tensor(rec["arm_joints"])).numpy()
         if arm_kind == "pose" and np.dot(pose[0, 3:], arm[0, 3:]) < 0:
             pose[:, 3:] *= -1
@@ -231,6 +232,21 @@ def execute(scene_cfg, arm, hand, arm_kind: str = "pose", sensor_noise="default"
     finally:
         if own:
             world.close()
+
+
+def _first_moved(world: World, object_pose: np.ndarray, dist: float = 0.01,
+                 angle: float = np.radians(10.0)) -> dict[str, int]:
+    """{object: the first step it had moved ``dist`` [m] or turned ``angle`` [rad] from where
+    the rollout found it} for the objects that did (where a failure began)."""
+    out = {}
+    for k, name in enumerate(world.objects):
+        pose = object_pose[:, 7 * k:7 * k + 7]
+        d = np.linalg.norm(pose[:, :3] - pose[:1, :3], axis=1)
+        turn = 2 * np.arccos(np.clip(np.abs(pose[:, 3:] @ pose[0, 3:]), 0.0, 1.0))
+        moved = np.flatnonzero((d > dist) | (turn > angle))
+        if len(moved):
+            out[name] = int(moved[0])
+    return out
 
 
 def _runs(steps: np.ndarray) -> list[tuple[int, int]]:

@@ -50,7 +50,14 @@ def test_train_writes_results_checkpoints_and_tensorboard(trained):
         assert isinstance(entry["failures"], int)
         for m in ("arm_position_cm", "arm_orientation", "hand_rad", "tactile_N"):
             assert m in entry
-    assert (run / "results.md").read_text().startswith("# Results: hardness")
+    md = (run / "results.md").read_text()
+    assert md.startswith("# Results: hardness")
+    assert len(saved["per_demo"]) == 4
+    for r in saved["per_demo"]:               # where a failure began, for every execution
+        assert isinstance(r["object_moved"], dict) and isinstance(r["bridged"], list)
+        assert len(r["ik_miss_max"]) == 2
+        if r["failure"] or (r["interaction"] is not None and r["interaction"] != r["label"]):
+            assert f"| {r['model']} | {r['demo']} | {r['label']} -> " in md
     events = list((run / "tensorboard").rglob("events.out.tfevents.*"))
     assert len(events) >= 2
     assert (run / "figures" / "loocv_rmse.png").is_file()

@@ -239,10 +239,15 @@ def evaluate(cfg, models: dict, train_demos, train_labels, test_ds, test_demos, 
                 row["failure"] = None
                 rows.append(row)
             else:
+                # the object the test demo grasped: holding another one is a failure
+                label = int(test_ds.demos[i].label)
+                target = (cfg.scene.interactions[label].object
+                          if 0 <= label < len(cfg.scene.interactions) else None)
                 res = execute(cfg.scene, post.mean[:, arm].detach().cpu().numpy(),
                               post.mean[:, hand].detach().cpu().numpy(), arm_kind=cfg.data.arm,
                               sensor_noise=cfg.data.sensor_noise,
-                              seed=int(test_ds.demos[i].seed), controller=cfg.eval.controller)
+                              seed=int(test_ds.demos[i].seed), controller=cfg.eval.controller,
+                              target=target)
                 row.update(score_execution(cfg.data.arm, measured[i], s_star, res, layout))
                 (failures if row["failure"] else rows).append(row)
             per_demo.append(row)

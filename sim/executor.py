@@ -144,8 +144,8 @@ def check_grasp(world: World, tactile_mN: np.ndarray, expected: list[int] | None
 
 
 def execute(scene_cfg, arm, hand, arm_kind: str = "pose", sensor_noise="default", seed: int = 0,
-            controller: str = "position", strict: bool = False, world: World | None = None
-            ) -> ExecutionResult:
+            controller: str = "position", strict: bool = False, world: World | None = None,
+            target: str | None = None) -> ExecutionResult:
     """Execute arm trajectory ``arm`` (T, 7) and hand trajectory ``hand`` (T, 5) in the scene.
 
     ``arm_kind`` "pose": flange position + quaternion (w, x, y, z), normalised here, converted to
@@ -159,7 +159,8 @@ def execute(scene_cfg, arm, hand, arm_kind: str = "pose", sensor_noise="default"
     pose is unreachable and comes back as ``failure`` with the arm held at the last waypoint
     reached. With ``strict`` any waypoint missed by more than ``IK_TOL_POS`` / ``IK_TOL_ROT``
     raises ``ValueError``. ``controller``: "position" or
-    "inverse_dynamics".
+    "inverse_dynamics". ``target``: the object the motion should grasp; a grasp that holds
+    another object instead is a failure.
     """
     import torch
 
@@ -173,6 +174,9 @@ def execute(scene_cfg, arm, hand, arm_kind: str = "pose", sensor_noise="default"
     if own:
         world = World.build(scene_cfg)
     try:
+        if target is not None and target not in world.objects:
+            raise ValueError(f"unknown target object {target!r}: the scene has "
+                             f"{list(world.objects)}")
         failure, extra = None, {}
         if arm_kind == "pose":
             poses = arm.copy()
@@ -220,6 +224,8 @@ def execute(scene_cfg, arm, hand, arm_kind: str = "pose", sensor_noise="default"
         if failure is None:
             failure = check_grasp(world, rec["tactile"][-1] if _cfg_get(
                 world.scene_cfg, "check_noisy", False) else _final_force(world))
+        if failure is None and target is not None:
+            failure = _check_target(world, target)
         extra["object_moved"] = _first_moved(world, rec["object_pose"])
         pose = forward_kinematics(torch.as_tensor(rec["arm_joints"])).numpy()
         if arm_kind == "pose" and np.dot(pose[0, 3:], arm[0, 3:]) < 0:
@@ -232,6 +238,18 @@ def execute(scene_cfg, arm, hand, arm_kind: str = "pose", sensor_noise="default"
     finally:
         if own:
             world.close()
+
+
+def _check_target(world: World, target: str) -> str | None:
+    """None if the robot presses on ``target``, else which object it holds instead."""
+    fmin = 2 * float(world.scene_cfg["success"]["min_finger_force"])
+    force = {name: sum(world.contacts_with(name).values()) for name in world.objects}
+    if force[target] >= fmin:
+        return None
+    other = max(force, key=force.get)
+    if force[other] >= fmin:
+        return f"held the {other}, not the {target}"
+    return f"{target} not held"
 
 
 def _first_moved(world: World, object_pose: np.ndarray, dist: float = 0.01,

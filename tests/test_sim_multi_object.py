@@ -41,3 +41,26 @@ def test_three_finger_grasps_leave_ring_and_little_free(world, label):
     assert force[3] < 0.05 and force[4] < 0.05
     assert (force[:3] > 0.15).all()
     assert demo.arrays["object_pose"].shape == (len(demo), 28)
+
+
+def test_a_grasp_holding_another_object_than_the_target_fails(world):
+    """Replaying a bottle grasp's own joints holds the bottle: with the bottle as target it
+    succeeds, with the carton as target it fails and names the bottle (PyBullet's contacts)."""
+    from sim.executor import execute
+    for seed in range(8):
+        demo, failure, _ = demonstrate(world, 0, seed, "zero")
+        if demo is not None:
+            break
+    assert demo is not None, failure
+    obj = world.scene_cfg.interactions[0].object
+    other = next(o for o in world.objects if o != obj)
+    run = dict(arm_kind="joints", sensor_noise="zero", world=world)
+    ok = execute(world.scene_cfg, demo.arrays["arm_joints"], demo.arrays["hand"], target=obj, **run)
+    assert ok.grasped, ok.failure
+    assert sum(world.contacts_with(obj).values()) > 0.3
+    wrong = execute(world.scene_cfg, demo.arrays["arm_joints"], demo.arrays["hand"], target=other,
+                    **run)
+    assert not wrong.grasped and wrong.failure == f"held the {obj}, not the {other}"
+    with pytest.raises(ValueError, match="unknown target object"):
+        execute(world.scene_cfg, demo.arrays["arm_joints"], demo.arrays["hand"], target="cup",
+                **run)

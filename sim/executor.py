@@ -27,6 +27,8 @@ IK_TOL_ROT = 0.05       # rad
 # ... and by more than this, unreachable: the execution stops there and fails
 IK_GIVE_UP_POS = 0.03   # m
 IK_GIVE_UP_ROT = 0.3    # rad
+_TOL = np.array([IK_TOL_POS, IK_TOL_ROT])
+_GIVE_UP = np.array([IK_GIVE_UP_POS, IK_GIVE_UP_ROT])
 
 
 @dataclass
@@ -164,7 +166,7 @@ def execute(scene_cfg, arm, hand, arm_kind: str = "pose", sensor_noise="default"
     """
     import torch
 
-    from tacpromp_torch.kinematics import forward_kinematics, inverse_kinematics
+    from tacpromp_torch.kinematics import forward_kinematics
 
     arm = np.asarray(arm.detach().cpu() if hasattr(arm, "detach") else arm, dtype=float)
     hand = np.asarray(hand.detach().cpu() if hasattr(hand, "detach") else hand, dtype=float)
@@ -183,23 +185,17 @@ def execute(scene_cfg, arm, hand, arm_kind: str = "pose", sensor_noise="default"
             poses[:, 3:] /= np.linalg.norm(poses[:, 3:], axis=1, keepdims=True)
             q_arm, ik_err = _track(poses, seed)
             extra["ik_error"] = ik_err
-            missed = (ik_err[:, 0] > IK_TOL_POS) | (ik_err[:, 1] > IK_TOL_ROT)
-            lost = np.flatnonzero((ik_err[:, 0] > IK_GIVE_UP_POS) | (ik_err[:, 1] > IK_GIVE_UP_ROT))
+            missed = (ik_err > _TOL).any(axis=1)
             if strict and missed.any():
                 t = int(np.flatnonzero(missed)[0])
-                miss = (f"IK error {ik_err[t, 0] * 1000:.1f} mm / {ik_err[t, 1]:.3f} rad"
-                        if np.isfinite(ik_err[t]).all() else "no IK track reaches it")
                 raise ValueError(f"unreachable pose at step {t}: position {poses[t, :3].tolist()}, "
-                                 f"{miss} (joint limits respected)")
-            runs = _runs(lost)
+                                 f"{_miss_text(ik_err[t])}")
+            runs = _runs(np.flatnonzero((ik_err > _GIVE_UP).any(axis=1)))
             if runs and runs[-1][1] == len(poses):
                 # the grasp end is out of reach: held at the last waypoint reached before it
                 step = runs[-1][0]
                 failure = f"unreachable pose at step {step}"
-                extra["message"] = (f"{failure}: " + (
-                    "no IK track reaches it" if not np.isfinite(ik_err[step]).all() else
-                    f"IK error {ik_err[step, 0] * 1000:.1f} mm / {ik_err[step, 1]:.3f} rad")
-                    + " (joint limits respected)")
+                extra["message"] = f"{failure}: {_miss_text(ik_err[step])}"
                 if step == 0:
                     return ExecutionResult(np.zeros((0, 15)), np.zeros((0, 5)), np.zeros((0, 7)),
                                            np.zeros((0, 7)), False, failure, extra)
@@ -238,6 +234,13 @@ def execute(scene_cfg, arm, hand, arm_kind: str = "pose", sensor_noise="default"
     finally:
         if own:
             world.close()
+
+
+def _miss_text(err: np.ndarray) -> str:
+    """What the IK missed a waypoint by, from its (2,) [m, rad] error (inf: no track got there)."""
+    if not np.isfinite(err).all():
+        return "no IK track reaches it (joint limits respected)"
+    return f"IK error {err[0] * 1000:.1f} mm / {err[1]:.3f} rad (joint limits respected)"
 
 
 def _check_target(world: World, target: str) -> str | None:
@@ -306,16 +309,14 @@ def _track(poses: np.ndarray, seed: int, tries: int = 6, retries: int = 0
     from .robot import ARM_HOME
     kw = dict(margin=0.0, tol_pos=IK_TOL_POS, tol_rot=IK_TOL_ROT, retries=retries,
               on_miss="nearest", return_error=True, seed=seed)
-    scale = np.array([IK_TOL_POS, IK_TOL_ROT])
-    give_up = np.array([IK_GIVE_UP_POS, IK_GIVE_UP_ROT])
     best = None
 
     def consider(q, err):
         """Keep the track that reaches the grasp, then loses fewest waypoints, misses fewest."""
         nonlocal best
         err = err.numpy()
-        lost = np.flatnonzero((err > give_up).any(axis=1))
-        miss = err / scale
+        lost = np.flatnonzero((err > _GIVE_UP).any(axis=1))
+        miss = err / _TOL
         key = (bool(len(lost)) and lost[-1] == len(err) - 1, len(lost),
                int((miss > 1).any(axis=1).sum()), float(np.nan_to_num(miss, posinf=1e30).max()))
         if best is None or key < best[0]:
@@ -350,7 +351,7 @@ def _track(poses: np.ndarray, seed: int, tries: int = 6, retries: int = 0
     # the backward track lost the start of the path (it never found its way back after a stretch
     # out of reach): the start from the farthest forward track, if a lost stretch is left
     # between the two to bridge
-    lost_b = (e_b.numpy() > give_up).any(axis=1)
+    lost_b = (e_b.numpy() > _GIVE_UP).any(axis=1)
     if forward is not None and lost_b[0]:
         b0 = int(np.argmin(lost_b)) if not lost_b.all() else len(lost_b)
         s = forward[0]

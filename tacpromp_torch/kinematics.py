@@ -158,9 +158,10 @@ def inverse_kinematics(poses: torch.Tensor, q_init: torch.Tensor, *, tol_pos: fl
     stuck, typically on a joint limit) is retried from ``retries`` starts around the warm start
     (N(0, 0.3^2) rad per joint); of those within tolerance the one nearest the warm start is
     kept, so the path stays on its branch (with the first waypoint's solution as one more
-    start; a run of misses is retried at every fifth waypoint only). If it is still missed: ``on_miss="raise"`` raises
-    ``ValueError("unreachable pose at step t ...")``; ``on_miss="nearest"`` keeps the closest
-    solution and goes on (best-effort tracking, as a Cartesian controller does);
+    start; a run of misses is retried at every fifth waypoint only). If it is still missed:
+    ``on_miss="raise"`` raises ``ValueError("unreachable pose at step t ...")``;
+    ``on_miss="nearest"`` keeps the closest solution and goes on (best-effort tracking, as a
+    Cartesian controller does);
     ``on_miss="stop"`` ends the track there: the joints stay at the last waypoint reached and
     the errors of the missed waypoint and all after it are ``inf``.
 
@@ -226,14 +227,15 @@ def inverse_kinematics(poses: torch.Tensor, q_init: torch.Tensor, *, tol_pos: fl
                 j = int(dist.argmin())
                 qs, err, k = qr, er, j
                 e_p, e_r = float(err[k, :3].norm()), float(err[k, 3:].norm())
+        missed = e_p > tol_pos or e_r > tol_rot
         # a run of missed waypoints is one obstruction (the path is smooth): retried at every
         # fifth waypoint only
-        stuck = stuck + 1 if (e_p > tol_pos or e_r > tol_rot) else 0
-        if (e_p > tol_pos or e_r > tol_rot) and on_miss == "stop":
+        stuck = stuck + 1 if missed else 0
+        if missed and on_miss == "stop":
             out[t:] = q[0]
             errors[t:] = float("inf")
             break
-        if (e_p > tol_pos or e_r > tol_rot) and on_miss == "raise":
+        if missed and on_miss == "raise":
             raise ValueError(f"unreachable pose at step {t}: position {poses[t, :3].tolist()}, "
                              f"IK error {e_p * 1000:.1f} mm / {e_r:.3f} rad (joint limits respected)")
         q = qs[k:k + 1]

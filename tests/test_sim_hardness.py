@@ -5,8 +5,8 @@ import torch
 
 pytest.importorskip("pybullet")
 pytest.importorskip("pytorch_kinematics")
-from omegaconf import OmegaConf
 
+from conftest import first_demo, scene_world
 from sim.demonstrator import demonstrate
 from sim.executor import IK_TOL_POS, IK_TOL_ROT, execute
 from sim.scenes import World
@@ -16,25 +16,15 @@ from tacpromp_torch.kinematics import forward_kinematics
 SCENE = "conf/scene/hardness.yaml"
 
 
-def _demo(world, label, seed=0):
-    for s in range(seed, seed + 10):        # the first successful grasp from seed on
-        demo, failure, _ = demonstrate(world, label, s, "zero")
-        if demo is not None:
-            return demo
-    raise AssertionError(f"no successful demo of interaction {label}: {failure}")
-
-
 @pytest.fixture(scope="module")
 def world():
-    torch.set_num_threads(1)
-    w = World.build(OmegaConf.load(SCENE))
-    yield w
-    w.close()
+    with scene_world(SCENE) as w:
+        yield w
 
 
 @pytest.fixture(scope="module")
 def demos(world):
-    return [_demo(world, label) for label in range(3)]
+    return [first_demo(world, label) for label in range(3)]
 
 
 def _final_force(demo, finger):

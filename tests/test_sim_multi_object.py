@@ -2,23 +2,18 @@
 little free."""
 import numpy as np
 import pytest
-import torch
 
 pytest.importorskip("pybullet")
-from omegaconf import OmegaConf
 
-from sim.demonstrator import demonstrate
-from sim.scenes import World
+from conftest import first_demo, scene_world
 
 SCENE = "conf/scene/multi_object.yaml"
 
 
 @pytest.fixture(scope="module")
 def world():
-    torch.set_num_threads(1)
-    w = World.build(OmegaConf.load(SCENE))
-    yield w
-    w.close()
+    with scene_world(SCENE) as w:
+        yield w
 
 
 def test_scene_has_four_objects_and_two_grasps_each(world):
@@ -32,11 +27,7 @@ def test_scene_has_four_objects_and_two_grasps_each(world):
 
 @pytest.mark.parametrize("label", [1, 5, 7])
 def test_three_finger_grasps_leave_ring_and_little_free(world, label):
-    for seed in range(8):
-        demo, failure, _ = demonstrate(world, label, seed, "zero")
-        if demo is not None:
-            break
-    assert demo is not None, failure
+    demo = first_demo(world, label, tries=8)
     force = np.linalg.norm(demo.arrays["tactile"][-1].reshape(5, 3), axis=1) / 1000.0
     assert force[3] < 0.05 and force[4] < 0.05
     assert (force[:3] > 0.15).all()
@@ -47,11 +38,7 @@ def test_a_grasp_holding_another_object_than_the_target_fails(world):
     """Replaying a bottle grasp's own joints holds the bottle: with the bottle as target it
     succeeds, with the carton as target it fails and names the bottle (PyBullet's contacts)."""
     from sim.executor import execute
-    for seed in range(8):
-        demo, failure, _ = demonstrate(world, 0, seed, "zero")
-        if demo is not None:
-            break
-    assert demo is not None, failure
+    demo = first_demo(world, 0, tries=8)
     obj = world.scene_cfg.interactions[0].object
     other = next(o for o in world.objects if o != obj)
     run = dict(arm_kind="joints", sensor_noise="zero", world=world)

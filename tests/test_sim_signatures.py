@@ -8,14 +8,12 @@ vary within an interaction with where the grasp lands.
 """
 import numpy as np
 import pytest
-import torch
 
 pytest.importorskip("pybullet")
 pytest.importorskip("pytorch_kinematics")
-from omegaconf import OmegaConf
 
+from conftest import scene_world
 from sim.demonstrator import demonstrate
-from sim.scenes import World
 
 SCENE = "conf/scene/hardness.yaml"
 PER_INTERACTION = 4
@@ -32,17 +30,18 @@ def _demos(world, label, n):
     return out
 
 
-@pytest.fixture(scope="module")
-def finals():
-    """(final tactile states (N, 15) [mN], labels (N,))."""
-    torch.set_num_threads(1)
-    world = World.build(OmegaConf.load(SCENE))
-    try:
-        demos = [d for label in range(3) for d in _demos(world, label, PER_INTERACTION)]
-    finally:
-        world.close()
+def _finals(scene: str, n_interactions: int, per: int):
+    """(final tactile states (N, 15) [mN], labels (N,)) of ``per`` demos per interaction."""
+    with scene_world(scene) as world:
+        demos = [d for label in range(n_interactions) for d in _demos(world, label, per)]
     return (np.array([d.arrays["tactile"][-1] for d in demos]),
             np.array([d.label for d in demos]))
+
+
+@pytest.fixture(scope="module")
+def finals():
+    """hardness: (final tactile states (N, 15) [mN], labels (N,))."""
+    return _finals(SCENE, 3, PER_INTERACTION)
 
 
 def _loo_nearest_centroid(X, y) -> float:
@@ -89,14 +88,7 @@ MULTI_PER_INTERACTION = 6
 @pytest.fixture(scope="module")
 def multi_finals():
     """multi_object: (final tactile states (N, 15) [mN], labels (N,)), zero sensor noise."""
-    torch.set_num_threads(1)
-    world = World.build(OmegaConf.load(MULTI_SCENE))
-    try:
-        demos = [d for label in range(8) for d in _demos(world, label, MULTI_PER_INTERACTION)]
-    finally:
-        world.close()
-    return (np.array([d.arrays["tactile"][-1] for d in demos]),
-            np.array([d.label for d in demos]))
+    return _finals(MULTI_SCENE, 8, MULTI_PER_INTERACTION)
 
 
 @pytest.mark.slow

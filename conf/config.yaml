@@ -4,12 +4,17 @@ defaults:
   - model: tacpromp
   - eval: default
   - trainer: default
+  - logger: tensorboard
+  - callbacks: default
+  - optional paper: ${scene}   # the paper's reference numbers for this scene (conf/paper/), if any
   - _self_
 
 seed: 0
+threads: 1                # torch threads (small tensor work is fastest single-threaded here)
+progress_bar: true        # tqdm bars of the recording and LOOCV, the Trainer's bar
 experiment: ${scene.name}
-run_dir: null            # default: Hydra's run directory (outputs/DATE/TIME)
-resume: false            # reuse the fitted models / Lightning checkpoints found in run_dir
+run_dir: null             # default: Hydra's run directory (outputs/DATE/TIME)
+resume: false             # reuse the fitted models / Lightning checkpoints found in run_dir
 data:
   root: data              # cache of simulated datasets (relative to the launch directory)
   path: null              # a user's own dataset directory (format: tacpromp_torch/data.py)
@@ -18,3 +23,4 @@ data:
   demos_per_interaction: 20
   workers: 2              # simulation processes
   sensor_noise: default   # name of a noise model in sim/tactile.py (zero for tests)
+  batch_size: 64          # demonstrations per E-step batch of the Lightning fit

@@ -7,23 +7,19 @@ position error (FK of the executed joints vs the recorded pose) and the final ta
     python scripts/replay_demos.py /path/to/dataset [--arm pose|joints] [--noise default]
                                    [--limit 10]
 
-A dataset written by sim.record names in its meta.json the scene config it was recorded with.
+A dataset recorded by sim.record names in its meta.json the scene config it was recorded with.
 """
 from __future__ import annotations
 
 import argparse
 import json
-import sys
 import time
-from pathlib import Path
 
 import numpy as np
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from sim.executor import execute  # noqa: E402
-from tacpromp_torch.data import load_dataset  # noqa: E402
+from sim.executor import execute
+from tacpromp_torch.data import load_dataset
 
 
 def main(argv=None) -> None:

@@ -2,11 +2,13 @@
 
 ``sim`` knows PyBullet and nothing about ProMPs. Modules:
 
+- :mod:`sim.config`       the typed scene config (:class:`sim.config.SceneConfig`)
 - :mod:`sim.robot`        URDF generation (Panda arm + hand) and the actuator coupling
+- :mod:`sim.kinematics`   Panda forward kinematics and waypoint IK (pytorch-kinematics)
 - :mod:`sim.tactile`      fingertip force sensors and their noise models
-- :mod:`sim.scenes`       the paper's two scenes ("hardness", "multi_object")
+- :mod:`sim.scenes`       a scene's world: table, stands, objects of primitive parts, robot
 - :mod:`sim.demonstrator` scripted demonstrations (in place of the paper's glove teleoperation)
 - :mod:`sim.executor`     execution of an arm + hand trajectory, returning the tactile response
 - :mod:`sim.render`       PNG / GIF pictures (DIRECT mode, TinyRenderer)
-- :mod:`sim.record`       ``python -m sim.record +exp=hardness`` writes a dataset
+- :mod:`sim.record`       the demonstrations of a dataset split (``generate``)
 """

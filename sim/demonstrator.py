@@ -16,8 +16,8 @@ One demonstration of interaction ``label`` with seed ``seed`` (everything random
    by slerp, the hand pre-shaping on the way), a straight approach, closing the hand
    (minimum-jerk), holding. Phase lengths are drawn in ``timing``.
 
-The Cartesian path goes through the waypoint IK of :mod:`tacpromp_torch.kinematics` and is
-played by :func:`sim.executor.rollout`; what is recorded is the robot's actual state.
+The Cartesian path goes through the waypoint IK of :meth:`sim.robot.Robot.ik` and is played by
+:func:`sim.executor.rollout`; what is recorded is the robot's actual state.
 """
 from __future__ import annotations
 
@@ -25,14 +25,16 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from tacpromp_torch.data import Demonstration
 
-from .executor import check_grasp, rollout, _final_force
-from .geometry import (axis_angle, continuous_quats, matrix_to_quat, min_jerk, quat_to_matrix,
-                       slerp)
+from tacpromp_torch.data import Demonstration
+from tacpromp_torch.orientation import (axis_angle_to_matrix, make_continuous,
+                                        matrix_to_quaternion, slerp)
+
+from .config import InteractionConfig, SceneConfig
+from .executor import check_grasp, rollout
 from .robot import ACTUATORS, ARM_HOME, actuator_ranges, mount_transform
-from .scenes import World, _cfg_get
-from .tactile import TactileSensors
+from .scenes import World
+from .tactile import TactileSensors, noise_free_reading
 
 
 MAX_DRAWS = 60          # initial poses drawn before a plan is given up
@@ -53,8 +55,10 @@ class Plan:
     resampled_initial: int = 0
 
 
-def interactions(scene_cfg) -> list:
-    return list(scene_cfg["interactions"])
+def min_jerk(n: int) -> np.ndarray:
+    """(n,) the minimum-jerk profile 10 s^3 - 15 s^4 + 6 s^5 on s in (0, 1]."""
+    s = np.arange(1, n + 1) / n
+    return 10 * s ** 3 - 15 * s ** 4 + 6 * s ** 5
 
 
 def _u(rng, lo_hi) -> float:
@@ -62,9 +66,9 @@ def _u(rng, lo_hi) -> float:
     return float(rng.uniform(lo, hi)) if hi > lo else lo
 
 
-def nominal_palm_rotation(inter) -> np.ndarray:
-    x = np.asarray(inter["palm_x"], dtype=float)
-    z = np.asarray(inter["palm_z"], dtype=float)
+def nominal_palm_rotation(inter: InteractionConfig) -> np.ndarray:
+    x = np.asarray(inter.palm_x, dtype=float)
+    z = np.asarray(inter.palm_z, dtype=float)
     x /= np.linalg.norm(x)
     z = z - np.dot(z, x) * x
     z /= np.linalg.norm(z)
@@ -78,43 +82,45 @@ def flange_from_palm(p_palm, R_palm) -> tuple[np.ndarray, np.ndarray]:
 
 
 def pose7(p, R) -> np.ndarray:
-    return np.concatenate([p, matrix_to_quat(R)])
+    return np.concatenate([p, matrix_to_quaternion(R)])
 
 
-def grasp_pose(world: World, inter, rng) -> tuple[np.ndarray, np.ndarray, dict]:
+def grasp_pose(world: World, inter: InteractionConfig, rng
+               ) -> tuple[np.ndarray, np.ndarray, dict]:
     """(flange grasp pose (7,), flange pre-grasp pose (7,), drawn variation)."""
-    var = {"along": _u(rng, _cfg_get(inter, "along", [0, 0])),
-           "shift": _u(rng, _cfg_get(inter, "shift", [0, 0])),
-           "depth": _u(rng, _cfg_get(inter, "depth", [0, 0])),
-           "yaw": math.radians(float(_cfg_get(inter, "yaw", 0))) * rng.uniform(-1, 1),
-           "tilt": math.radians(float(_cfg_get(inter, "tilt", 0))) * rng.uniform(-1, 1),
+    var = {"along": _u(rng, inter.along),
+           "shift": _u(rng, inter.shift),
+           "depth": _u(rng, inter.depth),
+           "yaw": math.radians(inter.yaw) * rng.uniform(-1, 1),
+           "tilt": math.radians(inter.tilt) * rng.uniform(-1, 1),
            "tilt_axis": rng.uniform(0, 2 * math.pi),
-           "standoff": _u(rng, inter["standoff"])}
-    point, R_obj = world.part_frame(inter["object"], inter["part"], var["along"])
+           "standoff": _u(rng, inter.standoff)}
+    point, R_obj = world.part_frame(inter.object, inter.part, var["along"])
     R0 = R_obj @ nominal_palm_rotation(inter)
     a = var["tilt_axis"]
     tilt_axis = R0 @ np.array([0.0, math.cos(a), math.sin(a)])      # in the palm plane
-    R = axis_angle(R_obj[:, 2], var["yaw"]) @ axis_angle(tilt_axis, var["tilt"]) @ R0
-    g = np.asarray(inter["grasp_centre"], dtype=float) + np.array([var["depth"], var["shift"], 0])
+    R = axis_angle_to_matrix(R_obj[:, 2], var["yaw"]) @ axis_angle_to_matrix(tilt_axis,
+                                                                              var["tilt"]) @ R0
+    g = np.asarray(inter.grasp_centre, dtype=float) + np.array([var["depth"], var["shift"], 0])
     p_palm = point - R @ g
     pf, Rf = flange_from_palm(p_palm, R)
     pre = pf + var["standoff"] * R[:, 0]          # back along the palm normal
     return pose7(pf, Rf), pose7(pre, Rf), var
 
 
-def nominal_grasp_quaternion(world: World, inter) -> np.ndarray:
-    point, R_obj = world.part_frame(inter["object"], inter["part"])
+def nominal_grasp_quaternion(world: World, inter: InteractionConfig) -> np.ndarray:
+    point, R_obj = world.part_frame(inter.object, inter.part)
     _, Rf = flange_from_palm(point, R_obj @ nominal_palm_rotation(inter))
-    return matrix_to_quat(Rf)
+    return matrix_to_quaternion(Rf)
 
 
-def sample_initial_pose(scene_cfg, rng) -> np.ndarray:
+def sample_initial_pose(scene: SceneConfig, rng) -> np.ndarray:
     """(7,) flange pose drawn in the ``initial_pose`` ranges (paper Appendix C), wxyz."""
-    c = scene_cfg["initial_pose"]
-    p = [_u(rng, c[k]) for k in ("x", "y", "z")]
-    q = np.array([_u(rng, c[k]) for k in ("qw", "qx", "qy", "qz")])
+    c = scene.initial_pose
+    p = [_u(rng, getattr(c, k)) for k in ("x", "y", "z")]
+    q = np.array([_u(rng, getattr(c, k)) for k in ("qw", "qx", "qy", "qz")])
     while np.linalg.norm(q) < 1e-3:
-        q = np.array([_u(rng, c[k]) for k in ("qw", "qx", "qy", "qz")])
+        q = np.array([_u(rng, getattr(c, k)) for k in ("qw", "qx", "qy", "qz")])
     return np.concatenate([p, q / np.linalg.norm(q)])
 
 
@@ -157,11 +163,11 @@ def _nominal_pre_grasp_joints(world: World, label: int) -> np.ndarray:
     does not depend on the demo), computed once per world."""
     cache = world.extra.setdefault("nominal_pre_grasp", {})
     if label not in cache:
-        inter = interactions(world.scene_cfg)[label]
-        point, R_obj = world.part_frame(inter["object"], inter["part"])
+        inter = world.scene.interactions[label]
+        point, R_obj = world.part_frame(inter.object, inter.part)
         R = R_obj @ nominal_palm_rotation(inter)
-        pf, Rf = flange_from_palm(point - R @ np.asarray(inter["grasp_centre"], dtype=float), R)
-        pre = pose7(pf + float(np.mean(inter["standoff"])) * R[:, 0], Rf)
+        pf, Rf = flange_from_palm(point - R @ np.asarray(inter.grasp_centre, dtype=float), R)
+        pre = pose7(pf + float(np.mean(inter.standoff)) * R[:, 0], Rf)
         # among IK solutions from many starts, the collision-free one nearest the rest posture
         rng = np.random.default_rng(label)
         r = world.robot
@@ -182,21 +188,22 @@ def _nominal_pre_grasp_joints(world: World, label: int) -> np.ndarray:
 
 
 def plan_demo(world: World, label: int, rng) -> Plan:
-    cfg = world.scene_cfg
+    cfg = world.scene
     _ik = _ik_world(world)
-    inter = interactions(cfg)[label]
+    inter = cfg.interactions[label]
     grasp, pre, var = grasp_pose(world, inter, rng)
-    tm = cfg["timing"]
-    n_transit, n_approach, n_close, n_hold = (int(rng.integers(tm[k][0], tm[k][1] + 1))
-                                              for k in ("transit", "approach", "close", "hold"))
+    tm = cfg.timing
+    n_transit, n_approach, n_close, n_hold = (int(rng.integers(r[0], r[1] + 1))
+                                              for r in (tm.transit, tm.approach, tm.close, tm.hold))
     # hand: relaxed start -> pre-shape during transit -> close pattern
     ranges = actuator_ranges()
-    h0 = ranges[:, 0] + rng.uniform(*cfg["initial_pose"]["hand"], size=5) * (ranges[:, 1] - ranges[:, 0])
+    h0 = ranges[:, 0] + rng.uniform(*cfg.initial_pose.hand, size=5) * (ranges[:, 1] - ranges[:, 0])
     h0 = np.clip(h0, 0.0, None)
-    pre_shape = np.asarray(inter["preshape"], dtype=float)
-    close = np.array([_u(rng, inter["close"][a]) for a in ACTUATORS])
-    expected = [0] + [k for k, a in zip((1, 2), ACTUATORS[2:4]) if inter["close"][a][1] > 0]
-    ring = inter["close"]["ring_little_flexion"][1] > 0
+    pre_shape = np.asarray(inter.preshape, dtype=float)
+    close = np.array([_u(rng, getattr(inter.close, a)) for a in ACTUATORS])
+    expected = [0] + [k for k, a in zip((1, 2), ACTUATORS[2:4])
+                      if getattr(inter.close, a)[1] > 0]
+    ring = inter.close.ring_little_flexion[1] > 0
     expected += [3, 4] if ring else []
     unexpected = [] if ring else [3, 4]
 
@@ -208,7 +215,7 @@ def plan_demo(world: World, label: int, rng) -> Plan:
     q_pre = _ik(pre, _nominal_pre_grasp_joints(world, label), restarts=16,
                 seed=int(rng.integers(1 << 30)))[0]
     q_approach = _ik(approach, q_pre)
-    bump_max = float(_cfg_get(cfg, "path_bump", 0.0))
+    bump_max = cfg.path_bump
     for attempt in range(MAX_DRAWS):
         init = sample_initial_pose(cfg, rng)
         try:
@@ -220,9 +227,9 @@ def plan_demo(world: World, label: int, rng) -> Plan:
             continue
         bump_dir = rng.normal(size=3)
         bump = bump_max * rng.uniform(0, 1) * bump_dir / np.linalg.norm(bump_dir)
-        bump[2] += float(_cfg_get(cfg, "path_lift", 0.0)) * (0.5 + attempt / MAX_DRAWS)
+        bump[2] += cfg.path_lift * (0.5 + attempt / MAX_DRAWS)
         s = min_jerk(n_transit)
-        turn = float(_cfg_get(cfg, "turn_share", 1.0))
+        turn = cfg.turn_share
         s_rot = min_jerk(max(1, int(round(turn * n_transit))))
         s_rot = np.concatenate([s_rot, np.ones(n_transit - len(s_rot))])
         transit = np.array([np.concatenate([init[:3] + si * (pre[:3] - init[:3])
@@ -234,7 +241,7 @@ def plan_demo(world: World, label: int, rng) -> Plan:
         except ValueError:
             # the straight Cartesian transit leaves the reachable set: move in joint space
             # (minimum jerk from q_init to q_pre, bent by a random joint offset)
-            dq = rng.normal(size=7) * float(_cfg_get(cfg, "joint_bump", 0.15))
+            dq = rng.normal(size=7) * cfg.joint_bump
             q_transit = np.array([q_init + si * (q_pre - q_init) + math.sin(math.pi * si) * dq
                                   for si in s])
             q_transit = np.clip(q_transit, world.robot.arm_lower + 0.01, world.robot.arm_upper - 0.01)
@@ -271,9 +278,9 @@ def demonstrate(world: World, label: int, seed: int, sensor_noise="default"
     world.reset(plan.arm_q[0], plan.hand[0])
     sensors = TactileSensors(world.robot, sensor_noise, np.random.default_rng([seed, 1]))
     rec = rollout(world, plan.arm_q, plan.hand, sensors)
-    failure = check_grasp(world, _final_force(world), plan.expected, plan.unexpected)
-    ref = nominal_grasp_quaternion(world, interactions(world.scene_cfg)[label])
-    rec["arm_pose"][:, 3:] = continuous_quats(rec["arm_pose"][:, 3:], ref)
+    failure = check_grasp(world, noise_free_reading(world.robot), plan.expected, plan.unexpected)
+    ref = nominal_grasp_quaternion(world, world.scene.interactions[label])
+    rec["arm_pose"][:, 3:] = make_continuous(rec["arm_pose"][:, 3:], ref)
     if failure is not None:
         return None, failure, plan.variation
     demo = Demonstration(arrays=rec, label=int(label), seed=int(seed))

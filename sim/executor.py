@@ -7,18 +7,23 @@ physics steps and records the robot state and the fingertip forces.
 
 :func:`execute` is what an evaluation calls with an inferred motion: the scene is reset to the
 world the demonstrations were recorded in, the robot starts at the trajectory's first state
-(pose trajectories go through the waypoint IK of :mod:`tacpromp_torch.kinematics`), and the
-result says whether the object ended up grasped.
+(pose trajectories go through the waypoint IK of :mod:`sim.kinematics`), and the result says
+whether the object ended up grasped.
 """
 from __future__ import annotations
 
 from dataclasses import dataclass, field
 
 import numpy as np
+import torch
 
-from .geometry import continuous_quats, xyzw_to_wxyz
-from .scenes import World, _cfg_get
-from .tactile import TactileSensors
+from tacpromp_torch.orientation import make_continuous, xyzw_to_wxyz
+
+from .config import SceneConfig
+from .kinematics import forward_kinematics, inverse_kinematics
+from .robot import ARM_HOME
+from .scenes import World
+from .tactile import TactileSensors, noise_free_reading
 
 
 # a waypoint the IK misses by more than this is not reached (joint limits respected) ...
@@ -111,7 +116,7 @@ def rollout(world: World, arm_q: np.ndarray, hand: np.ndarray, sensors: TactileS
         out["object_pose"].append(world.object_poses())
     arrays = {k: np.array(v) for k, v in out.items()}
     q = arrays["arm_pose"][:, 3:]
-    arrays["arm_pose"][:, 3:] = continuous_quats(q / np.linalg.norm(q, axis=1, keepdims=True))
+    arrays["arm_pose"][:, 3:] = make_continuous(q / np.linalg.norm(q, axis=1, keepdims=True))
     arrays["time"] = np.arange(T) * rec_dt
     return arrays
 
@@ -123,15 +128,15 @@ def check_grasp(world: World, tactile_mN: np.ndarray, expected: list[int] | None
     ``tactile_mN`` (15,) is the final reading. Without ``expected`` fingers (execution of an
     unknown motion) a grasp needs the thumb and at least one other fingertip in contact.
     """
-    s = world.scene_cfg["success"]
+    s = world.scene.success
     for name in world.objects:
         dist, tilt = world.object_displacement(name)
-        if tilt > np.radians(float(s["max_tilt_deg"])):
+        if tilt > np.radians(s.max_tilt_deg):
             return f"{name} knocked over"
-        if dist > float(s["max_displacement"]):
+        if dist > s.max_displacement:
             return f"{name} displaced by {dist * 100:.1f} cm"
     force = np.linalg.norm(np.asarray(tactile_mN).reshape(5, 3), axis=1) / 1000.0
-    fmin = float(s["min_finger_force"])
+    fmin = s.min_finger_force
     if expected is None:
         if force[0] < fmin or (force[1:] >= fmin).sum() < 1:
             return "not grasped"
@@ -145,10 +150,11 @@ def check_grasp(world: World, tactile_mN: np.ndarray, expected: list[int] | None
     return None
 
 
-def execute(scene_cfg, arm, hand, arm_kind: str = "pose", sensor_noise="default", seed: int = 0,
+def execute(scene: SceneConfig | dict, arm, hand, arm_kind: str = "pose", sensor_noise="default", seed: int = 0,
             controller: str = "position", strict: bool = False, world: World | None = None,
             target: str | None = None) -> ExecutionResult:
-    """Execute arm trajectory ``arm`` (T, 7) and hand trajectory ``hand`` (T, 5) in the scene.
+    """Execute arm trajectory ``arm`` (T, 7) and hand trajectory ``hand`` (T, 5) in ``scene``
+    (a SceneConfig or its dict; ``world``: an already built world of it to reuse).
 
     ``arm_kind`` "pose": flange position + quaternion (w, x, y, z), normalised here, converted to
     joints by warm-started IK; "joints": Panda joint angles. The scene is reset to the world of
@@ -164,17 +170,13 @@ def execute(scene_cfg, arm, hand, arm_kind: str = "pose", sensor_noise="default"
     "inverse_dynamics". ``target``: the object the motion should grasp; a grasp that holds
     another object instead is a failure.
     """
-    import torch
-
-    from tacpromp_torch.kinematics import forward_kinematics
-
     arm = np.asarray(arm.detach().cpu() if hasattr(arm, "detach") else arm, dtype=float)
     hand = np.asarray(hand.detach().cpu() if hasattr(hand, "detach") else hand, dtype=float)
     if arm.ndim != 2 or arm.shape[1] != 7 or hand.shape != (len(arm), 5):
         raise ValueError(f"execute wants arm (T, 7) and hand (T, 5), got {arm.shape}, {hand.shape}")
     own = world is None
     if own:
-        world = World.build(scene_cfg)
+        world = World.build(scene)
     try:
         if target is not None and target not in world.objects:
             raise ValueError(f"unknown target object {target!r}: the scene has "
@@ -218,8 +220,8 @@ def execute(scene_cfg, arm, hand, arm_kind: str = "pose", sensor_noise="default"
         sensors = TactileSensors(world.robot, sensor_noise, np.random.default_rng(seed))
         rec = rollout(world, q_arm, hand, sensors, controller)
         if failure is None:
-            failure = check_grasp(world, rec["tactile"][-1] if _cfg_get(
-                world.scene_cfg, "check_noisy", False) else _final_force(world))
+            failure = check_grasp(world, rec["tactile"][-1] if world.scene.check_noisy
+                                  else noise_free_reading(world.robot))
         if failure is None and target is not None:
             failure = _check_target(world, target)
         extra["object_moved"] = _first_moved(world, rec["object_pose"])
@@ -245,7 +247,7 @@ def _miss_text(err: np.ndarray) -> str:
 
 def _check_target(world: World, target: str) -> str | None:
     """None if the robot presses on ``target``, else which object it holds instead."""
-    fmin = 2 * float(world.scene_cfg["success"]["min_finger_force"])
+    fmin = 2 * world.scene.success.min_finger_force
     force = {name: sum(world.contacts_with(name).values()) for name in world.objects}
     if force[target] >= fmin:
         return None
@@ -302,11 +304,6 @@ def _track(poses: np.ndarray, seed: int, tries: int = 6, retries: int = 0
     own). ``retries`` (restarts around a stuck waypoint, see ``inverse_kinematics``) are off by
     default: what they find may lie on another branch, which the arm would swing to within one
     step (2.2 rad, measured on a multi_object test motion)."""
-    import torch
-
-    from tacpromp_torch.kinematics import inverse_kinematics
-
-    from .robot import ARM_HOME
     kw = dict(margin=0.0, tol_pos=IK_TOL_POS, tol_rot=IK_TOL_ROT, retries=retries,
               on_miss="nearest", return_error=True, seed=seed)
     best = None
@@ -359,8 +356,3 @@ def _track(poses: np.ndarray, seed: int, tries: int = 6, retries: int = 0
             consider(torch.cat([forward[1][:s], q_b[s:]]), torch.cat([forward[2][:s], e_b[s:]]))
     return best[1], best[2]
 
-
-def _final_force(world: World) -> np.ndarray:
-    """(15,) noise-free fingertip forces [mN] now (for the success check)."""
-    s = TactileSensors(world.robot, "zero")
-    return s.raw() * 1000.0

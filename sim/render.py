@@ -13,7 +13,9 @@ from pathlib import Path
 
 import numpy as np
 
-from .geometry import wxyz_to_xyzw
+from tacpromp_torch.orientation import wxyz_to_xyzw
+
+from .config import SceneConfig
 from .scenes import World
 
 DEFAULT_CAMERA = {"distance": 0.55, "yaw": 60.0, "pitch": -30.0}
@@ -64,13 +66,14 @@ def _arrays(run) -> dict:
     return dict(run)
 
 
-def render_png(scene_cfg, run, step: int = -1, path=None, world: World | None = None,
+def render_png(scene: SceneConfig | dict, run, step: int = -1, path=None, world: World | None = None,
                **camera) -> np.ndarray:
     """Image of step ``step`` of ``run`` (a Demonstration, an ExecutionResult or a dict of
-    arrays); written to ``path`` (PNG) when given."""
+    arrays) in ``scene`` (or in ``world``, a built world of it); written to ``path`` (PNG) when
+    given."""
     import imageio.v2 as imageio
     own = world is None
-    world = World.build(scene_cfg) if own else world
+    world = World.build(scene) if own else world
     try:
         arrays = _arrays(run)
         _pose_world(world, arrays, step)
@@ -84,12 +87,12 @@ def render_png(scene_cfg, run, step: int = -1, path=None, world: World | None = 
     return img
 
 
-def render_gif(scene_cfg, run, path, every: int = 4, fps: int = 15, world: World | None = None,
+def render_gif(scene: SceneConfig | dict, run, path, every: int = 4, fps: int = 15, world: World | None = None,
                **camera) -> Path:
     """A GIF (or .mp4) of ``run``, one frame every ``every`` recorded steps."""
     import imageio.v2 as imageio
     own = world is None
-    world = World.build(scene_cfg) if own else world
+    world = World.build(scene) if own else world
     try:
         arrays = _arrays(run)
         T = len(arrays["arm_joints"])
@@ -108,46 +111,3 @@ def render_gif(scene_cfg, run, path, every: int = 4, fps: int = 15, world: World
         imageio.mimwrite(path, frames, duration=1.0 / fps, loop=0)
     return path
 
-
-def interaction_camera(world: World, inter, distance: float = 0.36) -> dict:
-    """A camera on the grasped part, from the side of the hand away from the arm."""
-    point, R_obj = world.part_frame(inter["object"], inter["part"])
-    back = R_obj @ np.asarray(inter["palm_x"], dtype=float)        # towards the arm
-    side = np.cross(back, [0.0, 0.0, 1.0])
-    if np.linalg.norm(side) < 1e-6:            # top grasp: from across the part's axis
-        side = np.cross(R_obj @ np.asarray(inter["palm_z"], dtype=float), [0.0, 0.0, 1.0])
-        side = side - 0.4 * np.array([1.0, 0.0, 0.0])
-    others = [o.base_position for name, o in world.objects.items() if name != inter["object"]]
-
-    def eye(s):
-        d = s / np.linalg.norm(s) - 0.35 * back + np.array([0.0, 0.0, 0.55])
-        return point + distance * d / np.linalg.norm(d)
-
-    def clearance(e):       # how far the eye's line of sight stays from the other objects
-        return min([np.linalg.norm((e - o)[:2]) for o in others] + [1.0])
-
-    candidates = [eye(side), eye(-side)]
-    if abs(back[2]) < 0.5:  # side grasps: prefer the camera on the robot's side of the hand
-        candidates.sort(key=lambda e: e[0])
-        return {"target": point, "eye": candidates[0]}
-    return {"target": point, "eye": max(candidates, key=clearance)}
-
-
-def interaction_pictures(scene_cfg, dataset, out_dir, size=(320, 240)) -> list[Path]:
-    """One PNG per interaction: the last step of the first demo of each label in ``dataset``."""
-    import imageio.v2 as imageio
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    world = World.build(scene_cfg)
-    paths = []
-    try:
-        for label, inter in enumerate(scene_cfg["interactions"]):
-            demo = next(d for d in dataset.demos if d.label == label)
-            _pose_world(world, _arrays(demo), -1)
-            img = render_world(world, size=size, **interaction_camera(world, inter))
-            path = out_dir / f"{scene_cfg['name']}_{label}_{inter['name']}.png"
-            imageio.imwrite(path, img)
-            paths.append(path)
-    finally:
-        world.close()
-    return paths

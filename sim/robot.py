@@ -12,8 +12,8 @@ the wrist. Each finger ends in a small "pad" link fixed to the distal phalanx at
 fingertip frame; the force/torque sensor of that fixed joint is the fingertip's 3-D force sensor
 (see :mod:`sim.tactile`). Only pads collide at the fingertips, so every fingertip contact is felt.
 
-PyBullet ignores ``<mimic>``; the coupling is done on the controller side (NOTES.md): every finger
-joint has its own position motor whose target is multiplier x actuator command.
+PyBullet ignores ``<mimic>``; the coupling is done on the controller side: every finger joint has
+its own position motor whose target is multiplier x actuator command.
 """
 from __future__ import annotations
 
@@ -28,6 +28,8 @@ from pathlib import Path
 
 import numpy as np
 import yaml
+
+from tacpromp_torch.orientation import matrix_to_rpy, quaternion_to_matrix
 
 ASSETS = Path(__file__).parent / "assets"
 KINEMATICS_YAML = ASSETS / "rh8d_kinematics.yaml"
@@ -73,26 +75,6 @@ def actuator_ranges() -> np.ndarray:
     """(5, 2) command range of each actuator, in :data:`ACTUATORS` order."""
     act = hand_figures()["actuators"]
     return np.array([act[a]["range"] for a in ACTUATORS], dtype=float)
-
-
-# --------------------------------------------------------------------------------------------
-# small rotation helpers (URDF rpy = fixed axes x-y-z, R = Rz(y) Ry(p) Rx(r))
-def rpy_to_matrix(rpy) -> np.ndarray:
-    r, p, y = rpy
-    cr, sr, cp, sp, cy, sy = math.cos(r), math.sin(r), math.cos(p), math.sin(p), math.cos(y), math.sin(y)
-    return np.array([[cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
-                     [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
-                     [-sp, cp * sr, cp * cr]])
-
-
-def matrix_to_rpy(R) -> tuple[float, float, float]:
-    R = np.asarray(R, dtype=float)
-    p = math.atan2(-R[2, 0], math.hypot(R[0, 0], R[1, 0]))
-    if abs(R[2, 0]) > 1 - 1e-9:            # gimbal lock: pitch +-90 deg, roll folded into yaw
-        return 0.0, p, math.atan2(-R[0, 1], R[1, 1])
-    r = math.atan2(R[2, 1], R[2, 2])
-    y = math.atan2(R[1, 0], R[0, 0])
-    return r, p, y
 
 
 def mount_transform() -> tuple[np.ndarray, np.ndarray]:
@@ -275,7 +257,7 @@ class Robot:
     thumb_factor: float = 1.0
 
     @classmethod
-    def load(cls, p, finger_effort: float = 0.3, thumb_factor: float = 2.0) -> "Robot":
+    def load(cls, p, finger_effort: float, thumb_factor: float) -> "Robot":
         body = p.loadURDF(str(urdf_path(finger_effort)), [0, 0, 0], [0, 0, 0, 1],
                           useFixedBase=True, flags=p.URDF_USE_INERTIA_FROM_FILE)
         names = {}
@@ -333,7 +315,7 @@ class Robot:
         js = [self.finger_joints[ACTUATOR_SENSE_JOINT[a]] for a in ACTUATORS]
         return np.array([s[0] for s in self.p.getJointStates(self.body, js)])
 
-    # ---- planning IK (PyBullet's own kinematics, fast; execution uses tacpromp_torch.kinematics)
+    # ---- planning IK (PyBullet's own kinematics, fast; execution uses sim.kinematics)
     def ik(self, poses, q0, tol_pos: float = 1e-3, tol_rot: float = 2e-2, iters: int = 30,
            damping: float = 0.02, margin: float = 0.01) -> np.ndarray:
         """Joint angles (T, 7) reaching flange ``poses`` (T, 7) [position, wxyz], waypoint by
@@ -341,7 +323,6 @@ class Robot:
 
         Raises ``ValueError("unreachable pose at step t ...")``.
         """
-        from .geometry import quat_to_matrix
         p, body = self.p, self.body
         poses = np.atleast_2d(np.asarray(poses, dtype=float))
         lo, hi = self.arm_lower + margin, self.arm_upper - margin
@@ -352,7 +333,7 @@ class Robot:
         out = np.empty((len(poses), 7))
         eye = np.eye(6)
         for t, pose in enumerate(poses):
-            R_t = quat_to_matrix(pose[3:])
+            R_t = quaternion_to_matrix(pose[3:])
             for _ in range(iters if t else max(iters, 120)):
                 for j, v in zip(self.arm, q):
                     p.resetJointState(body, j, float(v))

@@ -1,11 +1,12 @@
-"""The paper's scenes built in PyBullet from the ``scene`` config group (conf/scene/*.yaml).
+"""The paper's scenes built in PyBullet from a :class:`sim.config.SceneConfig`.
 
 A :class:`World` is one PyBullet DIRECT client holding the floor, a table, the robot and the
 scene's objects. Objects are made of primitive parts (frustum, cylinder, box, sphere) stacked
 along their vertical axis; a part with ``stiffness`` is made compliant with
-``changeDynamics(contactStiffness, contactDamping)`` (a linear spring, NOTES.md). The world is
-built once and then reset with ``restoreState`` to the state saved right after building, so that
-a demonstration does not depend on what the client simulated before (same seed, same demo).
+``changeDynamics(contactStiffness, contactDamping)`` (a linear spring). :meth:`World.reset`
+goes back with ``restoreState`` to the state saved right after building; that leaves solver
+state behind, so a demonstration that must not depend on what the client simulated before runs
+in a freshly built world (:mod:`sim.record` does).
 """
 from __future__ import annotations
 
@@ -16,15 +17,8 @@ import numpy as np
 import pybullet as pb
 from pybullet_utils.bullet_client import BulletClient
 
+from .config import ObjectConfig, PartConfig, SceneConfig
 from .robot import ARM_PARK, Robot
-
-
-def _cfg_get(cfg, key, default=None):
-    try:
-        v = cfg[key]
-    except (KeyError, AttributeError, TypeError):
-        return default
-    return default if v is None else v
 
 
 def frustum_mesh(r_bottom: float, r_top: float, height: float, n: int = 24, phase: float = 0.0):
@@ -45,70 +39,61 @@ def frustum_mesh(r_bottom: float, r_top: float, height: float, n: int = 24, phas
     return verts, idx
 
 
-def _horizontal(part) -> bool:
-    return str(_cfg_get(part, "axis", "z")) == "x"
-
-
-def part_shapes(p, part) -> tuple[int, int]:
+def part_shapes(p, part: PartConfig) -> tuple[int, int]:
     """(collision, visual) shape ids of one part, centred at its own middle.
 
     A part with ``axis: x`` lies horizontally along the object's x axis (its "bottom" radius at
     the root, -x), otherwise it stands along z.
     """
-    kind = part["shape"]
-    rgba = list(_cfg_get(part, "rgba", [0.6, 0.6, 0.6, 1.0]))
+    kind = part.shape
+    rgba = list(part.rgba)
     if kind in ("frustum", "cylinder"):
-        rb = part["radius_bottom"] if kind == "frustum" else part["radius"]
-        rt = part["radius_top"] if kind == "frustum" else part["radius"]
-        n = int(_cfg_get(part, "sides", 24))
-        v, i = frustum_mesh(rb, rt, part["height"], n, math.pi / n if _horizontal(part) else 0.0)
-        for ax, key in ((0, "flat_x"), (1, "flat_y")):   # a D-shaped section: cut flat at
-            f = _cfg_get(part, key)                 # f x the ring radius (f < 0: the -x/-y side)
-            if f is not None:
-                f = float(f)
+        rb = part.radius_bottom if kind == "frustum" else part.radius
+        rt = part.radius_top if kind == "frustum" else part.radius
+        n = part.sides
+        v, i = frustum_mesh(rb, rt, part.height, n, math.pi / n if part.horizontal else 0.0)
+        for ax, f in ((0, part.flat_x), (1, part.flat_y)):   # a D-shaped section: cut flat at
+            if f is not None:                      # f x the ring radius (f < 0: the -x/-y side)
                 v = [[*u[:ax], max(u[ax], f * r) if f < 0 else min(u[ax], f * r), *u[ax + 1:]]
                      for u, r in zip(v, [rb] * n + [rt] * n + [rb, rt])]
-        lean = float(_cfg_get(part, "lean_x", 0.0))   # a leaning body: its top end shifted
+        lean = part.lean_x                              # a leaning body: its top end shifted
         v = [[a + lean * (c > 0), b, c] for a, b, c in v]   # this much along x [m]
-        aspect = float(_cfg_get(part, "aspect", 1.0))   # elliptic section: y radius = aspect x r
-        v = [[a, b * aspect, c] for a, b, c in v]
-        if _horizontal(part):
+        v = [[a, b * part.aspect, c] for a, b, c in v]   # elliptic section: y radius = aspect x r
+        if part.horizontal:
             v = [[c, b, -a] for a, b, c in v]
         col = p.createCollisionShape(p.GEOM_MESH, vertices=v)
         vis = p.createVisualShape(p.GEOM_MESH, vertices=v, indices=i, rgbaColor=rgba)
     elif kind == "box":
-        he = [s / 2 for s in part["size"]]
+        he = [s / 2 for s in part.size]
         col = p.createCollisionShape(p.GEOM_BOX, halfExtents=he)
         vis = p.createVisualShape(p.GEOM_BOX, halfExtents=he, rgbaColor=rgba)
-    elif kind == "sphere":
-        col = p.createCollisionShape(p.GEOM_SPHERE, radius=part["radius"])
-        vis = p.createVisualShape(p.GEOM_SPHERE, radius=part["radius"], rgbaColor=rgba)
     else:
-        raise ValueError(f"unknown part shape {kind!r}")
+        col = p.createCollisionShape(p.GEOM_SPHERE, radius=part.radius)
+        vis = p.createVisualShape(p.GEOM_SPHERE, radius=part.radius, rgbaColor=rgba)
     return col, vis
 
 
-def part_height(part) -> float:
+def part_height(part: PartConfig) -> float:
     """Vertical extent of a part."""
-    if part["shape"] == "box":
-        return float(part["size"][2])
-    if part["shape"] == "sphere":
-        return 2.0 * float(part["radius"])
-    if _horizontal(part):
-        return 2.0 * float(_cfg_get(part, "radius_bottom", _cfg_get(part, "radius", 0.0)))
-    return float(part["height"])
+    if part.shape == "box":
+        return part.size[2]
+    if part.shape == "sphere":
+        return 2.0 * part.radius
+    if part.horizontal:
+        return 2.0 * (part.radius_bottom if part.radius_bottom is not None else part.radius)
+    return part.height
 
 
-def part_layout(parts) -> list[np.ndarray]:
+def part_layout(parts: list[PartConfig]) -> list[np.ndarray]:
     """Centre of every part in the object frame (origin at the bottom centre): vertical parts
     stack up along z, a horizontal part lies on the top of the stack, its root on the axis."""
     centres, z = [], 0.0
     for k, q in enumerate(parts):
         h = part_height(q)
-        if _horizontal(q) and k == 0:          # a lying object: centred on its position
+        if q.horizontal and k == 0:            # a lying object: centred on its position
             centres.append(np.array([0.0, 0.0, h / 2]))
-        elif _horizontal(q):
-            centres.append(np.array([float(q["height"]) / 2, 0.0, z + h / 2]))
+        elif q.horizontal:
+            centres.append(np.array([q.height / 2, 0.0, z + h / 2]))
         else:
             centres.append(np.array([0.0, 0.0, z + h / 2]))
         z += h
@@ -124,7 +109,7 @@ class SceneObject:
     part_names: list[str]
     part_centres: list[np.ndarray]  # each part's middle in the object frame (bottom centre = 0)
     part_axes: list[np.ndarray]     # each part's axis in the object frame
-    cfg: object
+    cfg: ObjectConfig
 
     def part_link(self, part: str) -> int:
         return self.part_names.index(part) - 1      # base is -1, then links 0, 1, ...
@@ -132,9 +117,9 @@ class SceneObject:
 
 @dataclass
 class World:
-    """One PyBullet client with table, robot and the objects of ``scene_cfg``."""
+    """One PyBullet client with table, robot and the objects of the scene ``scene``."""
 
-    scene_cfg: object
+    scene: SceneConfig
     p: BulletClient
     robot: Robot
     objects: dict[str, SceneObject]
@@ -145,24 +130,26 @@ class World:
     extra: dict = field(default_factory=dict)
 
     @classmethod
-    def build(cls, scene_cfg) -> "World":
+    def build(cls, scene: SceneConfig | dict) -> "World":
+        """A new PyBullet DIRECT client with the world of ``scene`` (a SceneConfig or its dict)."""
+        scene = SceneConfig.coerce(scene)
         p = BulletClient(pb.DIRECT)
-        phys = scene_cfg["physics"]
-        rate = float(phys["rate_hz"])
+        phys = scene.physics
+        rate = phys.rate_hz
         p.setPhysicsEngineParameter(fixedTimeStep=1.0 / rate, numSubSteps=0,
-                                    numSolverIterations=int(_cfg_get(phys, "solver_iterations", 50)),
+                                    numSolverIterations=phys.solver_iterations,
                                     deterministicOverlappingPairs=1)
-        p.setGravity(0, 0, float(_cfg_get(phys, "gravity", -9.81)))
-        # robot first (NOTES.md: contact friction directions depend on the query order)
-        robot = Robot.load(p, finger_effort=float(scene_cfg["hand"]["max_torque"]),
-                           thumb_factor=float(_cfg_get(scene_cfg["hand"], "thumb_factor", 1.0)))
+        p.setGravity(0, 0, phys.gravity)
+        # the robot first: contact friction directions depend on the order bodies are created
+        robot = Robot.load(p, finger_effort=scene.hand.max_torque,
+                           thumb_factor=scene.hand.thumb_factor)
         for j in robot.pads:
-            p.changeDynamics(robot.body, j, lateralFriction=float(scene_cfg["hand"]["pad_friction"]))
+            p.changeDynamics(robot.body, j, lateralFriction=scene.hand.pad_friction)
         plane = p.createMultiBody(0, p.createCollisionShape(p.GEOM_PLANE),
                                   p.createVisualShape(p.GEOM_PLANE, rgbaColor=[0.9, 0.9, 0.9, 1]))
-        t = scene_cfg["table"]
-        he = list(t["half_extents"])
-        centre = [t["centre"][0], t["centre"][1], he[2]]
+        t = scene.table
+        he = list(t.half_extents)
+        centre = [t.centre[0], t.centre[1], he[2]]
         table = p.createMultiBody(0, p.createCollisionShape(p.GEOM_BOX, halfExtents=he),
                                   p.createVisualShape(p.GEOM_BOX, halfExtents=he,
                                                       rgbaColor=[0.55, 0.42, 0.3, 1]),
@@ -171,19 +158,18 @@ class World:
         table_top = 2 * he[2]
         objects = {}
         static = [table]
-        for o in scene_cfg["objects"]:
+        for o in scene.objects:
             base = table_top
-            ped = _cfg_get(o, "pedestal")
-            if ped is not None:          # a static stand under the object
-                he_p = [float(v) / 2 for v in ped["size"]]
+            if o.pedestal is not None:          # a static stand under the object
+                he_p = [v / 2 for v in o.pedestal.size]
                 static.append(p.createMultiBody(
                     0, p.createCollisionShape(p.GEOM_BOX, halfExtents=he_p),
                     p.createVisualShape(p.GEOM_BOX, halfExtents=he_p, rgbaColor=[0.4, 0.4, 0.42, 1]),
-                    basePosition=[o["position"][0], o["position"][1], table_top + he_p[2]]))
+                    basePosition=[o.position[0], o.position[1], table_top + he_p[2]]))
                 p.changeDynamics(static[-1], -1, lateralFriction=0.8)
                 base = table_top + 2 * he_p[2]
-            objects[o["name"]] = _make_object(p, o, base)
-        world = cls(scene_cfg, p, robot, objects, table_top, 1.0 / rate, int(phys["substeps"]),
+            objects[o.name] = _make_object(p, o, base)
+        world = cls(scene, p, robot, objects, table_top, 1.0 / rate, phys.substeps,
                     extra={"plane": plane, "table": table, "static": static})
         robot.reset(ARM_PARK, np.zeros(5))
         world.settle()
@@ -246,21 +232,21 @@ class World:
         return out
 
 
-def _make_object(p, o, table_top: float) -> SceneObject:
-    parts = list(o["parts"])
+def _make_object(p, o: ObjectConfig, table_top: float) -> SceneObject:
+    parts = list(o.parts)
     centres = part_layout(parts)
     shapes = [part_shapes(p, q) for q in parts]
-    total_mass = float(o["mass"])
-    given = {k: float(q["mass"]) for k, q in enumerate(parts) if _cfg_get(q, "mass") is not None}
+    total_mass = o.mass
+    given = {k: q.mass for k, q in enumerate(parts) if q.mass is not None}
     rest = [k for k in range(len(parts)) if k not in given]
     heights = [part_height(parts[k]) for k in rest]
     masses = [given.get(k, 0.0) for k in range(len(parts))]
     for k, h in zip(rest, heights):
         masses[k] = (total_mass - sum(given.values())) * h / sum(heights)
-    if bool(_cfg_get(o, "fixed", False)):      # clamped to its stand: a static body
+    if o.fixed:                         # clamped to its stand: a static body
         masses = [0.0] * len(parts)
-    pos = np.array([o["position"][0], o["position"][1], table_top])
-    yaw = math.radians(float(_cfg_get(o, "yaw_deg", 0.0)))
+    pos = np.array([o.position[0], o.position[1], table_top])
+    yaw = math.radians(o.yaw_deg)
     quat = p.getQuaternionFromEuler([0, 0, yaw])
     n = len(parts) - 1
     c, s = math.cos(yaw), math.sin(yaw)
@@ -277,10 +263,10 @@ def _make_object(p, o, table_top: float) -> SceneObject:
         linkJointTypes=[p.JOINT_FIXED] * n, linkJointAxis=[[0, 0, 1]] * n)
     for k, q in enumerate(parts):
         link = k - 1
-        kw = dict(lateralFriction=float(_cfg_get(q, "friction", _cfg_get(o, "friction", 0.8))),
+        kw = dict(lateralFriction=q.friction if q.friction is not None else o.friction,
                   spinningFriction=0.001, rollingFriction=0.0)
-        if _cfg_get(q, "stiffness") is not None:
-            kw.update(contactStiffness=float(q["stiffness"]), contactDamping=float(q["damping"]))
+        if q.stiffness is not None:
+            kw.update(contactStiffness=q.stiffness, contactDamping=q.damping)
         p.changeDynamics(body, link, **kw)
-    axes = [np.array([1.0, 0, 0]) if _horizontal(q) else np.array([0, 0, 1.0]) for q in parts]
-    return SceneObject(o["name"], body, pos, yaw, [q["name"] for q in parts], centres, axes, o)
+    axes = [np.array([1.0, 0, 0]) if q.horizontal else np.array([0, 0, 1.0]) for q in parts]
+    return SceneObject(o.name, body, pos, yaw, [q.name for q in parts], centres, axes, o)

@@ -2,12 +2,12 @@
 
 Each fingertip pad hangs on the distal phalanx by a fixed joint whose force/torque sensor is
 enabled. PyBullet reports the reaction force of that joint in the pad frame (the RH8D fingertip
-frame); it equals minus the contact force on the pad (NOTES.md: agrees with the summed contact
-points within 0.01 N, friction included), so the sensor reads ``-reaction`` [N] -> mN. The pad's
-own weight (4 g, ~40 mN) is taken out (a sensor zeroed in free air).
+frame); it equals minus the contact force on the pad (it agrees with the summed contact points
+within 0.01 N, friction included), so the sensor reads ``-reaction`` [N] -> mN. The pad's own
+weight (4 g, ~40 mN) is taken out (a sensor zeroed in free air).
 
 A reading is the mean over the physics steps of one recorded step (the sensor's own filtering),
-then the noise model of the scene's ``data.sensor_noise`` is applied:
+then a noise model (:data:`NOISE_MODELS`, chosen by name) is applied:
 
     reading = gain * force + bias + additive,   gain ~ N(1, multiplicative) per step and axis,
     additive ~ N(0, additive_mN), bias ~ N(0, bias_mN) drawn once per demonstration and axis.
@@ -17,8 +17,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-
-from .robot import FINGERS
 
 
 @dataclass(frozen=True)
@@ -73,7 +71,7 @@ class TactileSensors:
         g = np.array([0.0, 0.0, self._gravity])
         for k, s in enumerate(p.getLinkStates(body, self.robot.pads)):
             R = np.array(p.getMatrixFromQuaternion(s[5])).reshape(3, 3)
-            out[3 * k:3 * k + 3] = WEIGHT_SIGN * self._pad_mass[k] * (R.T @ g)
+            out[3 * k:3 * k + 3] = self._pad_mass[k] * (R.T @ g)
         return out
 
     def raw(self) -> np.ndarray:
@@ -97,5 +95,6 @@ class TactileSensors:
         return f
 
 
-WEIGHT_SIGN = 1.0
-FINGER_AXES = [f"{f}_{a}" for f in FINGERS for a in "xyz"]
+def noise_free_reading(robot) -> np.ndarray:
+    """(15,) the fingertip forces [mN] now, without noise (what a success check judges)."""
+    return TactileSensors(robot, "zero").raw() * 1000.0

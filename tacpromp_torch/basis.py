@@ -33,7 +33,7 @@ def gaussian_basis(z: Tensor, num_basis: int, width: float | None = None) -> Ten
     logits = -0.5 * ((z[:, None] - centres[None, :]) / width) ** 2
     # Normalising in log space keeps far-off phases finite (no 0/0). Entries below 1e-30 are set
     # to zero: they are 14 orders below float64 resolution of a row that sums to one, and left
-    # in they become subnormal numbers in products, which made conditioning 7x slower.
+    # in they become subnormal numbers in products, which slow conditioning down several-fold.
     phi = torch.softmax(logits, dim=-1)
     return torch.where(phi < 1e-30, torch.zeros_like(phi), phi)
 

@@ -163,3 +163,57 @@ def trajectory_variance_reduction(basis: Tensor, moments: Conditioned, num_chann
                                           upper=False)                      # (..., m, P)
     q = white.reshape(*white.shape[:-1], num_channels, k) @ basis.T            # (..., m, D, T)
     return (q ** 2).sum(-3).transpose(-1, -2)
+
+
+class MixtureConditioning:
+    """Every component of a weight-space mixture conditioned on observations (eqs. 7 and 10).
+
+    The mixture has components d with weights ``log_weights`` (*b, C), means ``means``
+    (*b, C, P) and covariances U ``covs`` U^T + sigma2 (I - U U^T), ``covs`` (*b, C, r, r). Either
+    one mixture (``*b`` empty) is conditioned on each of the n rows of ``y`` (n, m), or a batch
+    of mixtures (``*b`` = (n,), e.g. cross-validation folds) each on its own row of ``y``.
+
+    Computed at once: ``log_marginal`` (n, C), log p(y | d) of eq. (10); ``probs`` (n, C),
+    p(d | y); and ``component`` (n,), the most probable component d*. The gain of a component,
+    :meth:`moments`, and the posterior weight means, :meth:`posterior_mean` and
+    :meth:`weights_mean`, are formed on demand (each is P x m per component).
+    """
+
+    def __init__(self, means: Tensor, covs: Tensor, log_weights: Tensor, factor: Tensor,
+                 sigma2: Tensor, obs: ObservationModel, y: Tensor):
+        self.means, self.factor, self.obs, self.y = means, factor, obs, y
+        self.batched = means.ndim == 3
+        hu = obs.project_factor(factor)                                      # (m, r)
+        c_hut = covs @ hu.T                                                  # (*b, C, r, m)
+        self.chol = innovation_cholesky(hu, c_hut, sigma2, obs)              # (*b, C, m, m)
+        self.prior_obs = obs.project_mean(means)                             # (*b, C, m)
+        self.log_marginal = log_marginal(Conditioned(None, self.chol, self.prior_obs),
+                                         y[:, None, :])                      # (n, C)
+        self.probs = torch.softmax(self.log_marginal + log_weights, -1)
+        self.component = self.probs.argmax(-1)
+        # Sigma H^T = U (C - sigma2 I) (H U)^T + sigma2 H^T
+        self.inner = c_hut - sigma2 * hu.T                                   # (*b, C, r, m)
+        self.ht_scaled = sigma2 * obs.transpose_dense()                      # (P, m)
+
+    def _index(self, component: int, rows: Tensor):
+        return (rows, component) if self.batched else component
+
+    def moments(self, component: int, rows: Tensor | None = None) -> Conditioned:
+        """Sigma H^T, chol(H Sigma H^T + Sigma_y*) and H mu of one component (of the mixtures
+        of ``rows`` when batched)."""
+        i = self._index(component, rows)
+        return Conditioned(self.factor @ self.inner[i] + self.ht_scaled, self.chol[i],
+                           self.prior_obs[i])
+
+    def posterior_mean(self, component: int, rows: Tensor) -> Tensor:
+        """mu_new of eq. (7) of ``component`` for the observations ``rows``: (len(rows), P)."""
+        i = self._index(component, rows)
+        return posterior_mean(self.means[i], self.moments(component, rows), self.y[rows])
+
+    def weights_mean(self) -> Tensor:
+        """Posterior weight mean (n, P) of every observation on its component d*."""
+        out = self.means.new_empty(self.y.shape[0], self.means.shape[-1])
+        for c in torch.unique(self.component).tolist():
+            rows = (self.component == c).nonzero()[:, 0]
+            out[rows] = self.posterior_mean(c, rows)
+        return out

@@ -14,15 +14,20 @@ Covariance models (``cov_model``), each plus ``reg * I`` (diagonal loading):
   - ``"shrunk"``: (n_d S_d + kappa S_pool) / (n_d + kappa): the MAP estimate under a
                   normal-inverse-Wishart prior centred on the pooled covariance, kappa pseudo-demos
                   strong. Well-posed with 4 demos per component and 1350 dimensions.
+
+:class:`EMState` is the one EM loop: initialisation (restarts), E-step statistics, M-step,
+re-seeding of empty components, convergence, the choice of the best restart and the closed-form
+one-component case. :func:`fit_gmm` drives it in a plain loop; ``lightning.EMModule`` drives the
+same object one iteration per epoch, summing the statistics over batches and processes.
 """
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Callable
 
 import torch
-from torch import Tensor
+from torch import Tensor, nn
 
 from .conditioning import cholesky
 
@@ -39,15 +44,15 @@ class GMM:
     log_weights: Tensor
     means: Tensor
     covs: Tensor
-    log_likelihood: Tensor | None = None          # (B,) mean per-demo log-likelihood at the end
-    history: list[Tensor] = field(default_factory=list)  # per iteration, (B,)
+    log_likelihood: Tensor | None = None   # (B,) mean per-demo log-likelihood at the end
+    history: Tensor | None = None          # (n_iter, B) mean log-likelihood per iteration
     n_iter: int = 0
 
     def select(self, index: Tensor) -> "GMM":
-        pick = lambda x: x[index]  # noqa: E731
+        pick = lambda x: None if x is None else x[index]  # noqa: E731
+        history = None if self.history is None else self.history[:, index]
         return GMM(pick(self.log_weights), pick(self.means), pick(self.covs),
-                   None if self.log_likelihood is None else pick(self.log_likelihood),
-                   [pick(h) for h in self.history], self.n_iter)
+                   pick(self.log_likelihood), history, self.n_iter)
 
 
 def component_log_prob(z: Tensor, means: Tensor, covs: Tensor) -> Tensor:
@@ -88,18 +93,6 @@ def reseed_empty(z: Tensor, mask: Tensor, loglik: Tensor, nk: Tensor, sz: Tensor
     return nk, sz, szz
 
 
-def _chunked_e_step(z: Tensor, mask: Tensor, gmm: GMM, chunk: int = CHUNK
-                    ) -> tuple[Tensor, Tensor]:
-    """e_step over fits in chunks, so the (fits, D, r, N) intermediates stay in cache."""
-    if z.shape[0] <= chunk:
-        return e_step(z, mask, gmm)
-    parts = [e_step(z[i:i + chunk], mask[i:i + chunk],
-                    GMM(gmm.log_weights[i:i + chunk], gmm.means[i:i + chunk],
-                        gmm.covs[i:i + chunk]))
-             for i in range(0, z.shape[0], chunk)]
-    return torch.cat([p[0] for p in parts]), torch.cat([p[1] for p in parts])
-
-
 def sufficient_stats(z: Tensor, resp: Tensor) -> tuple[Tensor, Tensor, Tensor]:
     """n_d (B, D), sum_i r_id z_i (B, D, r), sum_i r_id z_i z_i^T (B, D, r, r)."""
     nk = resp.sum(1)
@@ -113,7 +106,7 @@ def m_step(nk: Tensor, sz: Tensor, szz: Tensor, n: Tensor, *, cov_model: str, re
     """Eq. (9) from sufficient statistics, with the chosen covariance model.
 
     A component with (almost) no responsibility keeps a well-posed state: mean at the origin of
-    the weight span, pooled covariance, and a tiny weight; callers re-seed it (see ``fit_gmm``).
+    the weight span, pooled covariance, and a tiny weight; ``EMState.update`` re-seeds it.
     """
     r = sz.shape[-1]
     eye = torch.eye(r, device=sz.device, dtype=sz.dtype)
@@ -210,64 +203,208 @@ def converged(mean_ll: Tensor, prev: Tensor, tol: float) -> Tensor:
     return (mean_ll - prev).abs() < tol * (1 + mean_ll.abs())
 
 
+
+
+@dataclass(frozen=True)
+class EMSettings:
+    """What an EM fit is asked for: D components, the covariance model and the stopping rule."""
+
+    n_components: int
+    cov_model: str = "shrunk"
+    reg: float = 1e-6
+    kappa: float = 4.0
+    tol: float = 1e-6
+    max_iter: int = 100
+
+    def __post_init__(self):
+        if self.cov_model not in COV_MODELS:
+            raise ValueError(f"unknown covariance model {self.cov_model!r}; choose from "
+                             f"{COV_MODELS}")
+
+    def m_step(self, nk: Tensor, sz: Tensor, szz: Tensor, n: Tensor) -> GMM:
+        """Eq. (9) with these settings (see :func:`m_step`)."""
+        return m_step(nk, sz, szz, n, cov_model=self.cov_model, reg=self.reg, kappa=self.kappa)
+
+
+@dataclass
+class Statistics:
+    """The E-step of the active fits (A of them) over a set of demos: sums over those demos, so
+    the statistics of disjoint sets (batches, processes) add up to those of their union."""
+
+    nk: Tensor       # (A, D)        sum_i r_id
+    sz: Tensor       # (A, D, r)     sum_i r_id z_i
+    szz: Tensor      # (A, D, r, r)  sum_i r_id z_i z_i^T
+    loglik: Tensor   # (A, N)        log p(z_i) of every demo of the set, 0 for the others
+
+    def fields(self) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        return self.nk, self.sz, self.szz, self.loglik
+
+    def map(self, fn: Callable[[Tensor], Tensor]) -> "Statistics":
+        """Apply ``fn`` to every field, e.g. a sum across processes."""
+        return Statistics(*(fn(x) for x in self.fields()))
+
+    def __add__(self, other: "Statistics") -> "Statistics":
+        return Statistics(*(a + b for a, b in zip(self.fields(), other.fields())))
+
+
+class EMState(nn.Module):
+    """The state of B independent EM fits and the one EM iteration that advances them.
+
+    ``start`` sets the starting points (``n_init`` k-means++ restarts per fit, see
+    :func:`restarts`; given responsibilities; or the closed form for one component) and the
+    first M-step. Then, until ``update`` returns True: ``statistics`` runs the E-step (eq. 8) of
+    the fits still iterating, on all demos or a subset of them, and ``update`` takes the
+    statistics summed over all demos: it records the mean log-likelihood, re-seeds empty
+    components, runs the M-step (eq. 9) and retires the fits that have converged. ``result``
+    picks the best restart of every fit. Everything that changes lives in buffers, so a
+    checkpoint of a module holding an EMState resumes the fit.
+    """
+
+    def __init__(self, settings: EMSettings):
+        super().__init__()
+        self.settings = settings
+        self.n_restarts = 1
+
+    def start(self, z: Tensor, mask: Tensor | None = None, *, n_init: int = 1, seed: int = 0,
+              features: Tensor | None = None, init_resp: Tensor | None = None) -> "EMState":
+        """Starting points for each of the point sets z (B, N, r) (demos with mask False left
+        out). With ``init_resp`` (B, N, D) EM starts from those responsibilities; one component
+        starts from (and, in closed form, ends at) the mean and covariance of the demos;
+        otherwise ``n_init`` restarts per fit run as one batch, ``n_init`` more seeded on
+        ``features`` (B, N, f) if given (see :func:`restarts`)."""
+        k = self.settings.n_components
+        b, n, _ = z.shape
+        if mask is None:
+            mask = torch.ones(b, n, dtype=torch.bool, device=z.device)
+        counts = mask.sum(-1)
+        if int(counts.min()) < k:
+            raise ValueError(f"fewer demonstrations ({int(counts.min())}) than mixture "
+                             f"components ({k})")
+        maskf = mask.to(z.dtype)
+        if init_resp is not None:
+            resp = init_resp * maskf[..., None]
+        elif k == 1:
+            resp = maskf[..., None]
+        else:
+            z, maskf, resp, self.n_restarts = restarts(z, maskf, k, n_init, seed, features)
+        n_fits = z.shape[0]
+        opts = dict(dtype=z.dtype, device=z.device)
+        self.register_buffer("z", z, persistent=False)
+        self.register_buffer("mask", maskf, persistent=False)
+        self.register_buffer("n", maskf.sum(-1), persistent=False)
+        gmm = self.settings.m_step(*sufficient_stats(z, resp), self.n)
+        self.register_buffer("log_weights", gmm.log_weights)
+        self.register_buffer("means", gmm.means)
+        self.register_buffer("covs", gmm.covs)
+        self.register_buffer("prev", torch.full((n_fits,), -math.inf, **opts))
+        self.register_buffer("active", torch.ones(n_fits, dtype=torch.bool, device=z.device))
+        self.register_buffer("history", torch.full((self.settings.max_iter, n_fits), math.nan,
+                                                   **opts))
+        self.register_buffer("n_iter", torch.zeros((), dtype=torch.long, device=z.device))
+        return self
+
+    def _active(self) -> Tensor:
+        return self.active.nonzero()[:, 0]
+
+    @property
+    def done(self) -> bool:
+        """Every fit has converged, or ``max_iter`` iterations have run."""
+        return not bool(self.active.any()) or int(self.n_iter) >= self.settings.max_iter
+
+    def zero_statistics(self) -> Statistics:
+        """Statistics of no demos, the start of a sum."""
+        a = int(self.active.sum())
+        d, (n, r) = self.settings.n_components, self.z.shape[1:]
+        opts = dict(dtype=self.z.dtype, device=self.z.device)
+        return Statistics(torch.zeros(a, d, **opts), torch.zeros(a, d, r, **opts),
+                          torch.zeros(a, d, r, r, **opts), torch.zeros(a, n, **opts))
+
+    def statistics(self, demos: Tensor | None = None) -> Statistics:
+        """E-step of the active fits on the demos ``demos`` (indices; default all), in chunks of
+        CHUNK fits so that the (fits, D, r, N) intermediates stay in cache."""
+        if self.done:
+            return self.zero_statistics()
+        idx = self._active()
+        z, mask = self.z[idx], self.mask[idx]
+        if demos is not None:
+            z, mask = z[:, demos], mask[:, demos]
+        parts = [e_step(z[i:i + CHUNK], mask[i:i + CHUNK],
+                        GMM(self.log_weights[idx[i:i + CHUNK]], self.means[idx[i:i + CHUNK]],
+                            self.covs[idx[i:i + CHUNK]]))
+                 for i in range(0, len(idx), CHUNK)]
+        resp = torch.cat([p[0] for p in parts]) if len(parts) > 1 else parts[0][0]
+        loglik = torch.cat([p[1] for p in parts]) if len(parts) > 1 else parts[0][1]
+        if demos is not None:
+            full = torch.zeros(len(idx), self.z.shape[1], dtype=loglik.dtype,
+                               device=loglik.device)
+            full[:, demos] = loglik
+            loglik = full
+        return Statistics(*sufficient_stats(z, resp), loglik)
+
+    def update(self, stats: Statistics) -> bool:
+        """One EM iteration from the statistics of all demos; True when every fit has converged
+        (relative change of its mean log-likelihood below ``tol``, no component re-seeded) or
+        ``max_iter`` iterations have run. One component is done after its first iteration."""
+        if self.done:
+            return True
+        idx = self._active()
+        z, mask, n = self.z[idx], self.mask[idx], self.n[idx]
+        mean_ll = (stats.loglik * mask).sum(-1) / n
+        current = self.prev.clone()
+        current[idx] = mean_ll
+        self.history[int(self.n_iter)] = current
+        self.n_iter += 1
+        nk, sz, szz = stats.nk, stats.sz, stats.szz
+        empty = nk < EMPTY
+        if bool(empty.any()):
+            nk, sz, szz = reseed_empty(z, mask, stats.loglik, nk, sz, szz)
+        new = self.settings.m_step(nk, sz, szz, n)
+        self.log_weights[idx], self.means[idx], self.covs[idx] = \
+            new.log_weights, new.means, new.covs
+        done = converged(mean_ll, self.prev[idx], self.settings.tol) & ~empty.any(-1)
+        if self.settings.n_components == 1:
+            # the closed form: the M-step of the demos' statistics is the fit (summed over
+            # batches or processes, it equals the start's up to rounding)
+            done = torch.ones_like(done)
+        self.prev.copy_(current)
+        self.active[idx[done]] = False
+        return self.done
+
+    def best_log_likelihood(self) -> float:
+        """The highest mean log-likelihood over all fits at the last iteration."""
+        return float(self.prev.max())
+
+    def run(self, callback: Callable[[int, Tensor], None] | None = None) -> "EMState":
+        """Iterate to the end; ``callback(iteration, mean_log_likelihood (B,))`` after each."""
+        done = False
+        while not done:
+            done = self.update(self.statistics())
+            if callback is not None:
+                callback(int(self.n_iter), self.prev)
+        return self
+
+    def result(self) -> GMM:
+        """The final E-step and, per fit, the restart with the highest log-likelihood."""
+        gmm = GMM(self.log_weights, self.means, self.covs)
+        _, loglik = e_step(self.z, self.mask, gmm)
+        final = (loglik * self.mask).sum(-1) / self.n
+        b = final.shape[0] // self.n_restarts
+        best = best_restart(final.view(b, self.n_restarts)) + \
+            torch.arange(b, device=final.device) * self.n_restarts
+        n_iter = int(self.n_iter)
+        return GMM(gmm.log_weights, gmm.means, gmm.covs, final, self.history[:n_iter],
+                   n_iter).select(best)
+
+
 def fit_gmm(z: Tensor, mask: Tensor | None, n_components: int, *, n_init: int = 3,
             max_iter: int = 100, tol: float = 1e-6, cov_model: str = "shrunk",
             reg: float = 1e-6, kappa: float = 4.0, seed: int = 0,
             callback: Callable[[int, Tensor], None] | None = None,
             init_resp: Tensor | None = None, init_features: Tensor | None = None) -> GMM:
-    """Fit a mixture to each of the B point sets z (B, N, r) (demos with mask False left out).
-
-    ``n_init`` k-means++ restarts per fit run as one batch; with ``init_features`` (B, N, f)
-    another ``n_init`` restarts are seeded by k-means++ on those features (see ``restarts``). The
-    restart with the highest final log-likelihood wins. ``init_resp`` (B, N, D) starts EM from
-    given responsibilities instead. Returns a GMM with batch B.
-    """
-    if cov_model not in COV_MODELS:
-        raise ValueError(f"unknown covariance model {cov_model!r}; choose from {COV_MODELS}")
-    b, n, r = z.shape
-    if mask is None:
-        mask = torch.ones(b, n, dtype=torch.bool, device=z.device)
-    counts = mask.sum(-1)
-    if int(counts.min()) < n_components:
-        raise ValueError(f"fewer demonstrations ({int(counts.min())}) than mixture components "
-                         f"({n_components})")
-    maskf = mask.to(z.dtype)
-    if init_resp is None:
-        zz, mm, resp, n_init = restarts(z, maskf, n_components, n_init, seed, init_features)
-    else:
-        zz, mm, resp, n_init = z, maskf, init_resp * maskf[..., None], 1
-    nn_ = mm.sum(-1)
-    gmm = m_step(*sufficient_stats(zz, resp), nn_, cov_model=cov_model, reg=reg, kappa=kappa)
-    # Fits that have converged leave the batch: only the active ones are iterated further.
-    active = torch.arange(zz.shape[0], device=z.device)
-    prev = torch.full((zz.shape[0],), -math.inf, dtype=z.dtype, device=z.device)
-    history, it = [], 0
-    for it in range(1, max_iter + 1):
-        za, ma, na = zz[active], mm[active], nn_[active]
-        sub = GMM(gmm.log_weights[active], gmm.means[active], gmm.covs[active])
-        resp, loglik = _chunked_e_step(za, ma, sub)
-        mean_ll = (loglik * ma).sum(-1) / na
-        current = prev.clone()
-        current[active] = mean_ll
-        history.append(current)
-        if callback is not None:
-            callback(it, current)
-        nk, sz, szz = sufficient_stats(za, resp)
-        empty = nk < EMPTY
-        if bool(empty.any()):
-            nk, sz, szz = reseed_empty(za, ma, loglik, nk, sz, szz)
-        new = m_step(nk, sz, szz, na, cov_model=cov_model, reg=reg, kappa=kappa)
-        gmm.log_weights[active], gmm.means[active], gmm.covs[active] = \
-            new.log_weights, new.means, new.covs
-        done = converged(mean_ll, prev[active], tol) & ~empty.any(-1)
-        prev = current
-        active = active[~done]
-        if active.numel() == 0:
-            break
-    _, loglik = e_step(zz, mm, gmm)
-    final = (loglik * mm).sum(-1) / nn_
-    gmm.log_likelihood, gmm.history, gmm.n_iter = final, history, it
-    if n_init > 1:
-        best = best_restart(final.view(b, n_init)) + torch.arange(b, device=z.device) * n_init
-        gmm = gmm.select(best)
-    return gmm
+    """Fit a mixture to each of the B point sets z (B, N, r) (demos with mask False left out):
+    :class:`EMState` in a plain loop. See :meth:`EMState.start` for ``n_init``, ``init_resp`` and
+    ``init_features``. Returns a GMM with batch B."""
+    settings = EMSettings(n_components, cov_model, reg, kappa, tol, max_iter)
+    state = EMState(settings).start(z, mask, n_init=n_init, seed=seed, features=init_features,
+                                    init_resp=init_resp)
+    return state.run(callback).result()

@@ -6,7 +6,7 @@ from typing import Mapping
 import torch
 from torch import Tensor
 
-from .layout import DEFAULT_LAYOUT
+from .layout import ChannelLayout
 from .orientation import geodesic_angle
 
 
@@ -46,19 +46,17 @@ def orientation_error(desired: Tensor, real: Tensor, kind: str = "euclidean") ->
 
 def robot_rmse(desired: Tensor, real: Tensor, layout: Mapping[str, int] | None = None,
                arm: str = "pose") -> dict[str, Tensor]:
-    """Robot RMSE of eq. (12) between full trajectories (..., T, D) in ``layout`` order.
+    """Robot RMSE of eq. (12) between full trajectories (..., T, D) in ``layout`` order (group ->
+    size; default ``{"tactile": 15, "hand": 5, "arm": 7}``).
 
     Returns ``hand`` (Delta_h, rad) and, for ``arm="pose"``, ``arm_position`` (Delta_a^p, m),
     ``arm_orientation`` (Delta_a^o, Euclidean) and ``arm_orientation_geodesic`` (rad, the RMS of
     the rotation angle); for ``arm="joints"`` ``arm_joints`` (rad).
     """
-    layout = dict(DEFAULT_LAYOUT if layout is None else layout)
-    start, sl = 0, {}
-    for name, size in layout.items():
-        sl[name] = slice(start, start + size)
-        start += size
-    if desired.shape != real.shape or desired.shape[-1] != start:
-        raise ValueError(f"trajectories must both be (..., T, {start}); got "
+    channels = ChannelLayout(layout)
+    sl, d = channels.slices, channels.num_channels
+    if desired.shape != real.shape or desired.shape[-1] != d:
+        raise ValueError(f"trajectories must both be (..., T, {d}); got "
                          f"{tuple(desired.shape)} and {tuple(real.shape)}")
     out = {"hand": rmse(desired[..., sl["hand"]], real[..., sl["hand"]])}
     a_d, a_r = desired[..., sl["arm"]], real[..., sl["arm"]]

@@ -9,14 +9,15 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import partial
 from typing import Mapping, Sequence
 
 import torch
 from torch import Tensor, nn
 
 from . import conditioning as cond
-from .basis import fit_weights, gaussian_basis, phase, resample
-from .em import COV_MODELS, GMM, fit_gmm, m_step, sufficient_stats
+from .basis import fit_weights, gaussian_basis, phase, resample, trajectories_from_weights
+from .em import COV_MODELS, GMM, EMSettings, EMState
 from .layout import ChannelLayout
 from .orientation import make_sign_consistent, normalize
 from .posterior import TrajectoryPosterior
@@ -104,8 +105,19 @@ class WeightSpan:
     mu0: Tensor      # (P,)
     factor: Tensor   # U (P, r)
     z: Tensor        # (N, r)
-    sigma2: float    # variance of every direction outside the span
+    sigma2: Tensor   # () variance of every direction outside the span
     const: float     # what the directions outside the span add to the mean log-likelihood
+
+
+@dataclass
+class FitData:
+    """The demonstrations of a fit, prepared once (:meth:`TacProMPMixture.prepare_fit`)."""
+
+    raw: Tensor                 # (N, T, D) resampled, sign-consistent, raw units
+    span: WeightSpan            # their weights in span coordinates
+    features: Tensor | None     # (N, f) what seeds half the EM restarts
+    device: torch.device        # of the demonstrations: the fitted model's device and dtype
+    dtype: torch.dtype
 
 
 class TacProMPMixture(nn.Module):
@@ -183,8 +195,9 @@ class TacProMPMixture(nn.Module):
         self.register_buffer("noise_var", self.layout.noise_vector(), persistent=False)
         for name in _FITTED:
             self.register_buffer(name, torch.empty(0, dtype=torch.float64))
-        self.history_: list[float] = []
+        self.history_: list[float] = []      # mean log-likelihood per EM iteration
         self.n_iter_ = 0
+        self.log_likelihood_: float | None = None
 
     # ------------------------------------------------------------------ bookkeeping
     @property
@@ -261,26 +274,64 @@ class TacProMPMixture(nn.Module):
     def fit(self, demos, callback=None) -> "TacProMPMixture":
         """Fit on demonstrations: (N, T, D) or a list of (T_i, D) tensors, raw units.
 
-        ``callback(iteration, mean_log_likelihood)`` is called after every EM iteration.
-        The model's device and dtype become those of the demonstrations.
+        ``callback(iteration, log_likelihood)`` is called after every EM iteration with the
+        highest mean per-demo log-likelihood over the restarts. The model's device and dtype
+        become those of the demonstrations.
         """
+        data = self.prepare_fit(demos)
+        const = data.span.const
+        report = None if callback is None else \
+            (lambda it, ll: callback(it, float(ll.max()) + const))
+        return self.store_fit(data, self.start_em(data).run(report).result())
+
+    def prepare_fit(self, demos) -> FitData:
+        """Everything a fit needs before EM: the quaternion reference and the min-max scaling fit
+        on ``demos`` (``preprocess(fit=True)``), the demos' weight span and the features that seed
+        half the restarts. The model is float64 until :meth:`store_fit`."""
         demos = as_demo_list(demos, self.num_channels)
-        if len(demos) < max(2, self.n_components):
+        need = max(2, self.n_components)
+        if len(demos) < need:
             raise ValueError(f"{len(demos)} demonstrations for {self.n_components} components: "
-                             f"need at least {max(2, self.n_components)}")
+                             f"need at least {need}")
         device, dtype = demos[0].device, demos[0].dtype
         self.to(device=device, dtype=torch.float64)
-        _, normalised = self.preprocess(demos, fit=True)
+        raw, normalised = self.preprocess(demos, fit=True)
         span = self.span(self.weights(normalised))
-        const = span.const
-        cb = None if callback is None else (lambda it, ll: callback(it, float(ll[0]) + const))
-        gmm = self._fit_mixture(span.z[None], cb, features=self.init_features(normalised)[None])
-        self.history_ = [float(h[0]) + const for h in gmm.history]
+        return FitData(raw, span, self.init_features(normalised), device, dtype)
+
+    def em_settings(self, n_components: int | None = None) -> EMSettings:
+        """This model's EM settings, for ``n_components`` (default: the model's)."""
+        k = self.n_components if n_components is None else n_components
+        return EMSettings(k, self.covariance, self.reg, self.shrinkage, self.tol, self.max_iter)
+
+    def start_em(self, data: FitData, n_components: int | None = None,
+                 mask: Tensor | None = None, init_resp: Tensor | None = None) -> EMState:
+        """The EM of ``data`` at its starting points (see :meth:`EMState.start`): one fit on all
+        demos, or with ``mask`` (B, N) one fit per row on the demos it marks True."""
+        z, feats = data.span.z[None], data.features
+        feats = None if feats is None else feats[None]
+        if mask is not None:
+            z = z.expand(mask.shape[0], -1, -1)
+            feats = None if feats is None else feats.expand(mask.shape[0], -1, -1)
+        return EMState(self.em_settings(n_components)).start(
+            z, mask, n_init=self.n_init, seed=self.seed, features=feats, init_resp=init_resp)
+
+    def store_fit(self, data: FitData, gmm: GMM) -> "TacProMPMixture":
+        """Keep the fitted mixture ``gmm`` (batch 1, in the span coordinates of ``data``) in the
+        model's buffers, with its EM history, in the device and dtype of the demonstrations."""
+        span = data.span
+        factor = span.factor
+        self.factor = factor
+        self.mean = span.mu0 + gmm.means[0] @ factor.T
+        self.core = gmm.covs[0]
+        self.log_weights = gmm.log_weights[0]
+        self.sigma2 = span.sigma2
+        self.prior_var = cond.trajectory_prior_variance(self.basis.to(factor), factor, self.core,
+                                                        self.sigma2, self.num_channels)
+        self.history_ = (gmm.history[:, 0] + span.const).tolist()
         self.n_iter_ = gmm.n_iter
-        self.log_likelihood_ = float(gmm.log_likelihood[0]) + const
-        self._store(span, gmm, index=0)
-        self.to(device=device, dtype=dtype)
-        return self
+        self.log_likelihood_ = float(gmm.log_likelihood[0]) + span.const
+        return self.to(device=data.device, dtype=data.dtype)
 
     def span(self, w: Tensor) -> WeightSpan:
         """Coordinates of weights (N, P) in their span (exact up to ``max_rank``)."""
@@ -292,7 +343,8 @@ class TacProMPMixture(nn.Module):
         resid = float(((centred ** 2).sum(-1) - (z ** 2).sum(-1)).clamp_min(0).mean())
         p, r = factor.shape
         const = -0.5 * (p - r) * math.log(2 * math.pi * sigma2) - 0.5 * resid / sigma2
-        return WeightSpan(mu0, factor, z, sigma2, const)
+        return WeightSpan(mu0, factor, z, torch.tensor(sigma2, dtype=w.dtype, device=w.device),
+                          const)
 
     def init_features(self, normalised: Tensor) -> Tensor | None:
         """Standardised final states (N, D) of normalised demos, seeding half the EM starts."""
@@ -301,38 +353,10 @@ class TacProMPMixture(nn.Module):
         final = normalised[:, -1, :]
         return (final - final.mean(0)) / final.std(0).clamp_min(1e-9)
 
-    def _fit_mixture(self, z: Tensor, callback=None, mask: Tensor | None = None,
-                     features: Tensor | None = None) -> GMM:
-        if self.n_components == 1:   # closed form: the single Gaussian of section II-C
-            if mask is None:
-                mask = torch.ones(z.shape[:2], dtype=z.dtype, device=z.device)
-            resp = mask.to(z.dtype)[..., None]
-            gmm = m_step(*sufficient_stats(z, resp), resp.sum((1, 2)), cov_model=self.covariance,
-                         reg=self.reg, kappa=self.shrinkage)
-            from .em import e_step
-            _, ll = e_step(z, mask.to(z.dtype), gmm)
-            gmm.log_likelihood = (ll * mask).sum(-1) / mask.sum(-1)
-            gmm.history, gmm.n_iter = [gmm.log_likelihood], 1
-            if callback is not None:
-                callback(1, gmm.log_likelihood)
-            return gmm
-        return fit_gmm(z, mask, self.n_components, n_init=self.n_init, max_iter=self.max_iter,
-                       tol=self.tol, cov_model=self.covariance, reg=self.reg,
-                       kappa=self.shrinkage, seed=self.seed, callback=callback,
-                       init_features=features)
-
-    def _store(self, span: WeightSpan, gmm: GMM, index: int) -> None:
-        factor = span.factor
-        self.factor = factor
-        self.mean = span.mu0 + gmm.means[index] @ factor.T
-        self.core = gmm.covs[index]
-        self.log_weights = gmm.log_weights[index]
-        self.sigma2 = torch.tensor(span.sigma2, dtype=factor.dtype, device=factor.device)
-        self.prior_var = cond.trajectory_prior_variance(self.basis.to(factor), factor, self.core,
-                                                        self.sigma2, self.num_channels)
-
     # ------------------------------------------------------------------ the trajectory prior
-    def _to_raw(self, traj: Tensor, var: Tensor | None = None):
+    def to_raw(self, traj: Tensor, var: Tensor | None = None):
+        """Normalised trajectories (..., T, D) (and per-step variances) in raw units: eq. (13)
+        undone and the orientation normalised to a unit quaternion."""
         traj = traj * self.scale + self.offset
         if self._quat:
             quat = normalize(traj[..., self._quat])
@@ -341,12 +365,15 @@ class TacProMPMixture(nn.Module):
             return traj
         return traj, var * self.scale ** 2
 
+    def mean_trajectory(self, w: Tensor) -> Tensor:
+        """Psi w of eq. (3): normalised weight vectors (..., P) -> trajectories (..., T, D)."""
+        w = w.reshape(*w.shape[:-1], self.num_channels, self.num_basis)
+        return trajectories_from_weights(w, self.basis.to(w))
+
     def trajectory_distribution(self) -> tuple[Tensor, Tensor]:
         """Prior mean and per-step variance of every component, eq. (3): (n_components, T, D)."""
         self._require_fitted()
-        d, k = self.num_channels, self.num_basis
-        mean = torch.einsum("tk,cdk->ctd", self.basis, self.mean.view(-1, d, k))
-        return self._to_raw(mean, self.prior_var)
+        return self.to_raw(self.mean_trajectory(self.mean), self.prior_var)
 
     @property
     def mixture_weights(self) -> Tensor:
@@ -369,9 +396,7 @@ class TacProMPMixture(nn.Module):
         """Trajectories from the prior mixture: (n, T, D), raw units."""
         self._require_fitted()
         comp = torch.multinomial(self.mixture_weights, n, replacement=True, generator=generator)
-        w = self._sample_weights(comp, generator)
-        traj = torch.einsum("tk,ndk->ntd", self.basis, w.view(n, self.num_channels, -1))
-        return self._to_raw(traj)
+        return self.to_raw(self.mean_trajectory(self._sample_weights(comp, generator)))
 
     def log_prob_weights(self, w: Tensor) -> Tensor:
         """log N(w | mu_d, Sigma_d) of normalised weight vectors w (N, P): (N, n_components)."""
@@ -393,23 +418,15 @@ class TacProMPMixture(nn.Module):
         return torch.softmax(self.log_prob_weights(w) + self.log_weights, -1)
 
     # ------------------------------------------------------------------ conditioning
-    def _observation(self, observations: Mapping, at) -> tuple[cond.ObservationModel, Tensor,
-                                                               tuple, list[int]]:
+    def observation(self, observations: Mapping, at: int | Sequence[int] = -1
+                    ) -> tuple[cond.ObservationModel, Tensor, tuple]:
+        """The observation model H of eq. (5) for ``observations`` {group: raw values} at steps
+        ``at`` (see :meth:`condition` for the shapes), the normalised targets y (*b, m) and the
+        batch shape *b."""
         scalar_at = isinstance(at, int) and not isinstance(at, bool)
-        steps = [at] if scalar_at else list(at)
-        if not steps:
-            raise ValueError("at must name at least one time step")
-        t = self.num_steps
-        idx = []
-        for s in steps:
-            if not isinstance(s, int) or isinstance(s, bool):
-                raise TypeError(f"time steps must be ints, got {s!r}")
-            if not -t <= s < t:
-                raise ValueError(f"time step {s} is out of range for {t} steps "
-                                 f"(valid: {-t} .. {t - 1})")
-            idx.append(s % t)
+        idx = self._steps([at] if scalar_at else list(at))
         channels, values, batch = [], [], None
-        opts = dict(device=self.mean.device, dtype=self.mean.dtype)
+        opts = dict(device=self.offset.device, dtype=self.offset.dtype)
         for group, value in observations.items():
             chans = self.layout.channels(group)  # raises on an unknown group
             v = torch.as_tensor(value).to(**opts)
@@ -428,20 +445,31 @@ class TacProMPMixture(nn.Module):
             channels += chans
             values.append(v)
         y = torch.cat(values, -1) if len(values) > 1 else values[0]
-        ch = torch.tensor(channels, device=self.mean.device, dtype=torch.long)
+        ch = torch.tensor(channels, device=opts["device"], dtype=torch.long)
         y = (y - self.offset[ch]) / self.scale[ch]
-        obs = cond.ObservationModel(self.basis[idx], ch, self.noise_var.to(**opts)[ch],
-                                    self.num_channels)
-        return obs, y.reshape(*batch, -1), batch, idx
+        obs = cond.ObservationModel(self.basis.to(**opts)[idx], ch,
+                                    self.noise_var.to(**opts)[ch], self.num_channels)
+        return obs, y.reshape(*batch, -1), batch
 
-    def _prior_posterior(self, batch=()) -> TrajectoryPosterior:
+    def _steps(self, steps: list) -> list[int]:
+        """Time steps (ints in -T .. T-1) as indices 0 .. T-1."""
+        if not steps:
+            raise ValueError("at must name at least one time step")
+        t = self.num_steps
+        for s in steps:
+            if not isinstance(s, int) or isinstance(s, bool):
+                raise TypeError(f"time steps must be ints, got {s!r}")
+            if not -t <= s < t:
+                raise ValueError(f"time step {s} is out of range for {t} steps "
+                                 f"(valid: {-t} .. {t - 1})")
+        return [s % t for s in steps]
+
+    def _prior_posterior(self) -> TrajectoryPosterior:
         mean, var = self.trajectory_distribution()
         comp = self.log_weights.argmax()
         probs = self.mixture_weights
-        expand = lambda x: x.expand(*batch, *x.shape) if batch else x  # noqa: E731
-        return TrajectoryPosterior(expand(mean[comp]), expand(var[comp]), expand(comp),
-                                   expand(probs), expand(torch.zeros_like(probs)),
-                                   expand(self.mean[comp]))
+        return TrajectoryPosterior(mean[comp], var[comp], comp, probs, torch.zeros_like(probs),
+                                   self.mean[comp])
 
     def condition(self, observations: Mapping[str, Tensor], at: int | Sequence[int] = -1,
                   mixture: bool = False) -> TrajectoryPosterior:
@@ -457,82 +485,64 @@ class TacProMPMixture(nn.Module):
             raise TypeError("observations must be a mapping {group: values}")
         if not observations:
             return self._prior_posterior()
-        obs, y, batch, _ = self._observation(observations, at)
-        hu = obs.project_factor(self.factor)                                  # (m, r)
-        c_hut = self.core @ hu.T                                              # (C, r, m)
-        chol = cond.innovation_cholesky(hu, c_hut, self.sigma2, obs)         # (C, m, m)
-        prior_obs = obs.project_mean(self.mean)                               # (C, m)
-        moments_all = cond.Conditioned(None, chol, prior_obs)
-        yb = y.reshape(-1, y.shape[-1])                                       # (n, m)
-        log_marg = cond.log_marginal(moments_all, yb[:, None, :])             # (n, C)
-        probs = torch.softmax(log_marg + self.log_weights, -1)
-        comp = probs.argmax(-1)
-        ht_scaled = self.sigma2 * obs.transpose_dense()
-        inner = c_hut - self.sigma2 * hu.T                                    # (C, r, m)
-
-        def moments(c: int) -> cond.Conditioned:
-            # Sigma H^T = U (C - sigma2 I) (H U)^T + sigma2 H^T
-            return cond.Conditioned(self.factor @ inner[c] + ht_scaled, chol[c], prior_obs[c])
-
-        def condition_on(c: int, rows: Tensor):
-            mom = moments(c)
-            w = cond.posterior_mean(self.mean[c], mom, yb[rows])                 # (n_c, P)
-            red = cond.trajectory_variance_reduction(self.basis, mom, self.num_channels)
-            var = (self.prior_var[c] - red).clamp_min(0)
-            traj = torch.einsum("tk,ndk->ntd", self.basis, w.view(len(rows), self.num_channels, -1))
-            return w, traj, var
-
-        n = yb.shape[0]
+        obs, y, batch = self.observation(observations, at)
+        cm = cond.MixtureConditioning(self.mean, self.core, self.log_weights, self.factor,
+                                      self.sigma2, obs, y.reshape(-1, y.shape[-1]))
         if mixture:
-            parts = [condition_on(c, torch.arange(n, device=yb.device))
-                     for c in range(self.n_components)]
-            w_all = torch.stack([p[0] for p in parts], 1)                        # (n, C, P)
-            traj_all = torch.stack([p[1] for p in parts], 1)                     # (n, C, T, D)
-            var_all = torch.stack([p[2] for p in parts], 0)                      # (C, T, D)
-            pw = probs[..., None, None]
-            traj = (pw * traj_all).sum(1)
-            var = (pw * (var_all + traj_all ** 2)).sum(1) - traj ** 2
-            w = (probs[..., None] * w_all).sum(1)
-            var = var.clamp_min(0)
-        elif self.n_components == 1 or n == 1:
-            w, traj, var = condition_on(int(comp[0]), torch.arange(n, device=yb.device))
-            var = var.expand(n, *var.shape)
+            w, traj, var = self._moment_matched(cm)
         else:
-            order, ws, trajs, vars_ = [], [], [], []
-            for c in torch.unique(comp).tolist():
-                rows = (comp == c).nonzero()[:, 0]
-                w_c, traj_c, var_c = condition_on(c, rows)
-                order.append(rows)
-                ws.append(w_c)
-                trajs.append(traj_c)
-                vars_.append(var_c.expand(len(rows), *var_c.shape))
-            inv = torch.argsort(torch.cat(order))
-            w, traj, var = (torch.cat(x)[inv] for x in (ws, trajs, vars_))
-        traj, var = self._to_raw(traj, var)
-
-        def weight_covariance():
-            covs = [cond.posterior_covariance(self.factor, self.core[c], self.sigma2, moments(c))
-                    for c in comp.tolist()]
-            return torch.stack(covs).reshape(*batch, *covs[0].shape)
-
-        def sampler(k: int, generator=None):
-            # Matheron's rule: a prior draw corrected by the gain is an exact posterior draw.
-            out = []
-            for i, c in enumerate(comp.tolist()):
-                mom = moments(c)
-                w0 = self._sample_weights(torch.full((k,), c, device=comp.device), generator)
-                eps = torch.randn(k, obs.size, generator=generator, device=w0.device,
-                                  dtype=w0.dtype) * obs.noise_diag().sqrt()
-                shifted = cond.Conditioned(mom.cross, mom.chol, obs.project_mean(w0) + eps)
-                ws_ = cond.posterior_mean(w0, shifted, yb[i])
-                out.append(torch.einsum("tk,ndk->ntd", self.basis,
-                                        ws_.view(k, self.num_channels, -1)))
-            draws = torch.stack(out, 1)                                            # (k, n, T, D)
-            return self._to_raw(draws).reshape(k, *batch, *draws.shape[-2:])
-
+            w = cm.weights_mean()
+            traj = self.mean_trajectory(w)
+            comps, which = torch.unique(cm.component, return_inverse=True)
+            var = torch.stack([self._posterior_variance(cm, c) for c in comps.tolist()])[which]
+        traj, var = self.to_raw(traj, var)
         shape = lambda x: x.reshape(*batch, *x.shape[1:])  # noqa: E731
-        return TrajectoryPosterior(shape(traj), shape(var), comp.reshape(batch), shape(probs),
-                                   shape(log_marg), shape(w), weight_covariance, sampler)
+        return TrajectoryPosterior(shape(traj), shape(var), cm.component.reshape(batch),
+                                   shape(cm.probs), shape(cm.log_marginal), shape(w),
+                                   partial(self._posterior_weight_covariance, cm, batch),
+                                   partial(self._posterior_sample, cm, batch))
+
+    def _posterior_variance(self, cm: cond.MixtureConditioning, c: int) -> Tensor:
+        """Per-step variance (T, D) of component c after conditioning: eq. (7) through eq. (3)."""
+        red = cond.trajectory_variance_reduction(self.basis, cm.moments(c), self.num_channels)
+        return (self.prior_var[c] - red).clamp_min(0)
+
+    def _moment_matched(self, cm: cond.MixtureConditioning) -> tuple[Tensor, Tensor, Tensor]:
+        """Mean weights (n, P), mean (n, T, D) and variance (n, T, D) of the posterior mixture,
+        every component weighted by p(d | y)."""
+        rows = torch.arange(cm.y.shape[0], device=cm.y.device)
+        ws = [cm.posterior_mean(c, rows) for c in range(self.n_components)]
+        w_all = torch.stack(ws, 1)                                             # (n, C, P)
+        traj_all = torch.stack([self.mean_trajectory(w) for w in ws], 1)       # (n, C, T, D)
+        var_all = torch.stack([self._posterior_variance(cm, c)
+                               for c in range(self.n_components)])             # (C, T, D)
+        pw = cm.probs[..., None, None]
+        traj = (pw * traj_all).sum(1)
+        var = ((pw * (var_all + traj_all ** 2)).sum(1) - traj ** 2).clamp_min(0)
+        return (cm.probs[..., None] * w_all).sum(1), traj, var
+
+    def _posterior_weight_covariance(self, cm: cond.MixtureConditioning, batch: tuple
+                                     ) -> Tensor:
+        """Dense Sigma_new (*b, P, P) of eq. (7) on every observation's component d*."""
+        covs = [cond.posterior_covariance(self.factor, self.core[c], self.sigma2, cm.moments(c))
+                for c in cm.component.tolist()]
+        return torch.stack(covs).reshape(*batch, *covs[0].shape)
+
+    def _posterior_sample(self, cm: cond.MixtureConditioning, batch: tuple, k: int,
+                          generator: torch.Generator | None = None) -> Tensor:
+        """k trajectories (k, *b, T, D) from the posterior of every observation's component d*,
+        by Matheron's rule: a prior draw moved by the gain times the innovation of a noisy
+        draw of the observation is an exact posterior draw."""
+        out = []
+        for i, c in enumerate(cm.component.tolist()):
+            mom = cm.moments(c)
+            w0 = self._sample_weights(torch.full((k,), c, device=cm.y.device), generator)
+            eps = torch.randn(k, cm.obs.size, generator=generator, device=w0.device,
+                              dtype=w0.dtype) * cm.obs.noise_diag().sqrt()
+            shifted = cond.Conditioned(mom.cross, mom.chol, cm.obs.project_mean(w0) + eps)
+            out.append(self.mean_trajectory(cond.posterior_mean(w0, shifted, cm.y[i])))
+        draws = torch.stack(out, 1)                                            # (k, n, T, D)
+        return self.to_raw(draws).reshape(k, *batch, *draws.shape[-2:])
 
     def forward(self, tactile: Tensor, at: int | Sequence[int] = -1) -> Tensor:
         """Posterior mean trajectory (…, T, D) for desired tactile states: an nn.Module face."""

@@ -19,9 +19,3 @@ class TacProMP(TacProMPMixture):
         if "n_components" in kwargs:
             raise TypeError("TacProMP has one component; use TacProMPMixture for more")
         super().__init__(1, layout, noise, **kwargs)
-
-    @property
-    def mean_weights(self):
-        """mu_w (P,), normalised units."""
-        self._require_fitted()
-        return self.mean[0]

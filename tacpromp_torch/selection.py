@@ -8,9 +8,9 @@ from typing import Iterable, Mapping
 import torch
 from torch import Tensor
 
-from . import conditioning as cond
-from .em import e_step, fit_gmm, m_step, sufficient_stats
-from .mixture import TacProMPMixture
+from .conditioning import MixtureConditioning, ObservationModel
+from .em import GMM, EMSettings, e_step, sufficient_stats
+from .mixture import FitData, TacProMPMixture, WeightSpan
 
 
 @dataclass
@@ -47,24 +47,18 @@ def loocv(demos, n_components: Iterable[int], layout: Mapping[str, int] | None =
     ``method="update"`` is the fast leave-one-out update: the held-out demo's responsibilities
     are subtracted from the full-data fit's sufficient statistics and one M-step gives the fold's
     mixture (the other demos' responsibilities are not re-estimated). It is exact for one
-    component and an approximation beyond; tests/test_core.py measures how close it is.
+    component and an approximation beyond.
     """
     if method not in ("refit", "update"):
         raise ValueError(f"method must be 'refit' or 'update', got {method!r}")
     template = TacProMPMixture(1, layout, noise, **model_kwargs)
-    raw, normalised = template.preprocess(demos, fit=True)
+    data = template.prepare_fit(demos)
+    raw, z0 = data.raw, data.span.z                                      # z0 (N, r)
     n = raw.shape[0]
-    span = template.span(template.weights(normalised))
-    mu0, factor, z0 = span.mu0, span.factor, span.z                      # z0 (N, r)
-    feats = template.init_features(normalised)
-    template.factor = factor
-    template.sigma2 = torch.tensor(span.sigma2, dtype=z0.dtype, device=z0.device)
-    target = raw[:, at, template.layout.channels(condition_on)]            # (F, c)
-    obs, y, _, _ = template._observation({condition_on: target}, at)
+    target = raw[:, at, template.layout.channels(condition_on)]            # (N, c)
+    obs, y, _ = template.observation({condition_on: target}, at)
     robot = [c for g in template.layout.sizes if g != condition_on
              for c in template.layout.channels(g)]
-    hu = obs.project_factor(factor)
-    ht_resid = obs.transpose_dense() - factor @ hu.T
     eye = torch.eye(n, dtype=torch.bool, device=z0.device)
     candidates = list(n_components)
     it = candidates
@@ -75,42 +69,17 @@ def loocv(demos, n_components: Iterable[int], layout: Mapping[str, int] | None =
     for k in it:
         if k > n - 1:
             raise ValueError(f"{k} components cannot be fit on {n - 1} demos per fold")
-        template.n_components = k
-        full_resp = None
-        if k > 1 and (method == "update" or warm_start):
-            full = template._fit_mixture(z0[None], features=None if feats is None else feats[None])
-            full_resp = e_step(z0[None], torch.ones(1, n, dtype=z0.dtype), full)[0][0]  # (N, k)
-        elif method == "update":
-            full_resp = torch.ones(n, 1, dtype=z0.dtype)
-        if method == "update":
-            stats = sufficient_stats(z0[None], full_resp[None])
+        full_resp = _full_data_responsibilities(template, data, k, method, warm_start)
         parts = []
         for lo in range(0, n, fold_chunk):
             folds = torch.arange(lo, min(n, lo + fold_chunk), device=z0.device)
-            f = len(folds)
             if method == "update":
-                r_out = full_resp[folds]                                     # (f, k)
-                z_out = z0[folds]
-                gmm = m_step(stats[0] - r_out,
-                             stats[1] - r_out[..., None] * z_out[:, None, :],
-                             stats[2] - r_out[..., None, None] *
-                             (z_out[:, :, None] * z_out[:, None, :])[:, None],
-                             torch.full((f,), n - 1.0, dtype=z0.dtype, device=z0.device),
-                             cov_model=template.covariance, reg=template.reg,
-                             kappa=template.shrinkage)
+                gmm = _downdated(template.em_settings(k), z0, full_resp, folds)
             else:
-                z = z0[None].expand(f, -1, -1)
-                mask = ~eye[folds]
-                if full_resp is not None:
-                    gmm = fit_gmm(z, mask, k, init_resp=full_resp[None].expand(f, -1, -1),
-                                  max_iter=template.max_iter, tol=template.tol,
-                                  cov_model=template.covariance, reg=template.reg,
-                                  kappa=template.shrinkage)
-                else:
-                    gmm = template._fit_mixture(
-                        z, mask=mask, features=None if feats is None
-                        else feats[None].expand(f, -1, -1))
-            parts.append(_predict_folds(template, gmm, obs, hu, ht_resid, mu0, factor, y[folds]))
+                init = None if full_resp is None else \
+                    full_resp[None].expand(len(folds), -1, -1)
+                gmm = template.start_em(data, k, mask=~eye[folds], init_resp=init).run().result()
+            parts.append(_predict_folds(template, data.span, gmm, obs, y[folds]))
         traj = torch.cat([p[0] for p in parts])
         comp = torch.cat([p[1] for p in parts])
         errors[k] = ((traj[..., robot] - raw[..., robot]) ** 2).sum(-1).mean(-1).sqrt()
@@ -118,23 +87,39 @@ def loocv(demos, n_components: Iterable[int], layout: Mapping[str, int] | None =
     return LOOCVResult(errors, preds, comps, raw)
 
 
-def _predict_folds(template, gmm, obs, hu, ht_resid, mu0, factor, y):
+def _full_data_responsibilities(template: TacProMPMixture, data: FitData, k: int, method: str,
+                                warm_start: bool) -> Tensor | None:
+    """Responsibilities (N, k) of the full-data fit of k components, where the folds need them:
+    for ``method="update"``, and as the warm start of ``"refit"`` with more than one component."""
+    z0 = data.span.z
+    if k == 1:
+        return torch.ones(z0.shape[0], 1, dtype=z0.dtype, device=z0.device) \
+            if method == "update" else None
+    if method == "refit" and not warm_start:
+        return None
+    full = template.start_em(data, k).run().result()
+    return e_step(z0[None], torch.ones(1, z0.shape[0], dtype=z0.dtype, device=z0.device),
+                  full)[0][0]
+
+
+def _downdated(settings: EMSettings, z0: Tensor, resp: Tensor, folds: Tensor) -> GMM:
+    """The fast leave-one-out update: the full-data statistics minus each held-out demo's share,
+    and one M-step (eq. 9): the mixtures of the folds ``folds`` (F,)."""
+    nk, sz, szz = sufficient_stats(z0[None], resp[None])
+    r_out, z_out = resp[folds], z0[folds]                                 # (F, k), (F, r)
+    n = torch.full((len(folds),), z0.shape[0] - 1.0, dtype=z0.dtype, device=z0.device)
+    return settings.m_step(nk - r_out, sz - r_out[..., None] * z_out[:, None, :],
+                           szz - r_out[..., None, None] *
+                           (z_out[:, :, None] * z_out[:, None, :])[:, None], n)
+
+
+def _predict_folds(template: TacProMPMixture, span: WeightSpan, gmm: GMM,
+                   obs: ObservationModel, y: Tensor) -> tuple[Tensor, Tensor]:
     """Condition each fold's mixture (batch F) on its held-out observation y (F, m): the most
     probable component's posterior mean trajectory (F, T, D) in raw units, and that component."""
-    f = y.shape[0]
-    rows = torch.arange(f, device=y.device)
-    means = mu0 + gmm.means @ factor.T                                     # (F, k, P)
-    c_hut = gmm.covs @ hu.T                                                # (F, k, r, m)
-    chol = cond.innovation_cholesky(hu, c_hut, template.sigma2, obs)       # (F, k, m, m)
-    prior_obs = obs.project_mean(means)                                    # (F, k, m)
-    log_marg = cond.log_marginal(cond.Conditioned(None, chol, prior_obs), y[:, None, :])
-    comp = (log_marg + gmm.log_weights).argmax(-1)                         # (F,)
-    cross = factor @ c_hut[rows, comp] + template.sigma2 * ht_resid        # (F, P, m)
-    mom = cond.Conditioned(cross, chol[rows, comp], prior_obs[rows, comp])
-    w_new = cond.posterior_mean(means[rows, comp], mom, y)                 # (F, P)
-    traj = torch.einsum("tk,fdk->ftd", template.basis.to(w_new),
-                        w_new.view(f, template.num_channels, -1))
-    return template._to_raw(traj), comp
+    cm = MixtureConditioning(span.mu0 + gmm.means @ span.factor.T, gmm.covs, gmm.log_weights,
+                             span.factor, span.sigma2, obs, y)
+    return template.to_raw(template.mean_trajectory(cm.weights_mean())), cm.component
 
 
 def loocv_rmse(demos, n_components: Iterable[int] = (1, 2, 4, 8),

@@ -9,18 +9,11 @@ so the map from tactile state to arm pose is piecewise linear with jumps: no sin
 """
 from __future__ import annotations
 
-import math
-
 import torch
 
+from .orientation import axis_angle_to_quaternion
+
 LAYOUT = {"tactile": 15, "hand": 5, "arm": 7}
-
-
-def _quat_axis_angle(axis, angle):
-    axis = torch.as_tensor(axis, dtype=torch.float64)
-    axis = axis / axis.norm()
-    return torch.cat([torch.tensor([math.cos(angle / 2)], dtype=torch.float64),
-                      math.sin(angle / 2) * axis])
 
 
 def multimodal_demos(n_per_mode: int = 20, n_modes: int = 3, seed: int = 0,
@@ -52,8 +45,8 @@ def multimodal_demos(n_per_mode: int = 20, n_modes: int = 3, seed: int = 0,
                 0.1 * (torch.rand(3, generator=g, dtype=torch.float64) - 0.5)
             final = bases[mode] + u * dirs[mode]
             pos = start + reach[:, None] * (final - start)
-            q0 = _quat_axis_angle(torch.randn(3, generator=g, dtype=torch.float64), 0.3)
-            q1 = _quat_axis_angle(axes[mode], angles[mode] + 0.4 * u)
+            q0 = axis_angle_to_quaternion(torch.randn(3, generator=g, dtype=torch.float64), 0.3)
+            q1 = axis_angle_to_quaternion(axes[mode], angles[mode] + 0.4 * u)
             quat = (1 - reach[:, None]) * q0 + reach[:, None] * q1
             quat = quat / quat.norm(dim=-1, keepdim=True)
             close = ((s - 0.7) / 0.2).clamp(0, 1)

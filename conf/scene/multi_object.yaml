@@ -1,22 +1,10 @@
 # Paper III-B: four everyday objects at distinct places on a table, eight grasps (two per
-# object, differing in approach and finger pattern). Lengths in metres, angles in degrees unless named _rad, stiffness in N/m.
+# object, differing in approach and finger pattern). The shared settings: base.yaml.
+defaults:
+  - base
+  - _self_
+
 name: multi_object
-n_test: 10                      # new demonstrations for the test split (interactions drawn at random)
-
-physics:
-  rate_hz: 480                  # NOTES.md: 480 Hz held grasps reliably, 240 Hz sometimes dropped
-  substeps: 8                   # physics steps per recorded step -> 60 recorded steps per second
-  solver_iterations: 50
-  gravity: -9.81
-
-hand:
-  max_torque: 0.3               # [Nm] per finger joint motor (the force limit of the position control)
-  thumb_factor: 1.5             # the thumb's motors are this much stronger
-  pad_friction: 0.5             # lower friction: the final grasp state depends less on its history
-
-table:
-  centre: [0.55, 0.0]
-  half_extents: [0.25, 0.45, 0.1]   # top at z = 0.2
 
 # Every object stands on a stand (the Panda's wrist keeps clear of the table in side grasps).
 objects:
@@ -62,33 +50,8 @@ objects:
       - {name: bar, shape: frustum, axis: x, sides: 6, radius_bottom: 0.014, radius_top: 0.014,
          height: 0.24, rgba: [0.55, 0.35, 0.75, 1.0]}
 
-# Random initial pose, paper Appendix C (position [m]; quaternion components, normalised after
-# drawing). Poses the IK cannot reach, or too close to the scene, are drawn again.
-initial_pose:
-  x: [0.0, 0.3]
-  y: [0.0, 0.3]
-  z: [0.4, 0.75]
-  qw: [-0.25, 0.5]
-  qx: [-1.0, 0.75]
-  qy: [0.0, 0.5]
-  qz: [-1.0, 0.75]
-  hand: [0.0, 0.15]             # every actuator starts in [lo, hi] x its range (a relaxed hand)
-
-# Recorded steps of each phase (drawn uniformly per demo): transit to the pre-grasp pose,
-# approach, closing the hand, holding. Total 145-240 steps.
-timing:
-  transit: [60, 100]
-  approach: [30, 50]
-  close: [25, 40]
-  hold: [30, 50]
-path_bump: 0.06                 # max sideways excursion of the transit path [m] (path variation)
-path_lift: 0.1                  # the transit arcs this much over the straight line [m]
-turn_share: 0.7                 # the transit's orientation change is done in this share of it
-
-success:                        # a grasp failed if the object moved or the fingertips lost it
-  max_displacement: 0.04
-  max_tilt_deg: 20
-  min_finger_force: 0.15        # [N] for every finger of the interaction's pattern
+success:
+  max_displacement: 0.04          # [m] free-standing objects (the toy is clamped)
 
 # Each interaction: the part grasped, the palm's axes in the object frame at the nominal grasp
 # (x_p: back of the palm; the grasping side is -x_p; z_p: across the palm, index side), the

@@ -49,10 +49,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-# benchmark the working tree's tacpromp_torch, whatever copy happens to be installed
-REPO_ROOT = Path(__file__).resolve().parents[2]
-if str(REPO_ROOT) not in sys.path:
-    sys.path.insert(0, str(REPO_ROOT))
+REPO_ROOT = Path(__file__).resolve().parents[2]   # for the git revision in the report
 
 try:
     from threadpoolctl import threadpool_limits

@@ -10,17 +10,13 @@ the peer libraries is tests/benchmarks/bench_peers.py (a script).
 """
 from __future__ import annotations
 
-import os
-import sys
-
 import pytest
 import torch
 
 pytest.importorskip("pytest_benchmark")
 tacpromp_torch = pytest.importorskip("tacpromp_torch")
 
-sys.path.insert(0, os.path.dirname(__file__))
-from bench_peers import LAYOUT, NOISE, N_TACTILE, make_demos  # noqa: E402
+from bench_peers import LAYOUT, NOISE, N_TACTILE, make_demos  # pytest puts this directory on sys.path
 
 N, T, K = 60, 200, 50
 

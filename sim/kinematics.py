@@ -4,37 +4,31 @@ The pose is the flange frame (``panda_link8``, where the hand is mounted and wha
 ``arm_pose`` records): position [m] then unit quaternion in (w, x, y, z) order. The chain is read
 offline from pybullet_data's ``franka_panda/panda.urdf`` (the arm joints of the project's
 generated robot URDF are the same), with the robot base at the world origin.
-
-This module is the only place that imports pytorch_kinematics (imported lazily), so
-``tacpromp_torch`` itself imports with torch alone.
 """
 from __future__ import annotations
 
-import os
+import contextlib
+import io
+import logging
 from functools import lru_cache
 
 import torch
 
-FLANGE_LINK = "panda_link8"
+from tacpromp_torch.orientation import (make_continuous, matrix_to_quaternion,
+                                        matrix_to_rotation_vector, quaternion_to_matrix)
+
+from .robot import FLANGE_LINK, panda_urdf_path
+
 N_JOINTS = 7
-
-
-def default_urdf() -> str:
-    import pybullet_data
-    return os.path.join(pybullet_data.getDataPath(), "franka_panda", "panda.urdf")
 
 
 @lru_cache(maxsize=8)
 def _chain(urdf: str, dtype: torch.dtype, device: str):
-    import logging
-
     import pytorch_kinematics as pk
     logging.getLogger("pytorch_kinematics").setLevel(logging.ERROR)
     with open(urdf, "rb") as f:
         data = f.read()
     # the URDF parser prints a line for every tag it does not know; silence it
-    import contextlib
-    import io
     with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
         chain = pk.build_serial_chain_from_urdf(data, FLANGE_LINK)
     return chain.to(dtype=dtype, device=device)
@@ -43,7 +37,7 @@ def _chain(urdf: str, dtype: torch.dtype, device: str):
 def panda_chain(dtype: torch.dtype = torch.float64, device: str | torch.device = "cpu",
                 urdf: str | None = None):
     """The Panda serial chain base -> flange (a pytorch_kinematics SerialChain)."""
-    return _chain(urdf or default_urdf(), dtype, str(device))
+    return _chain(urdf or str(panda_urdf_path()), dtype, str(device))
 
 
 def joint_limits(dtype: torch.dtype = torch.float64, device="cpu") -> torch.Tensor:
@@ -51,38 +45,6 @@ def joint_limits(dtype: torch.dtype = torch.float64, device="cpu") -> torch.Tens
     lo, hi = panda_chain(dtype, device).get_joint_limits()
     return torch.stack([torch.as_tensor(lo, dtype=dtype, device=device),
                         torch.as_tensor(hi, dtype=dtype, device=device)], dim=-1)
-
-
-def matrix_to_quaternion(R: torch.Tensor) -> torch.Tensor:
-    """(..., 3, 3) rotation matrices -> (..., 4) unit quaternions (w, x, y, z), w >= 0."""
-    import pytorch_kinematics as pk
-    q = pk.matrix_to_quaternion(R)
-    q = q / q.norm(dim=-1, keepdim=True)
-    return torch.where(q[..., :1] < 0, -q, q)
-
-
-def quaternion_to_matrix(q: torch.Tensor) -> torch.Tensor:
-    """(..., 4) quaternions (w, x, y, z), normalised here -> (..., 3, 3)."""
-    import pytorch_kinematics as pk
-    return pk.quaternion_to_matrix(q / q.norm(dim=-1, keepdim=True))
-
-
-def make_continuous(q: torch.Tensor, reference: torch.Tensor | None = None) -> torch.Tensor:
-    """Flip quaternion signs along time so that consecutive ones agree, (..., T, 4) -> same.
-
-    With ``reference`` (4,) the first quaternion is put in its hemisphere, otherwise the
-    first one keeps its sign.
-    """
-    q = q.clone()
-    if reference is not None:
-        ref = torch.as_tensor(reference, dtype=q.dtype, device=q.device)
-        s = torch.where((q[..., :1, :] * ref).sum(-1, keepdim=True) < 0, -1.0, 1.0)
-        q[..., :1, :] = q[..., :1, :] * s
-    for t in range(1, q.shape[-2]):
-        s = torch.where((q[..., t:t + 1, :] * q[..., t - 1:t, :]).sum(-1, keepdim=True) < 0,
-                        -1.0, 1.0)
-        q[..., t:t + 1, :] = q[..., t:t + 1, :] * s
-    return q
 
 
 def forward_kinematics(joints: torch.Tensor, continuous: bool = True) -> torch.Tensor:
@@ -105,13 +67,8 @@ def forward_kinematics(joints: torch.Tensor, continuous: bool = True) -> torch.T
 
 def _pose_error(m: torch.Tensor, target_p: torch.Tensor, target_R: torch.Tensor) -> torch.Tensor:
     """(B, 6) [position error, rotation error as axis * angle] in the base frame."""
-    import pytorch_kinematics as pk
     e_p = target_p - m[:, :3, 3]
-    R_err = target_R @ m[:, :3, :3].transpose(-1, -2)
-    e_r = pk.matrix_to_axis_angle(R_err)
-    # the shorter way round: an angle above pi is the same rotation about -axis by 2 pi - angle
-    angle = e_r.norm(dim=-1, keepdim=True)
-    e_r = torch.where(angle > torch.pi, e_r * (1 - 2 * torch.pi / angle.clamp(min=1e-12)), e_r)
+    e_r = matrix_to_rotation_vector(target_R @ m[:, :3, :3].transpose(-1, -2))
     return torch.cat([e_p, e_r], dim=-1)
 
 

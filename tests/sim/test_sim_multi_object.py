@@ -5,19 +5,15 @@ import pytest
 
 pytest.importorskip("pybullet")
 
-from conftest import first_demo, scene_world
-
-SCENE = "conf/scene/multi_object.yaml"
-
 
 @pytest.fixture(scope="module")
-def world():
-    with scene_world(SCENE) as w:
+def world(scene_world):
+    with scene_world("multi_object") as w:
         yield w
 
 
 def test_scene_has_four_objects_and_two_grasps_each(world):
-    cfg = world.scene_cfg
+    cfg = world.scene
     assert len(world.objects) == 4
     per_object = {}
     for inter in cfg.interactions:
@@ -26,7 +22,7 @@ def test_scene_has_four_objects_and_two_grasps_each(world):
 
 
 @pytest.mark.parametrize("label", [1, 5, 7])
-def test_three_finger_grasps_leave_ring_and_little_free(world, label):
+def test_three_finger_grasps_leave_ring_and_little_free(world, first_demo, label):
     demo = first_demo(world, label, tries=8)
     force = np.linalg.norm(demo.arrays["tactile"][-1].reshape(5, 3), axis=1) / 1000.0
     assert force[3] < 0.05 and force[4] < 0.05
@@ -34,20 +30,20 @@ def test_three_finger_grasps_leave_ring_and_little_free(world, label):
     assert demo.arrays["object_pose"].shape == (len(demo), 28)
 
 
-def test_a_grasp_holding_another_object_than_the_target_fails(world):
+def test_a_grasp_holding_another_object_than_the_target_fails(world, first_demo):
     """Replaying a bottle grasp's own joints holds the bottle: with the bottle as target it
     succeeds, with the carton as target it fails and names the bottle (PyBullet's contacts)."""
     from sim.executor import execute
     demo = first_demo(world, 0, tries=8)
-    obj = world.scene_cfg.interactions[0].object
+    obj = world.scene.interactions[0].object
     other = next(o for o in world.objects if o != obj)
     run = dict(arm_kind="joints", sensor_noise="zero", world=world)
-    ok = execute(world.scene_cfg, demo.arrays["arm_joints"], demo.arrays["hand"], target=obj, **run)
+    ok = execute(world.scene, demo.arrays["arm_joints"], demo.arrays["hand"], target=obj, **run)
     assert ok.grasped, ok.failure
     assert sum(world.contacts_with(obj).values()) > 0.3
-    wrong = execute(world.scene_cfg, demo.arrays["arm_joints"], demo.arrays["hand"], target=other,
+    wrong = execute(world.scene, demo.arrays["arm_joints"], demo.arrays["hand"], target=other,
                     **run)
     assert not wrong.grasped and wrong.failure == f"held the {obj}, not the {other}"
     with pytest.raises(ValueError, match="unknown target object"):
-        execute(world.scene_cfg, demo.arrays["arm_joints"], demo.arrays["hand"], target="cup",
+        execute(world.scene, demo.arrays["arm_joints"], demo.arrays["hand"], target="cup",
                 **run)

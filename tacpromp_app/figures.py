@@ -1,14 +1,12 @@
 """Figures like the paper's: LOOCV curve (Figs. 5, 8), conditioning (Fig. 4), LOOCV predictions
-(Fig. 6). Each function returns a matplotlib Figure (Agg backend, no display needed)."""
+(Fig. 6). Each function returns a :class:`matplotlib.figure.Figure` that belongs to no pyplot
+window (``fig.savefig`` renders it; the user's matplotlib backend is left alone)."""
 from __future__ import annotations
 
 from typing import Mapping, Sequence
 
-import matplotlib
-
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import torch  # noqa: E402
+import torch
+from matplotlib.figure import Figure
 
 
 def loocv_curve(scores: Mapping[int, tuple[float, float]], chosen: int | None = None,
@@ -16,7 +14,8 @@ def loocv_curve(scores: Mapping[int, tuple[float, float]], chosen: int | None = 
     ns = sorted(scores)
     mean = [scores[n][0] for n in ns]
     std = [scores[n][1] for n in ns]
-    fig, ax = plt.subplots(figsize=(6, 3.5))
+    fig = Figure(figsize=(6, 3.5))
+    ax = fig.subplots()
     ax.errorbar(ns, mean, yerr=std, marker="o", capsize=3)
     if chosen is not None:
         ax.axvline(chosen, color="tab:red", ls="--", label=f"chosen: {chosen}")
@@ -38,7 +37,8 @@ def conditioning(demos: torch.Tensor, prior_mean: torch.Tensor, prior_var: torch
     ``observed`` maps a channel to (steps, values) drawn as red dots.
     """
     t = torch.linspace(0, 1, demos.shape[1])
-    fig, axes = plt.subplots(2, len(channels), figsize=(3.2 * len(channels), 5), squeeze=False)
+    fig = Figure(figsize=(3.2 * len(channels), 5))
+    axes = fig.subplots(2, len(channels), squeeze=False)
     for j, (c, name) in enumerate(zip(channels, names)):
         top, bottom = axes[0, j], axes[1, j]
         for d in demos:
@@ -64,8 +64,8 @@ def loocv_predictions(truth: torch.Tensor, predictions: Mapping[str, torch.Tenso
                       name: str):
     """Fig. 6: demonstrated trajectories (grey) and their LOOCV predictions, one panel per model."""
     t = torch.linspace(0, 1, truth.shape[1])
-    fig, axes = plt.subplots(1, len(predictions), figsize=(4.5 * len(predictions), 3.5),
-                             squeeze=False, sharey=True)
+    fig = Figure(figsize=(4.5 * len(predictions), 3.5))
+    axes = fig.subplots(1, len(predictions), squeeze=False, sharey=True)
     for ax, (label, pred) in zip(axes[0], predictions.items()):
         for d in truth:
             ax.plot(t, d[:, channel], color="grey", lw=0.8, alpha=0.6)

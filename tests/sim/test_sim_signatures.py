@@ -1,4 +1,4 @@
-"""The hardness scene's three interactions leave different tactile signatures (issue 3).
+"""The scenes' interactions leave different tactile signatures.
 
 The real toy is irregular: its left and right grasps touch different surfaces. In the
 simulation the hard body is therefore not rotationally symmetric (conf/scene/hardness.yaml:
@@ -12,10 +12,8 @@ import pytest
 pytest.importorskip("pybullet")
 pytest.importorskip("pytorch_kinematics")
 
-from conftest import scene_world
 from sim.demonstrator import demonstrate
 
-SCENE = "conf/scene/hardness.yaml"
 PER_INTERACTION = 4
 
 
@@ -30,7 +28,7 @@ def _demos(world, label, n):
     return out
 
 
-def _finals(scene: str, n_interactions: int, per: int):
+def _finals(scene_world, scene: str, n_interactions: int, per: int):
     """(final tactile states (N, 15) [mN], labels (N,)) of ``per`` demos per interaction."""
     with scene_world(scene) as world:
         demos = [d for label in range(n_interactions) for d in _demos(world, label, per)]
@@ -39,9 +37,9 @@ def _finals(scene: str, n_interactions: int, per: int):
 
 
 @pytest.fixture(scope="module")
-def finals():
+def finals(scene_world):
     """hardness: (final tactile states (N, 15) [mN], labels (N,))."""
-    return _finals(SCENE, 3, PER_INTERACTION)
+    return _finals(scene_world, "hardness", 3, PER_INTERACTION)
 
 
 def _loo_nearest_centroid(X, y) -> float:
@@ -81,14 +79,13 @@ def test_forces_still_vary_within_an_interaction(finals):
 
 
 # ---- multi_object: eight grasps of four objects of different shape, size and compliance ------
-MULTI_SCENE = "conf/scene/multi_object.yaml"
 MULTI_PER_INTERACTION = 6
 
 
 @pytest.fixture(scope="module")
-def multi_finals():
+def multi_finals(scene_world):
     """multi_object: (final tactile states (N, 15) [mN], labels (N,)), zero sensor noise."""
-    return _finals(MULTI_SCENE, 8, MULTI_PER_INTERACTION)
+    return _finals(scene_world, "multi_object", 8, MULTI_PER_INTERACTION)
 
 
 @pytest.mark.slow

@@ -1,4 +1,4 @@
-"""Panda FK/IK of tacpromp_torch.kinematics against PyBullet's own link states."""
+"""Panda FK/IK of sim.kinematics against PyBullet's own link states."""
 import subprocess
 import sys
 
@@ -9,8 +9,8 @@ import torch
 pb = pytest.importorskip("pybullet")
 pytest.importorskip("pytorch_kinematics")
 
-from tacpromp_torch.kinematics import (forward_kinematics, inverse_kinematics, joint_limits,
-                                       make_continuous)
+from sim.kinematics import forward_kinematics, inverse_kinematics, joint_limits
+from tacpromp_torch.orientation import make_continuous
 
 
 @pytest.fixture(scope="module")

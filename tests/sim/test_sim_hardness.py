@@ -6,24 +6,21 @@ import torch
 pytest.importorskip("pybullet")
 pytest.importorskip("pytorch_kinematics")
 
-from conftest import first_demo, scene_world
 from sim.demonstrator import demonstrate
 from sim.executor import IK_TOL_POS, IK_TOL_ROT, execute
+from sim.kinematics import forward_kinematics
 from sim.scenes import World
 from sim.tactile import TactileSensors
-from tacpromp_torch.kinematics import forward_kinematics
-
-SCENE = "conf/scene/hardness.yaml"
 
 
 @pytest.fixture(scope="module")
-def world():
-    with scene_world(SCENE) as w:
+def world(scene_world):
+    with scene_world("hardness") as w:
         yield w
 
 
 @pytest.fixture(scope="module")
-def demos(world):
+def demos(world, first_demo):
     return [first_demo(world, label) for label in range(3)]
 
 
@@ -83,12 +80,12 @@ def test_hard_part_gives_larger_forces_than_soft_part(demos):
 def test_same_seed_gives_identical_demos(world, demos):
     """Bit-identical in a fresh world; after other demos in the same client, identical up to
     the physics engine's float round-off (restoreState keeps no solver warm start)."""
-    fresh = World.build(world.scene_cfg)
+    fresh = World.build(world.scene)
     try:
         a, _, _ = demonstrate(fresh, demos[0].label, demos[0].seed, "default")
     finally:
         fresh.close()
-    fresh = World.build(world.scene_cfg)
+    fresh = World.build(world.scene)
     try:
         b, _, _ = demonstrate(fresh, demos[0].label, demos[0].seed, "default")
     finally:
@@ -107,7 +104,7 @@ def test_executing_a_demo_reproduces_its_final_tactile_response(world, demos, ar
     for d in demos:
         start = 0 if arm_kind == "joints" else len(d) - 100
         arm = d.arrays["arm_joints" if arm_kind == "joints" else "arm_pose"][start:]
-        r = execute(world.scene_cfg, arm, d.arrays["hand"][start:], arm_kind=arm_kind,
+        r = execute(world.scene, arm, d.arrays["hand"][start:], arm_kind=arm_kind,
                     sensor_noise="zero", world=world)
         assert r.grasped, r.failure
         assert r.tactile.shape == (len(d) - start, 15)
@@ -131,7 +128,7 @@ def test_unreachable_pose_is_a_failure_or_a_value_error(world, demos):
     arm = demos[1].arrays["arm_pose"][-100:].copy()
     arm[-30:, 0] += 1.5                       # the last 30 poses out of reach
     hand = demos[1].arrays["hand"][-100:]
-    r = execute(world.scene_cfg, arm, hand, world=world, sensor_noise="zero")
+    r = execute(world.scene, arm, hand, world=world, sensor_noise="zero")
     assert not r.grasped and r.failure == "unreachable pose at step 70"
     assert (r.extra["ik_error"][:70] <= [IK_TOL_POS, IK_TOL_ROT]).all()
     assert (r.extra["ik_error"][70:, 0] > 1.0).all()
@@ -139,14 +136,14 @@ def test_unreachable_pose_is_a_failure_or_a_value_error(world, demos):
     assert len(r.arm_joints) == 100
     assert np.abs(np.diff(r.arm_joints[85:], axis=0)).max() < 1e-3
     with pytest.raises(ValueError, match="unreachable"):
-        execute(world.scene_cfg, arm, hand, world=world, strict=True)
+        execute(world.scene, arm, hand, world=world, strict=True)
 
 
 def test_a_stretch_out_of_reach_on_the_way_is_bridged_in_joint_space(world, demos):
     d = demos[1]
     arm = d.arrays["arm_pose"][-100:].copy()
     arm[20:30, 0] += 1.5                      # ten poses of the approach out of reach
-    r = execute(world.scene_cfg, arm, d.arrays["hand"][-100:], world=world, sensor_noise="zero")
+    r = execute(world.scene, arm, d.arrays["hand"][-100:], world=world, sensor_noise="zero")
     assert r.extra["bridged"] == [(20, 30)]
     assert (r.extra["ik_error"][20:30, 0] > 1.0).all()
     assert (np.delete(r.extra["ik_error"], np.s_[20:30], axis=0) <= [IK_TOL_POS, IK_TOL_ROT]).all()
@@ -158,7 +155,7 @@ def test_a_stretch_out_of_reach_on_the_way_is_bridged_in_joint_space(world, demo
 @pytest.mark.slow
 def test_inverse_dynamics_controller_tracks_a_demo(world, demos):
     d = demos[0]
-    r = execute(world.scene_cfg, d.arrays["arm_joints"], d.arrays["hand"], arm_kind="joints",
+    r = execute(world.scene, d.arrays["arm_joints"], d.arrays["hand"], arm_kind="joints",
                 sensor_noise="zero", controller="inverse_dynamics", world=world)
     err = np.abs(r.arm_pose[:, :3] - d.arrays["arm_pose"][:, :3]).max()
     print(f"inverse dynamics: max flange position error {err * 1000:.1f} mm, {r.failure}")

@@ -1,0 +1,153 @@
+"""The experiment config: a typed schema of the application's own keys, checked in one place.
+
+``conf/config.yaml`` (with ``conf/infer.yaml`` for inference) is composed by Hydra; :func:`validate`
+merges it into the schema below, so a typo or a wrong type raises :class:`ConfigError` naming the
+key (``seed: Value 'abc' of type 'str' could not be converted to Integer``). The groups that build
+objects keep their own checks: ``scene`` is checked by :meth:`sim.config.SceneConfig.from_dict`,
+``model`` by the model itself (:func:`build_model` names the key of a value it rejects),
+``trainer`` / ``logger`` / ``callbacks`` by Lightning.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Dict, Optional
+
+import hydra
+from hydra.core.hydra_config import HydraConfig
+from hydra.errors import InstantiationException
+from omegaconf import MISSING, DictConfig, OmegaConf
+from omegaconf.errors import OmegaConfBaseException
+
+from sim.config import SceneConfig
+from tacpromp_torch import TacProMPMixture
+
+ARM_KINDS = ("pose", "joints")
+
+
+class ConfigError(ValueError):
+    """A config value the experiment cannot run with; the message names the key."""
+
+
+@dataclass
+class DataConfig:
+    root: str = "data"
+    path: Optional[str] = None
+    test_path: Optional[str] = None
+    arm: str = "pose"
+    demos_per_interaction: int = 20
+    workers: int = 2
+    sensor_noise: str = "default"
+    batch_size: int = 64
+
+
+@dataclass
+class LOOCVConfig:
+    enabled: bool = True
+    max_components: int = 20
+    tolerance: float = 0.02
+    method: str = "update"
+
+
+@dataclass
+class EvalConfig:
+    loocv: LOOCVConfig = field(default_factory=LOOCVConfig)
+    controller: str = "position"
+    execute: bool = True
+    figures: bool = True
+
+
+@dataclass
+class TrainConfig:
+    seed: int = 0
+    threads: int = 1
+    progress_bar: bool = True
+    experiment: str = MISSING
+    run_dir: Optional[str] = None
+    resume: bool = False
+    data: DataConfig = field(default_factory=DataConfig)
+    eval: EvalConfig = field(default_factory=EvalConfig)
+    scene: Dict[str, Any] = MISSING
+    model: Dict[str, Any] = MISSING
+    trainer: Dict[str, Any] = MISSING
+    logger: Optional[Dict[str, Any]] = None
+    callbacks: Dict[str, Any] = field(default_factory=dict)
+    paper: Optional[Dict[str, Any]] = None
+
+
+@dataclass
+class TargetConfig:
+    dataset: Optional[str] = None
+    index: int = 0
+
+
+@dataclass
+class InferConfig(TrainConfig):
+    checkpoint: str = MISSING
+    target: TargetConfig = field(default_factory=TargetConfig)
+    output: str = "inferred.npz"
+    execute: bool = False
+    render: bool = False
+
+
+def validate(cfg: DictConfig, schema: type = TrainConfig) -> DictConfig:
+    """``cfg`` typed by ``schema`` (every value resolved once, so interpolations are checked too),
+    after the checks of the values the schema's types cannot express."""
+    try:
+        typed = OmegaConf.merge(OmegaConf.structured(schema), cfg)
+        OmegaConf.to_container(typed, resolve=True, throw_on_missing=True)
+    except OmegaConfBaseException as e:
+        raise ConfigError(f"{e.full_key}: {str(e).splitlines()[0]}") from None
+    if typed.data.arm not in ARM_KINDS:
+        raise ConfigError(f"data.arm must be 'pose' or 'joints', got {typed.data.arm!r}")
+    if typed.eval.loocv.max_components < 1:
+        raise ConfigError(f"eval.loocv.max_components must be an int >= 1, got "
+                          f"{typed.eval.loocv.max_components}")
+    if not 0 <= typed.eval.loocv.tolerance < 1:
+        raise ConfigError(f"eval.loocv.tolerance must be in [0, 1), got {typed.eval.loocv.tolerance}")
+    scene_config(typed)
+    n = typed.model.n_components
+    build_model(typed, 1 if n == "auto" else n)     # the model checks its own arguments
+    return typed
+
+
+def scene_config(cfg: DictConfig) -> SceneConfig:
+    """The typed scene of the simulated world (its errors name the key: ``scene.hand.max_torque``)."""
+    try:
+        return SceneConfig.from_dict(OmegaConf.to_container(cfg.scene, resolve=True))
+    except ValueError as e:
+        raise ConfigError(str(e)) from None
+
+
+def model_kwargs(cfg: DictConfig) -> dict:
+    """The model's keyword arguments: ``cfg.model`` but ``_target_`` and ``n_components``;
+    joint-angle arm data carries no quaternion (``orientation=None``)."""
+    kw = OmegaConf.to_container(cfg.model, resolve=True)
+    kw.pop("_target_")
+    kw.pop("n_components")
+    if cfg.data.arm == "joints":
+        kw["orientation"] = None
+    return kw
+
+
+def build_model(cfg: DictConfig, n_components) -> TacProMPMixture:
+    """``cfg.model`` instantiated with ``n_components``; a value the model rejects raises
+    :class:`ConfigError` naming its key under ``model.``."""
+    try:
+        return hydra.utils.instantiate({"_target_": cfg.model._target_, **model_kwargs(cfg)},
+                                       n_components=n_components, _convert_="all")
+    except InstantiationException as e:
+        cause = e.__cause__ if isinstance(e.__cause__, ValueError) else e
+        msg = str(cause)
+        raise ConfigError(f"model.{msg}" if msg.split()[0] in cfg.model else f"model: {msg}") \
+            from None
+
+
+def run_directory(cfg: DictConfig) -> Path:
+    """``cfg.run_dir``, else Hydra's run directory, else ``outputs/DATE/TIME`` (outside Hydra)."""
+    if cfg.run_dir:
+        return Path(cfg.run_dir)
+    if HydraConfig.initialized():
+        return Path(HydraConfig.get().runtime.output_dir)
+    return Path("outputs") / time.strftime("%Y-%m-%d/%H-%M-%S")

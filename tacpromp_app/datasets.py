@@ -1,0 +1,73 @@
+"""The experiment's datasets: simulated ones recorded once and cached, or a user's own.
+
+A simulated dataset goes to ``data.root/<scene>-<split>-<key>`` (format: :mod:`tacpromp_torch.data`),
+where ``key`` hashes everything the demonstrations depend on (the resolved scene config, the
+seed, ``data.demos_per_interaction``, ``data.sensor_noise`` and the split), so a change of any of
+these gives a fresh cache and an unchanged config reuses it.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+
+from omegaconf import DictConfig, OmegaConf
+
+from sim.record import generate
+from tacpromp_torch import load_dataset, save_dataset
+from tacpromp_torch.data import DemoDataset
+
+from .config import scene_config
+
+SPLITS = ("train", "test")
+
+
+def dataset_key(cfg: DictConfig, split: str) -> str:
+    blob = {"scene": OmegaConf.to_container(cfg.scene, resolve=True), "seed": int(cfg.seed),
+            "demos_per_interaction": int(cfg.data.demos_per_interaction),
+            "sensor_noise": str(cfg.data.sensor_noise), "split": split, "format": 1}
+    return hashlib.sha1(json.dumps(blob, sort_keys=True).encode()).hexdigest()[:10]
+
+
+def dataset_dir(cfg: DictConfig, split: str) -> Path:
+    """``data.root / f"{scene.name}-{split}-{key}"``."""
+    if split not in SPLITS:
+        raise ValueError(f"split must be 'train' or 'test', not {split!r}")
+    return Path(cfg.data.root) / f"{cfg.scene.name}-{split}-{dataset_key(cfg, split)}"
+
+
+def ensure_dataset(cfg: DictConfig, split: str = "train", progress: bool = True) -> Path:
+    """The dataset directory of ``split``, simulated first if it is not there yet."""
+    path = dataset_dir(cfg, split)
+    if (path / "meta.json").is_file():
+        return path
+    demos, info = generate(scene_config(cfg), split, seed=int(cfg.seed),
+                           demos_per_interaction=int(cfg.data.demos_per_interaction),
+                           sensor_noise=str(cfg.data.sensor_noise),
+                           workers=int(cfg.data.workers), progress=progress)
+    save_dataset(path, demos, info)
+    print(f"{split}: {len(demos)} demonstrations in {info['seconds']:.1f} s; "
+          f"{info['failed_grasps']} of {info['attempts']} scripted grasps failed and were "
+          f"replaced ({100 * info['failed_share']:.1f} %) {info['failure_reasons'] or ''}")
+    print(f"wrote {path.resolve()}")
+    return path
+
+
+def dataset_path(cfg: DictConfig, split: str) -> Path:
+    """The user's dataset of ``split`` (``data.path`` / ``data.test_path``), else the simulated one."""
+    user = cfg.data.path if split == "train" else cfg.data.test_path
+    if user:
+        return Path(user)
+    return ensure_dataset(cfg, split, progress=bool(cfg.progress_bar))
+
+
+def sources(arm: str, hand: str = "hand") -> dict[str, str]:
+    """The dataset arrays of the model's arm and hand groups: arm pose or joints."""
+    return {"arm": "arm_pose" if arm == "pose" else "arm_joints", "hand": hand}
+
+
+def load_demos(cfg: DictConfig, split: str, layout) -> tuple[DemoDataset, list, Path]:
+    """(dataset, trajectories in ``layout`` order, path) of ``split``."""
+    path = dataset_path(cfg, split)
+    ds = load_dataset(path)
+    return ds, ds.trajectories(dict(layout), sources(cfg.data.arm)), path

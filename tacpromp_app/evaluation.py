@@ -1,0 +1,145 @@
+"""The paper's evaluation protocol (section III): condition on a test demo's final tactile state,
+pick the most probable component (eq. 10), execute the posterior mean in simulation (or score the
+prediction itself), and compare with the test demonstration: robot RMSE of eq. (12), ATRE of
+eq. (11), interaction recognition and failures.
+"""
+from __future__ import annotations
+
+import numpy as np
+import torch
+from omegaconf import DictConfig
+
+from sim.executor import execute
+from sim.kinematics import forward_kinematics
+from tacpromp_torch import TacProMPMixture
+from tacpromp_torch.metrics import atre, robot_rmse
+
+from .config import scene_config
+from .datasets import sources
+
+MEASURES = ("arm_position_cm", "arm_orientation", "arm_orientation_geodesic_rad", "hand_rad",
+            "tactile_N", "arm_position_cm_traj", "arm_orientation_traj",
+            "arm_orientation_geodesic_rad_traj", "hand_rad_traj")
+# robot_rmse's keys -> (results key, factor to its unit)
+ROBOT_MEASURES = {"hand": ("hand_rad", 1), "arm_position": ("arm_position_cm", 100),
+                  "arm_orientation": ("arm_orientation", 1),
+                  "arm_orientation_geodesic": ("arm_orientation_geodesic_rad", 1),
+                  "arm_joints": ("arm_joints_rad", 1)}
+
+
+def component_interactions(model: TacProMPMixture, demos, labels: torch.Tensor) -> dict:
+    """Which interaction each component stands for: the majority label of the training demos it
+    is most responsible for (labels are used for this evaluation only, never for fitting)."""
+    resp = model.responsibilities(demos).argmax(-1)
+    return {int(c): int(torch.mode(labels[resp == c]).values) for c in resp.unique()}
+
+
+def robot_errors(arm_kind: str, want: torch.Tensor, got: torch.Tensor, layout) -> dict:
+    """Eq. (12) between a test demo (T, D) and the executed or predicted trajectories (T, D).
+
+    Eq. (12) sums over t..t', the same limits as eq. (11), where they are the selected
+    (conditioned) points: here the final step. Those are the plain keys; the ``*_traj`` keys are
+    the same measures over the whole trajectory, whose first part (the transit from a random
+    initial pose that touch says nothing about) weighs on both methods alike.
+    """
+    out = {}
+    for suffix, steps in (("", slice(-1, None)), ("_traj", slice(None))):
+        for key, value in robot_rmse(want[steps], got[steps], layout.sizes, arm_kind).items():
+            name, factor = ROBOT_MEASURES[key]
+            out[name + suffix] = factor * float(value)
+    return out
+
+
+def score_execution(arm_kind: str, want: torch.Tensor, s_star: torch.Tensor, res, layout) -> dict:
+    """Errors of an executed motion against the demo it should reproduce: eq. (12) on the robot
+    (arm pose from pytorch-kinematics FK of the executed joints), eq. (11) on the final tactile
+    state [N], and the failure, if any (unreachable pose, object not held)."""
+    failure = res.failure or (None if res.grasped else "object not grasped")
+    if len(res.arm_joints) == 0:              # unreachable from the first step
+        return {"failure": failure}
+    hand, arm = layout.slices["hand"], layout.slices["arm"]
+    q = torch.as_tensor(res.arm_joints, dtype=torch.float64)
+    executed = torch.zeros_like(want)
+    executed[:, arm] = forward_kinematics(q) if arm_kind == "pose" else q
+    executed[:, hand] = torch.as_tensor(res.hand, dtype=torch.float64)
+    out = robot_errors(arm_kind, want, executed, layout)
+    s_real = torch.as_tensor(res.tactile[-1], dtype=torch.float64)
+    out["tactile_N"] = float(atre(s_star.double().cpu() / 1000, s_real / 1000))
+    out["failure"] = failure
+    # where a failure began: objects moved (first step), path stretches bridged, worst IK miss
+    out["object_moved"] = res.extra.get("object_moved", {})
+    out["bridged"] = [list(r) for r in res.extra.get("bridged", [])]
+    if "ik_error" in res.extra:
+        finite = res.extra["ik_error"][np.isfinite(res.extra["ik_error"]).all(axis=1)]
+        out["ik_miss_max"] = finite.max(axis=0).tolist() if len(finite) else None
+    return out
+
+
+def robot_truth(model: TacProMPMixture, ds, arm_kind: str) -> torch.Tensor:
+    """The robot states the demos of ``ds`` reached, resampled (n, T, D): where the demos record
+    measured hand angles besides the hand commands the model learns, those."""
+    hand = "hand_measured" if all("hand_measured" in d.arrays for d in ds.demos) else "hand"
+    return model.preprocess(ds.trajectories(dict(model.layout.sizes), sources(arm_kind, hand)))[0]
+
+
+def summarise(values: list[float]) -> list[float] | None:
+    """[mean, 2 sigma] of ``values`` (None when there are none)."""
+    if not values:
+        return None
+    t = torch.tensor(values, dtype=torch.float64)
+    sd = float(t.std()) if len(values) > 1 else 0.0
+    return [float(t.mean()), 2 * sd]
+
+
+def evaluate(cfg: DictConfig, models: dict, train_demos, train_labels, test_ds, test_demos,
+             log=print) -> dict:
+    """The paper's protocol: condition on the final tactile state only, pick the most probable
+    component, execute the posterior mean in simulation, compare with the test demonstration."""
+    layout = models["tacpromp"].layout
+    tac, hand, arm = (layout.slices[g] for g in ("tactile", "hand", "arm"))
+    scene = scene_config(cfg) if cfg.eval.execute else None
+    mapping = component_interactions(models["tacpromp"], train_demos, train_labels)
+    truth = models["tacpromp"].preprocess(test_demos)[0]          # (n, T, D) raw, resampled
+    # An executed motion is compared with the robot states the test demo reached.
+    measured = robot_truth(models["tacpromp"], test_ds, cfg.data.arm) if scene else truth
+    table, per_demo = {}, []
+    for name, model in models.items():
+        rows, failures, recognised = [], [], []
+        for i, demo in enumerate(test_demos):
+            s_star = demo[-1, tac].to(model.mean)
+            post = model.condition({"tactile": s_star}, at=-1)
+            label = int(test_ds.demos[i].label)
+            interaction = mapping.get(int(post.component), -1) if name == "tacpromp" else None
+            if interaction is not None:
+                recognised.append(interaction == label)
+            row = {"demo": i, "label": label, "model": name,
+                   "component": int(post.component), "interaction": interaction}
+            if scene is None:  # score the prediction itself against the test demo
+                row.update(robot_errors(cfg.data.arm, truth[i],
+                                        post.mean.detach().double().cpu(), layout))
+                row["failure"] = None
+                rows.append(row)
+            else:
+                # the object the test demo grasped: holding another one is a failure
+                target = (scene.interactions[label].object
+                          if 0 <= label < len(scene.interactions) else None)
+                res = execute(scene, post.mean[:, arm].detach().cpu().numpy(),
+                              post.mean[:, hand].detach().cpu().numpy(), arm_kind=cfg.data.arm,
+                              sensor_noise=cfg.data.sensor_noise,
+                              seed=int(test_ds.demos[i].seed), controller=cfg.eval.controller,
+                              target=target)
+                row.update(score_execution(cfg.data.arm, measured[i], s_star, res, layout))
+                (failures if row["failure"] else rows).append(row)
+            per_demo.append(row)
+            log(f"  {name:9s} test demo {i}: interaction {row['label']} -> component "
+                f"{row['component']}" + (f" ({interaction})" if interaction is not None else "")
+                + (f", failure: {row['failure']}" if row.get("failure") else ""))
+        entry = {m: summarise([r[m] for r in rows if m in r]) for m in MEASURES}
+        # the same over every execution, failed ones included (the paper's Table II ProMPs*)
+        entry["all"] = {m: summarise([r[m] for r in rows + failures if m in r])
+                        for m in MEASURES}
+        entry.update(failures=len(failures), n_test=len(test_demos),
+                     recognition_rate=(sum(recognised) / len(recognised)) if recognised else None)
+        table[name] = entry
+    return {"table": table, "per_demo": per_demo, "component_interactions": mapping,
+            "scored": "executed in simulation" if scene else "predicted"}

@@ -1,0 +1,79 @@
+"""The config: one validation place whose errors name the key; configs that build the objects."""
+from __future__ import annotations
+
+import pytest
+from hydra.utils import instantiate
+
+from tacpromp_app.config import ConfigError, InferConfig, build_model, model_kwargs, validate
+from tacpromp_app.train import train
+from tacpromp_torch.checkpoint import load_checkpoint
+
+
+def test_bad_configs_and_files_give_clear_errors(tmp_path, make_cfg):
+    with pytest.raises(ValueError, match="n_components"):
+        train(make_cfg(tmp_path, "model.n_components=zero"))
+    with pytest.raises(ValueError, match="data.arm"):
+        train(make_cfg(tmp_path, "data.arm=elbow"))
+    with pytest.raises(FileNotFoundError, match="no dataset"):
+        train(make_cfg(tmp_path, f"data.path={tmp_path / 'missing'}"))
+    bad = tmp_path / "bad.ckpt"
+    bad.write_bytes(b"not a checkpoint")
+    with pytest.raises(ValueError, match="corrupt"):
+        load_checkpoint(bad)
+    with pytest.raises(FileNotFoundError):
+        load_checkpoint(tmp_path / "nope.ckpt")
+
+
+@pytest.mark.parametrize("override, key", [
+    ("seed=abc", "^seed: "), ("+sede=1", "^sede: "), ("data.batch_size=x", "^data.batch_size: "),
+    ("eval.execute=maybe", "^eval.execute: "), ("eval.loocv.tolerance=2", "^eval.loocv.tolerance"),
+    ("eval.loocv.max_components=0", "^eval.loocv.max_components"),
+    ("scene.hand.max_torque=abc", "^scene.hand.max_torque: "),
+    ("model.num_basis=0", "^model.num_basis "), ("model.covariance=diag", "^model.covariance "),
+    ("model.noise.hand=-1", "^model.noise "),
+])
+def test_a_bad_value_names_its_key(compose_cfg, override, key):
+    with pytest.raises(ConfigError, match=key):
+        validate(compose_cfg("+exp=hardness", override))
+
+
+def test_infer_needs_a_checkpoint(compose_cfg):
+    with pytest.raises(ConfigError, match="^checkpoint: "):
+        validate(compose_cfg("+exp=hardness", config="infer"), InferConfig)
+
+
+def test_unknown_experiment_names_the_available_ones(compose_cfg):
+    from hydra.errors import MissingConfigException
+    with pytest.raises(MissingConfigException, match="hardness"):
+        compose_cfg("+exp=hardnes")
+
+
+def test_joint_data_has_no_orientation(compose_cfg):
+    cfg = validate(compose_cfg("+exp=hardness", "data.arm=joints"))
+    assert model_kwargs(cfg)["orientation"] is None
+    assert build_model(cfg, 2).orientation is None
+    assert build_model(validate(compose_cfg("+exp=hardness")), 2).orientation == "arm"
+
+
+def test_paper_numbers_follow_the_scene(compose_cfg):
+    assert validate(compose_cfg("+exp=multi_object")).paper.promp.tactile_N is None
+    assert validate(compose_cfg("+exp=hardness")).paper.tacpromp.hand_rad == [1.35, 0.58]
+
+
+def test_trainer_logger_and_callbacks_are_built_from_the_config(compose_cfg, tmp_path):
+    import lightning as L
+    from lightning.pytorch.callbacks import ModelCheckpoint
+    from lightning.pytorch.loggers import TensorBoardLogger
+    cfg = validate(compose_cfg("+exp=hardness", "progress_bar=false"))
+    trainer = instantiate(cfg.trainer, max_epochs=3, logger=False)
+    assert isinstance(trainer, L.Trainer) and trainer.max_epochs == 3
+    assert isinstance(instantiate(cfg.logger, save_dir=str(tmp_path), version="x"),
+                      TensorBoardLogger)
+    assert isinstance(instantiate(cfg.callbacks.model_checkpoint), ModelCheckpoint)
+
+
+def test_ddp_trainer_uses_the_em_strategy(compose_cfg):
+    from tacpromp_torch.lightning import EMDDPStrategy
+    cfg = validate(compose_cfg("+exp=hardness", "trainer=ddp"))
+    assert cfg.trainer.devices == 2
+    assert isinstance(instantiate(cfg.trainer.strategy), EMDDPStrategy)

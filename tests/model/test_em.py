@@ -1,0 +1,86 @@
+"""The EM of em.py (eqs. 8-9) against scikit-learn, and the properties the fits rely on."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from tacpromp_torch import TacProMPMixture
+from tacpromp_torch.em import fit_gmm
+from tacpromp_torch.synthetic import multimodal_demos
+
+
+@pytest.mark.filterwarnings("ignore::sklearn.exceptions.ConvergenceWarning")
+def test_em_matches_sklearn_gaussian_mixture():
+    from sklearn.mixture import GaussianMixture
+    g = torch.Generator().manual_seed(0)
+    centres = torch.tensor([[0., 0, 0], [4, 0, 1], [0, 5, -2]], dtype=torch.float64)
+    labels = torch.arange(3).repeat_interleave(80)
+    x = centres[labels] + torch.randn(240, 3, generator=g, dtype=torch.float64) * \
+        torch.tensor([1.0, 0.5, 1.5], dtype=torch.float64)
+    init = torch.nn.functional.one_hot((labels + (torch.arange(240) % 7 == 0)) % 3, 3)
+    init = init.to(torch.float64)
+    # tol=0: both run exactly 40 iterations (their stopping rules differ)
+    ours = fit_gmm(x[None], None, 3, cov_model="full", reg=1e-6, max_iter=40, tol=0.0,
+                   init_resp=init[None])
+    xn, rn = x.numpy(), init.numpy()
+    nk = rn.sum(0)
+    means0 = rn.T @ xn / nk[:, None]
+    covs0 = np.stack([((rn[:, k, None] * (xn - means0[k])).T @ (xn - means0[k])) / nk[k]
+                      + 1e-6 * np.eye(3) for k in range(3)])
+    sk = GaussianMixture(3, covariance_type="full", reg_covar=1e-6, tol=0.0, max_iter=40,
+                         weights_init=nk / 240, means_init=means0,
+                         precisions_init=np.linalg.inv(covs0)).fit(xn)
+    np.testing.assert_allclose(ours.means[0].numpy(), sk.means_, atol=1e-6)
+    np.testing.assert_allclose(ours.covs[0].numpy(), sk.covariances_, atol=1e-6)
+    np.testing.assert_allclose(ours.log_weights[0].exp().numpy(), sk.weights_, atol=1e-6)
+    assert float(ours.log_likelihood[0]) == pytest.approx(sk.score(xn), abs=1e-6)
+
+
+def test_em_is_deterministic_under_a_seed():
+    demos, _, _ = multimodal_demos(6, 3, seed=3)
+    a = TacProMPMixture(4, num_basis=10, num_steps=50, seed=7).fit(demos)
+    b = TacProMPMixture(4, num_basis=10, num_steps=50, seed=7).fit(demos)
+    assert torch.equal(a.mean, b.mean) and torch.equal(a.core, b.core)
+
+
+def _weight_coordinates():
+    """Span coordinates (1, N, r) and restart features (1, N, f) of 18 synthetic demos."""
+    model = TacProMPMixture(3, num_basis=10, num_steps=50, seed=0)
+    data = model.prepare_fit(multimodal_demos(6, 3, seed=1)[0])
+    return model, data
+
+
+def test_statistics_of_disjoint_demo_sets_add_up_to_those_of_all_demos():
+    """What the Lightning module relies on to sum statistics over batches and processes."""
+    model, data = _weight_coordinates()
+    state = model.start_em(data)
+    n = data.span.z.shape[0]
+    whole = state.statistics()
+    parts = state.zero_statistics() + state.statistics(torch.arange(0, n, 2)) + \
+        state.statistics(torch.arange(1, n, 2))
+    assert torch.equal(parts.loglik, whole.loglik)
+    for a, b in zip(parts.fields()[:3], whole.fields()[:3]):
+        assert torch.allclose(a, b, rtol=1e-12, atol=1e-12)
+
+
+def test_one_component_is_its_closed_form_after_one_iteration():
+    model, data = _weight_coordinates()
+    z = data.span.z
+    gmm = fit_gmm(z[None], None, 1, reg=1e-6)
+    assert gmm.n_iter == 1 and gmm.history.shape == (1, 1)
+    centred = z - z.mean(0)
+    cov = centred.T @ centred / z.shape[0] + 1e-6 * torch.eye(z.shape[1], dtype=z.dtype)
+    assert torch.allclose(gmm.means[0, 0], z.mean(0), atol=1e-12)
+    assert torch.allclose(gmm.covs[0, 0], cov, atol=1e-12)
+    assert float(gmm.log_likelihood[0]) == float(gmm.history[0, 0])
+
+
+def test_em_history_is_that_of_the_chosen_restart_and_ends_at_its_log_likelihood():
+    model, data = _weight_coordinates()
+    state = model.start_em(data).run()
+    gmm = state.result()
+    assert state.history.shape[1] == 2 * model.n_init      # k-means++ on weights and features
+    assert gmm.history.shape == (gmm.n_iter, 1)
+    assert not bool((gmm.history.diff(dim=0) < -1e-9).any())   # EM never lowers it
+    assert float(gmm.history[-1, 0]) == pytest.approx(float(gmm.log_likelihood[0]), abs=1e-6)

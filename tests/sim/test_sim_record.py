@@ -1,0 +1,33 @@
+"""sim.record: seeds, job lists, and datasets that do not depend on the number of workers."""
+import numpy as np
+import pytest
+
+pytest.importorskip("pybullet")
+
+from sim.record import demo_seed, generate, jobs
+
+
+def test_train_and_test_seeds_never_meet(scene_config):
+    scene = scene_config("hardness")
+    kw = dict(seed=0, demos_per_interaction=20)
+    train = {demo_seed(0, "train", i, a) for i, _ in jobs(scene, "train", **kw) for a in range(5)}
+    test = {demo_seed(0, "test", i, a) for i, _ in jobs(scene, "test", **kw) for a in range(5)}
+    assert not train & test
+    labels = [l for _, l in jobs(scene, "train", **kw)]
+    assert labels == sorted(labels) and np.bincount(labels).tolist() == [20, 20, 20]
+    assert len(jobs(scene, "test", **kw)) == scene.n_test
+    with pytest.raises(ValueError, match="split"):
+        jobs(scene, "val", **kw)
+
+
+def test_datasets_do_not_depend_on_the_number_of_workers(scene_dict):
+    """Each attempt runs in a fresh world: which worker ran what before cannot change a demo."""
+    scene = scene_dict("multi_object")
+    runs = [generate(scene, "train", seed=0, demos_per_interaction=2, workers=workers,
+                     progress=False) for workers in (2, 1)]
+    (a, info_a), (b, info_b) = runs
+    assert len(a) == len(b) == 16 and info_a["workers"] == 2 and info_b["workers"] == 1
+    for x, y in zip(a, b):
+        assert x.seed == y.seed
+        for key in ("tactile", "arm_joints", "hand"):
+            np.testing.assert_array_equal(x.arrays[key], y.arrays[key])

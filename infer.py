@@ -6,7 +6,7 @@
 The Hydra entry point of :func:`tacpromp_app.infer.infer` (configs: ``conf/infer.yaml``).
 """
 import hydra
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig
 
 from tacpromp_app.command import run_command
 from tacpromp_app.infer import infer
@@ -14,7 +14,6 @@ from tacpromp_app.infer import infer
 
 @hydra.main(version_base="1.3", config_path="conf", config_name="infer")
 def main(cfg: DictConfig) -> None:
-    print(OmegaConf.to_yaml(cfg, resolve=True))
     run_command(infer, cfg)
 
 

@@ -3,7 +3,7 @@
 The Hydra entry point of :func:`tacpromp_app.train.train` (configs: ``conf/``).
 """
 import hydra
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig
 
 from tacpromp_app.command import run_command
 from tacpromp_app.train import train
@@ -11,7 +11,6 @@ from tacpromp_app.train import train
 
 @hydra.main(version_base="1.3", config_path="conf", config_name="config")
 def main(cfg: DictConfig) -> None:
-    print(OmegaConf.to_yaml(cfg, resolve=True))
     run_command(train, cfg)
 
 

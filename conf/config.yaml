@@ -11,14 +11,16 @@ defaults:
 
 seed: 0
 threads: 1                # torch threads (small tensor work is fastest single-threaded here)
-progress_bar: true        # tqdm bars of the recording and LOOCV, the Trainer's bar
-experiment: ${scene.name}
+progress_bar: true        # progress bars of the recording, the LOOCV and the executions
+verbose: false            # true: everything on the console (config, per-demo lines, PyBullet, Lightning)
+experiment: null          # the name of the results: default the dataset's (data.path), else the scene's
 run_dir: null             # default: Hydra's run directory (outputs/DATE/TIME)
 resume: false             # reuse the fitted models / Lightning checkpoints found in run_dir
 data:
   root: data              # cache of simulated datasets (relative to the launch directory)
   path: null              # a user's own dataset directory (format: tacpromp_torch/data.py)
-  test_path: null         # a user's own test dataset (default: the scene's simulated test split)
+  test_path: null         # a user's own test dataset (default: the scene's simulated test split;
+                          # none with data.path: LOOCV only)
   arm: pose               # pose (position + wxyz quaternion) or joints
   demos_per_interaction: 20
   workers: 2              # simulation processes

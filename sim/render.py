@@ -108,6 +108,6 @@ def render_gif(scene: SceneConfig | dict, run, path, every: int = 4, fps: int = 
     if path.suffix == ".mp4":
         imageio.mimwrite(path, frames, fps=fps)
     else:
-        imageio.mimwrite(path, frames, duration=1.0 / fps, loop=0)
+        imageio.mimwrite(path, frames, duration=1000 / fps, loop=0)   # imageio: milliseconds
     return path
 

@@ -9,6 +9,7 @@ objects keep their own checks: ``scene`` is checked by :meth:`sim.config.SceneCo
 """
 from __future__ import annotations
 
+import json
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -54,7 +55,7 @@ class LOOCVConfig:
 class EvalConfig:
     loocv: LOOCVConfig = field(default_factory=LOOCVConfig)
     controller: str = "position"
-    execute: bool = True
+    execute: Optional[bool] = None     # None: execute when the test demos are the scene's own
     figures: bool = True
 
 
@@ -63,7 +64,8 @@ class TrainConfig:
     seed: int = 0
     threads: int = 1
     progress_bar: bool = True
-    experiment: str = MISSING
+    verbose: bool = False
+    experiment: Optional[str] = None   # None: the dataset's name (data.path), else the scene's
     run_dir: Optional[str] = None
     resume: bool = False
     data: DataConfig = field(default_factory=DataConfig)
@@ -106,10 +108,51 @@ def validate(cfg: DictConfig, schema: type = TrainConfig) -> DictConfig:
                           f"{typed.eval.loocv.max_components}")
     if not 0 <= typed.eval.loocv.tolerance < 1:
         raise ConfigError(f"eval.loocv.tolerance must be in [0, 1), got {typed.eval.loocv.tolerance}")
-    scene_config(typed)
+    scene = scene_config(typed)
+    if typed.experiment is None:
+        typed.experiment = Path(typed.data.path).name if typed.data.path else typed.scene.name
+    if typed.data.path or typed.data.test_path:
+        typed.paper = None              # the paper's numbers belong to the paper's datasets
+    typed.eval.execute = execution(typed, scene)
     n = typed.model.n_components
     build_model(typed, 1 if n == "auto" else n)     # the model checks its own arguments
     return typed
+
+
+def recorded_in(path: str | Path, scene: SceneConfig) -> bool:
+    """Whether the dataset at ``path`` was recorded in the simulated ``scene`` (its meta.json
+    names the scene config it was simulated with)."""
+    meta = Path(path) / "meta.json"
+    try:
+        recorded = json.loads(meta.read_text()).get("info", {}).get("scene_config")
+        return recorded is not None and SceneConfig.from_dict(recorded) == scene
+    except (OSError, ValueError, AttributeError):
+        return False
+
+
+def execution(cfg: DictConfig, scene: SceneConfig) -> bool:
+    """``eval.execute`` resolved, before any work: unset, the inferred motions are executed when
+    the test demos are the scene's own (its simulated test split, or a ``data.test_path``
+    recorded in it) and the predictions are scored otherwise; ``true`` without such test demos
+    raises :class:`ConfigError` saying what to do instead."""
+    asked = cfg.eval.execute
+    if not (cfg.data.path or cfg.data.test_path):
+        return True if asked is None else asked
+    own = bool(cfg.data.test_path) and recorded_in(cfg.data.test_path, scene)
+    if asked is None:
+        return own
+    if own or not asked:
+        return asked
+    if not cfg.data.test_path:
+        raise ConfigError(
+            "eval.execute=true, but data.path has no test demonstrations to execute: give them "
+            "with data.test_path=DIR and eval.execute=false (the predicted trajectories are "
+            "scored against them), or leave eval.execute unset (LOOCV only); executing needs "
+            f"test demos recorded in the simulated scene '{scene.name}'")
+    raise ConfigError(
+        f"eval.execute=true executes the inferred motions in the simulated scene '{scene.name}', "
+        f"but the demos of data.test_path={cfg.data.test_path} were not recorded in it: pass "
+        "eval.execute=false to score the predicted trajectories against them")
 
 
 def scene_config(cfg: DictConfig) -> SceneConfig:

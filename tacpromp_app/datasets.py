@@ -13,7 +13,6 @@ from pathlib import Path
 
 from omegaconf import DictConfig, OmegaConf
 
-from sim.record import generate
 from tacpromp_torch import load_dataset, save_dataset
 from tacpromp_torch.data import DemoDataset
 
@@ -36,29 +35,36 @@ def dataset_dir(cfg: DictConfig, split: str) -> Path:
     return Path(cfg.data.root) / f"{cfg.scene.name}-{split}-{dataset_key(cfg, split)}"
 
 
-def ensure_dataset(cfg: DictConfig, split: str = "train", progress: bool = True) -> Path:
-    """The dataset directory of ``split``, simulated first if it is not there yet."""
+def ensure_dataset(cfg: DictConfig, split: str = "train", progress: bool = True,
+                   log=print) -> Path:
+    """The dataset directory of ``split``, simulated first if it is not there yet (what the
+    simulation did goes to ``log``)."""
     path = dataset_dir(cfg, split)
     if (path / "meta.json").is_file():
         return path
+    from sim.record import generate      # PyBullet is loaded only when something is simulated
     demos, info = generate(scene_config(cfg), split, seed=int(cfg.seed),
                            demos_per_interaction=int(cfg.data.demos_per_interaction),
                            sensor_noise=str(cfg.data.sensor_noise),
                            workers=int(cfg.data.workers), progress=progress)
     save_dataset(path, demos, info)
-    print(f"{split}: {len(demos)} demonstrations in {info['seconds']:.1f} s; "
-          f"{info['failed_grasps']} of {info['attempts']} scripted grasps failed and were "
-          f"replaced ({100 * info['failed_share']:.1f} %) {info['failure_reasons'] or ''}")
-    print(f"wrote {path.resolve()}")
+    log(f"{split}: simulated {len(demos)} demonstrations in {info['seconds']:.1f} s; "
+        f"{info['failed_grasps']} of {info['attempts']} scripted grasps failed and were "
+        f"replaced ({100 * info['failed_share']:.1f} %) {info['failure_reasons'] or ''}")
+    log(f"wrote {path.resolve()}")
     return path
 
 
-def dataset_path(cfg: DictConfig, split: str) -> Path:
-    """The user's dataset of ``split`` (``data.path`` / ``data.test_path``), else the simulated one."""
+def dataset_path(cfg: DictConfig, split: str, log=print) -> Path | None:
+    """The user's dataset of ``split`` (``data.path`` / ``data.test_path``), else the simulated
+    one; with ``data.path`` and no ``data.test_path`` there is no test split (None): nothing is
+    simulated for a user's own data."""
     user = cfg.data.path if split == "train" else cfg.data.test_path
     if user:
         return Path(user)
-    return ensure_dataset(cfg, split, progress=bool(cfg.progress_bar))
+    if split == "test" and cfg.data.path:
+        return None
+    return ensure_dataset(cfg, split, progress=bool(cfg.progress_bar), log=log)
 
 
 def sources(arm: str, hand: str = "hand") -> dict[str, str]:
@@ -66,8 +72,12 @@ def sources(arm: str, hand: str = "hand") -> dict[str, str]:
     return {"arm": "arm_pose" if arm == "pose" else "arm_joints", "hand": hand}
 
 
-def load_demos(cfg: DictConfig, split: str, layout) -> tuple[DemoDataset, list, Path]:
-    """(dataset, trajectories in ``layout`` order, path) of ``split``."""
-    path = dataset_path(cfg, split)
+def load_demos(cfg: DictConfig, split: str, layout, log=print
+               ) -> tuple[DemoDataset, list, Path] | tuple[None, None, None]:
+    """(dataset, trajectories in ``layout`` order, path) of ``split``; Nones where there is no
+    such split (:func:`dataset_path`)."""
+    path = dataset_path(cfg, split, log)
+    if path is None:
+        return None, None, None
     ds = load_dataset(path)
     return ds, ds.trajectories(dict(layout), sources(cfg.data.arm)), path

@@ -9,17 +9,18 @@ import numpy as np
 import torch
 from omegaconf import DictConfig
 
-from sim.executor import execute
 from sim.kinematics import forward_kinematics
 from tacpromp_torch import TacProMPMixture
 from tacpromp_torch.metrics import atre, robot_rmse
 
 from .config import scene_config
+from .console import Console
 from .datasets import sources
 
 MEASURES = ("arm_position_cm", "arm_orientation", "arm_orientation_geodesic_rad", "hand_rad",
             "tactile_N", "arm_position_cm_traj", "arm_orientation_traj",
             "arm_orientation_geodesic_rad_traj", "hand_rad_traj")
+JOINT_MEASURES = ("arm_joints_rad", "arm_joints_rad_traj")     # data.arm=joints
 # robot_rmse's keys -> (results key, factor to its unit)
 ROBOT_MEASURES = {"hand": ("hand_rad", 1), "arm_position": ("arm_position_cm", 100),
                   "arm_orientation": ("arm_orientation", 1),
@@ -92,17 +93,22 @@ def summarise(values: list[float]) -> list[float] | None:
 
 
 def evaluate(cfg: DictConfig, models: dict, train_demos, train_labels, test_ds, test_demos,
-             log=print) -> dict:
+             console: Console) -> dict:
     """The paper's protocol: condition on the final tactile state only, pick the most probable
-    component, execute the posterior mean in simulation, compare with the test demonstration."""
+    component, execute the posterior mean in simulation, compare with the test demonstration.
+    Interaction recognition counts the test demos that carry a label (>= 0)."""
     layout = models["tacpromp"].layout
     tac, hand, arm = (layout.slices[g] for g in ("tactile", "hand", "arm"))
     scene = scene_config(cfg) if cfg.eval.execute else None
+    if scene is not None:
+        from sim.executor import execute  # PyBullet is loaded only when something is executed
     mapping = component_interactions(models["tacpromp"], train_demos, train_labels)
     truth = models["tacpromp"].preprocess(test_demos)[0]          # (n, T, D) raw, resampled
     # An executed motion is compared with the robot states the test demo reached.
     measured = robot_truth(models["tacpromp"], test_ds, cfg.data.arm) if scene else truth
     table, per_demo = {}, []
+    bar = console.bar(total=len(models) * len(test_demos), unit="run",
+                      desc="executing in simulation" if scene else "scoring predictions")
     for name, model in models.items():
         rows, failures, recognised = [], [], []
         for i, demo in enumerate(test_demos):
@@ -110,7 +116,7 @@ def evaluate(cfg: DictConfig, models: dict, train_demos, train_labels, test_ds, 
             post = model.condition({"tactile": s_star}, at=-1)
             label = int(test_ds.demos[i].label)
             interaction = mapping.get(int(post.component), -1) if name == "tacpromp" else None
-            if interaction is not None:
+            if interaction is not None and label >= 0:
                 recognised.append(interaction == label)
             row = {"demo": i, "label": label, "model": name,
                    "component": int(post.component), "interaction": interaction}
@@ -131,15 +137,20 @@ def evaluate(cfg: DictConfig, models: dict, train_demos, train_labels, test_ds, 
                 row.update(score_execution(cfg.data.arm, measured[i], s_star, res, layout))
                 (failures if row["failure"] else rows).append(row)
             per_demo.append(row)
-            log(f"  {name:9s} test demo {i}: interaction {row['label']} -> component "
+            bar.update()
+            console.detail(
+                f"  {name:9s} test demo {i}: interaction {row['label']} -> component "
                 f"{row['component']}" + (f" ({interaction})" if interaction is not None else "")
                 + (f", failure: {row['failure']}" if row.get("failure") else ""))
-        entry = {m: summarise([r[m] for r in rows if m in r]) for m in MEASURES}
+        measures = MEASURES + tuple(m for m in JOINT_MEASURES
+                                    if any(m in r for r in rows + failures))
+        entry = {m: summarise([r[m] for r in rows if m in r]) for m in measures}
         # the same over every execution, failed ones included (the paper's Table II ProMPs*)
         entry["all"] = {m: summarise([r[m] for r in rows + failures if m in r])
-                        for m in MEASURES}
+                        for m in measures}
         entry.update(failures=len(failures), n_test=len(test_demos),
                      recognition_rate=(sum(recognised) / len(recognised)) if recognised else None)
         table[name] = entry
+    bar.close()
     return {"table": table, "per_demo": per_demo, "component_interactions": mapping,
             "scored": "executed in simulation" if scene else "predicted"}

@@ -1,9 +1,11 @@
 """Infer the arm and hand motion for a desired tactile response with a trained checkpoint.
 
 The desired response is the final tactile state of a demonstration: one of the scene's test
-demos (default) or of any dataset (``target.dataset``). Writes the posterior mean and variance of
-every channel to ``output`` (.npz); with ``execute`` runs the posterior mean in the simulation and
-reports ATRE (eq. 11) and the robot RMSE (eq. 12); ``render`` adds pictures of the execution.
+demos (default), of ``data.test_path`` / ``data.path``, or of any dataset (``target.dataset``).
+Writes the posterior mean and variance of every channel to ``output`` (.npz) in the run
+directory, by default ``infer-<checkpoint name>-<index>/`` next to the checkpoint; with
+``execute`` runs the posterior mean in the simulation and reports ATRE (eq. 11) and the robot
+RMSE (eq. 12); ``render`` adds pictures of the execution.
 """
 from __future__ import annotations
 
@@ -14,26 +16,55 @@ import numpy as np
 import torch
 from omegaconf import DictConfig
 
-from sim import render
-from sim.executor import execute
 from tacpromp_torch import load_dataset
 from tacpromp_torch.checkpoint import atomic_write, load_checkpoint
 
-from .config import InferConfig, run_directory, scene_config, validate
+from .config import ConfigError, InferConfig, recorded_in, scene_config, validate
+from .console import Console
 from .datasets import dataset_path, sources
 from .evaluation import robot_truth, score_execution
+from .report import MEASURE_NAMES
 
 
-def infer(cfg: DictConfig, log=print) -> dict:
+def infer_directory(cfg: DictConfig) -> Path:
+    """``cfg.run_dir``, else ``infer-<checkpoint stem>-<target.index>`` beside the checkpoint."""
+    if cfg.run_dir:
+        return Path(cfg.run_dir)
+    ckpt = Path(cfg.checkpoint)
+    return ckpt.parent / f"infer-{ckpt.stem}-{cfg.target.index}"
+
+
+def target_dataset(cfg: DictConfig) -> Path:
+    """The dataset whose demo gives the desired response (see the module docstring)."""
+    if cfg.target.dataset:
+        return Path(cfg.target.dataset)
+    return dataset_path(cfg, "test") or Path(cfg.data.path)
+
+
+def infer(cfg: DictConfig) -> dict:
     """Returns {"mean", "variance" (T, D) numpy, "component", "component_probs", "errors"?,
-    "output": path}."""
+    "pictures"?, "output": path}; prints a table of the results and the files written."""
     cfg = validate(cfg, InferConfig)
     torch.set_num_threads(cfg.threads)
     model, extra = load_checkpoint(cfg.checkpoint)
     arm_kind = extra.get("arm", cfg.data.arm)
-    run_dir = run_directory(cfg)
+    source = target_dataset(cfg)
+    if cfg.execute or cfg.render:
+        scene = scene_config(cfg)
+        simulated = not (cfg.target.dataset or cfg.data.path or cfg.data.test_path)
+        if not (simulated or recorded_in(source, scene)):
+            raise ConfigError(f"execute=true runs the inferred motion in the simulated scene "
+                              f"'{scene.name}', but the demos of {source} were not recorded in "
+                              f"it: leave execute and render false to write the inferred "
+                              f"trajectory only")
+    run_dir = infer_directory(cfg)
     run_dir.mkdir(parents=True, exist_ok=True)
-    ds = load_dataset(cfg.target.dataset or dataset_path(cfg, "test"))
+    with Console(run_dir / "infer.log", cfg.verbose, cfg.progress_bar) as con:
+        return _infer(cfg, model, arm_kind, source, run_dir, con)
+
+
+def _infer(cfg, model, arm_kind: str, source: Path, run_dir: Path, con: Console) -> dict:
+    ds = load_dataset(source)
     demos = ds.trajectories(dict(model.layout.sizes), sources(arm_kind))
     i = cfg.target.index
     if not 0 <= i < len(demos):
@@ -45,36 +76,55 @@ def infer(cfg: DictConfig, log=print) -> dict:
            "component": int(post.component),
            "component_probs": post.component_probs.cpu().numpy(),
            "desired_tactile_mN": s_star.cpu().numpy()}
-    log(f"desired tactile response: demo {i} of {len(demos)}; most probable component "
-        f"{out['component']} (p = {float(post.component_probs.max()):.3f})")
+    con.line(f"checkpoint {cfg.checkpoint}; desired tactile response: the final state of demo "
+             f"{i} of {len(demos)} in {source}")
+    rows = [("most probable component (eq. 10)", str(out["component"]), ""),
+            ("its probability p(d | s*)", f"{float(post.component_probs.max()):.3f}", "")]
     if cfg.execute or cfg.render:
+        from sim.executor import execute   # PyBullet is loaded only when something is executed
         scene = scene_config(cfg)
-        res = execute(scene, out["mean"][:, arm], out["mean"][:, hand], arm_kind=arm_kind,
-                      sensor_noise=cfg.data.sensor_noise, seed=int(ds.demos[i].seed),
-                      controller=cfg.eval.controller)
-        truth = robot_truth(model, ds, arm_kind)[i]   # robot states against robot states
-        errors = score_execution(arm_kind, truth, s_star, res, model.layout)
-        errors["grasped"] = bool(res.grasped)
+        with con.stage("execute") as say:
+            res = execute(scene, out["mean"][:, arm], out["mean"][:, hand], arm_kind=arm_kind,
+                          sensor_noise=cfg.data.sensor_noise, seed=int(ds.demos[i].seed),
+                          controller=cfg.eval.controller)
+            truth = robot_truth(model, ds, arm_kind)[i]   # robot states against robot states
+            errors = score_execution(arm_kind, truth, s_star, res, model.layout)
+            errors["grasped"] = bool(res.grasped)
+            say.append(f"{len(res.arm_joints)} steps in simulation")
         if len(res.arm_joints):
             out["executed_tactile_mN"] = res.tactile
             out["executed_arm_joints"] = res.arm_joints
             out["executed_hand"] = res.hand
         out["errors"] = errors
-        log("execution: " + json.dumps(errors))
+        con.detail("execution: " + json.dumps(errors))
+        rows += [(MEASURE_NAMES[m][0], f"{errors[m]:.3f}", MEASURE_NAMES[m][1])
+                 for m in MEASURE_NAMES if m in errors]
+        rows.append(("failure", errors["failure"] or "none", ""))
         if cfg.render:
-            out["pictures"] = pictures(scene, res, run_dir)
+            with con.stage("render") as say:
+                out["pictures"] = pictures(scene, res, run_dir)
+                say.append(f"{len(out['pictures'])} pictures")
     path = run_dir / cfg.output
     arrays = {k: np.asarray(v) for k, v in out.items() if k not in ("errors", "pictures")}
     arrays["layout"] = np.array(json.dumps(model.layout.sizes))
     atomic_write(path, lambda tmp: np.savez(open(tmp, "wb"), **arrays))
     out["output"] = str(path)
-    log(f"wrote {path}")
+    con.line()
+    con.line(f"{'measure':<40s}{'value':>10s}  unit")
+    for what, value, unit in rows:
+        con.line(f"{what:<40s}{value:>10s}  {unit}".rstrip())
+    con.line()
+    con.line(f"wrote: {path} (posterior mean and variance of every channel)")
+    for picture in out.get("pictures", []):
+        con.line(f"       {picture}")
+    con.line(f"details: {con.log_path}")
     return out
 
 
 def pictures(scene, res, run_dir: Path) -> list[str]:
     """inferred_final.png and inferred.gif of an execution in ``run_dir`` (none when nothing was
     executed: unreachable from the start)."""
+    from sim import render
     if len(res.arm_joints) == 0:
         return []
     png, gif = run_dir / "inferred_final.png", run_dir / "inferred.gif"

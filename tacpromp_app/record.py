@@ -7,20 +7,29 @@ package's ``conf/`` (the checkout's ``conf/``, shipped with the package when ins
 from __future__ import annotations
 
 import os
+from pathlib import Path
 
 import hydra
 from omegaconf import DictConfig, OmegaConf
 
 from .command import run_command
 from .config import validate
+from .console import Console
 from .datasets import SPLITS, ensure_dataset
 
 
 def record(cfg: DictConfig) -> list:
-    """The dataset directories of both splits, simulated where not cached yet."""
+    """The dataset directories of both splits, simulated where not cached yet (PyBullet's
+    messages go to ``data.root/record.log``; ``verbose=true`` prints them)."""
     cfg = validate(cfg)
-    print(OmegaConf.to_yaml({"seed": cfg.seed, "data": cfg.data, "scene": cfg.scene}))
-    return [ensure_dataset(cfg, split, progress=cfg.progress_bar) for split in SPLITS]
+    with Console(Path(cfg.data.root) / "record.log", cfg.verbose, cfg.progress_bar) as con:
+        con.detail(OmegaConf.to_yaml({"seed": cfg.seed, "data": cfg.data, "scene": cfg.scene}))
+        paths = []
+        for split in SPLITS:
+            with con.stage(split) as say, con.shown():
+                paths.append(ensure_dataset(cfg, split, progress=cfg.progress_bar, log=con.detail))
+                say.append(str(paths[-1]))
+        return paths
 
 
 @hydra.main(version_base="1.3", config_path="conf", config_name="config")

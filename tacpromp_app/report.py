@@ -4,39 +4,93 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+from omegaconf import OmegaConf
+
 from tacpromp_torch.checkpoint import atomic_write
 
 from . import figures
 from .evaluation import MEASURES
 
 
+# results key -> (what it measures, unit)
+MEASURE_NAMES = {
+    "arm_position_cm": ("arm position Delta_a^p, eq. (12)", "cm"),
+    "arm_orientation": ("arm orientation Delta_a^o (quaternion)", "-"),
+    "arm_orientation_geodesic_rad": ("arm orientation, rotation angle", "rad"),
+    "arm_joints_rad": ("arm joints", "rad"),
+    "hand_rad": ("hand Delta_h", "rad"),
+    "tactile_N": ("ATRE Delta_s, eq. (11)", "N"),
+}
+MODELS = (("promp", "ProMPs"), ("tacpromp", "TacProMPs"))
+
+
+def measure_name(m: str) -> tuple[str, str]:
+    """(what, unit) of a results measure; ``*_traj``: the same over the whole trajectory."""
+    base = m[:-len("_traj")] if m.endswith("_traj") else m
+    what, unit = MEASURE_NAMES[base]
+    return (what + ", whole trajectory" if m != base else what), unit
+
+
+def recognition(results: dict) -> str | None:
+    """'k/n': test demos whose interaction TacProMPs recognised, of those with a label."""
+    rows = [r for r in results["per_demo"] if r["model"] == "tacpromp"
+            and r.get("interaction") is not None and r["label"] >= 0]
+    if not rows:
+        return None
+    return f"{sum(r['interaction'] == r['label'] for r in rows)}/{len(rows)}"
+
+
+def _fmt(v) -> str:
+    return "n/a" if v is None else f"{v[0]:.3f} +- {v[1]:.3f}"
+
+
+def _measures(table: dict) -> list[str]:
+    return [m for m in table["tacpromp"] if m in MEASURE_NAMES
+            or m.removesuffix("_traj") in MEASURE_NAMES]
+
+
+def paper_numbers(results: dict) -> dict | None:
+    """The paper's numbers to show beside this run's: only where the run follows the paper's
+    protocol (its experiments, motions executed in simulation)."""
+    return results["paper"] if results["scored"] == "executed in simulation" else None
+
+
 def results_markdown(results: dict) -> str:
     exp = results["experiment"]
-    paper = results["paper"] or {}
+    paper = paper_numbers(results)
+    rec = recognition(results)
     lines = [f"# Results: {exp}", "",
-             f"Components: {results['n_components']} (chosen: {results['n_components_rule']}); "
-             f"interaction recognition: {results['recognition_rate']}", "",
-             f"Robot trajectories {results['scored']}; mean +- 2 sigma over the successful test "
-             "demos, failures counted apart. Eq. (12) at the conditioned (final) step; `_traj`: "
-             "over the whole trajectory (the paper's numbers stand beside the first).", "",
-             "| measure | ProMPs (this run) | TacProMPs (this run) | ProMPs (paper) | TacProMPs (paper) |",
-             "|---|---|---|---|---|"]
-
-    def fmt(v):
-        return "n/a" if v is None else f"{v[0]:.3f} +- {v[1]:.3f}"
-
+             f"Components: {results['n_components']} (chosen: {results['n_components_rule']})"
+             + (f"; interaction recognition: {rec} test demos" if rec else ""), ""]
     t = results["table"]
-    for m in MEASURES:
-        lines.append(f"| {m} | {fmt(t['promp'].get(m))} | {fmt(t['tacpromp'].get(m))} | "
-                     f"{fmt(paper.get('promp', {}).get(m))} | "
-                     f"{fmt(paper.get('tacpromp', {}).get(m))} |")
-    lines.append(f"| failures | {t['promp']['failures']}/{t['promp']['n_test']} | "
-                 f"{t['tacpromp']['failures']}/{t['tacpromp']['n_test']} | | |")
-    lines += ["", "Every execution, failed ones included:", "",
-              "| measure | ProMPs (this run) | TacProMPs (this run) |", "|---|---|---|"]
-    for m in MEASURES:
-        lines.append(f"| {m} | {fmt(t['promp']['all'].get(m))} | "
-                     f"{fmt(t['tacpromp']['all'].get(m))} |")
+    if t is None:
+        lines += [f"Scored: {results['scored']}. Give test demonstrations with "
+                  "`data.test_path=DIR` to score the predicted trajectories against them.", ""]
+    else:
+        lines += [f"Robot trajectories {results['scored']}; mean +- 2 sigma over the successful "
+                  "test demos, failures counted apart. Eq. (12) at the conditioned (final) step; "
+                  "'whole trajectory': over all steps"
+                  + (" (the paper's numbers stand beside the first)." if paper else "."), "",
+                  "| measure | unit | ProMPs (this run) | TacProMPs (this run) |"
+                  + (" ProMPs (paper) | TacProMPs (paper) |" if paper else ""),
+                  "|---|---|---|---|" + ("---|---|" if paper else "")]
+        for m in _measures(t):
+            what, unit = measure_name(m)
+            row = f"| {what} | {unit} | {_fmt(t['promp'].get(m))} | {_fmt(t['tacpromp'].get(m))} |"
+            if paper:
+                row += (f" {_fmt(paper.get('promp', {}).get(m))} | "
+                        f"{_fmt(paper.get('tacpromp', {}).get(m))} |")
+            lines.append(row)
+        lines.append(f"| failures | | {t['promp']['failures']}/{t['promp']['n_test']} | "
+                     f"{t['tacpromp']['failures']}/{t['tacpromp']['n_test']} |"
+                     + (" | |" if paper else ""))
+        lines += ["", "Every execution, failed ones included:", "",
+                  "| measure | unit | ProMPs (this run) | TacProMPs (this run) |",
+                  "|---|---|---|---|"]
+        for m in _measures(t):
+            what, unit = measure_name(m)
+            lines.append(f"| {what} | {unit} | {_fmt(t['promp']['all'].get(m))} | "
+                         f"{_fmt(t['tacpromp']['all'].get(m))} |")
     rows = [r for r in results["per_demo"] if r.get("failure")
             or (r.get("interaction") is not None and r["interaction"] != r["label"])]
     if rows:
@@ -51,11 +105,48 @@ def results_markdown(results: dict) -> str:
                          f"{r.get('arm_position_cm', float('nan')):.2f} |")
     lo = results["loocv"]
     if lo["n_components"]:
-        lines += ["", "LOOCV RMSE (hand + arm, raw units):", "",
+        lines += ["", "LOOCV RMSE of the predicted hand + arm trajectories (raw units in one "
+                  "norm: rad, m, unit quaternion; mean over the held-out demos):", "",
                   "| n | " + " | ".join(map(str, lo["n_components"])) + " |",
                   "|---|" + "---|" * len(lo["n_components"]),
                   "| RMSE | " + " | ".join(f"{v:.4f}" for v in lo["rmse_mean"]) + " |"]
     return "\n".join(lines) + "\n"
+
+
+def console_table(results: dict) -> list[str]:
+    """The results as the console shows them: the measures at the conditioned step, failures
+    and recognition (the paper's numbers beside them for the paper's experiments); with no test
+    demonstrations, the LOOCV curve."""
+    t, paper = results["table"], paper_numbers(results)
+    if t is None:
+        lo = results["loocv"]
+        out = [f"results: {results['scored']}"]
+        if lo["n_components"]:
+            out.append("LOOCV RMSE (hand + arm, raw units) by number of components:")
+            pairs = [f"{n}: {m:.4f}" for n, m in zip(lo["n_components"], lo["rmse_mean"])]
+            out += ["  " + "  ".join(pairs[i:i + 8]) for i in range(0, len(pairs), 8)]
+        return out
+    head = f"{'measure':<40s}{'unit':<6s}{'ProMPs':<19s}{'TacProMPs':<19s}"
+    if paper:
+        head += f"{'ProMPs (paper)':<19s}{'TacProMPs (paper)'}"
+    how = ("motions executed in simulation" if results["scored"] == "executed in simulation"
+           else "predicted trajectories scored, not executed")
+    out = [f"results on {t['tacpromp']['n_test']} test demos ({how}); mean +- 2 sigma over "
+           "the successful ones", head.rstrip()]
+    for m in _measures(t):
+        if m.endswith("_traj"):
+            continue
+        what, unit = measure_name(m)
+        row = f"{what:<40s}{unit:<6s}" + "".join(f"{_fmt(t[k].get(m)):<19s}" for k, _ in MODELS)
+        if paper:
+            row += "".join(f"{_fmt(paper.get(k, {}).get(m)):<19s}" for k, _ in MODELS)
+        out.append(row.rstrip())
+    out.append(f"{'failures':<46s}" + "".join(f"{t[k]['failures']}/{t[k]['n_test']}".ljust(19)
+                                               for k, _ in MODELS).rstrip())
+    rec = recognition(results)
+    if rec:
+        out.append(f"{'interaction recognition':<46s}{'':<19s}{rec}")
+    return out
 
 
 def write_results(results: dict, run_dir: Path, writers) -> str:
@@ -71,16 +162,18 @@ def write_results(results: dict, run_dir: Path, writers) -> str:
     return md
 
 
-def make_figures(models: dict, demos, lo, n_components: int, run_dir: Path, writer) -> None:
+def make_figures(models: dict, demos, lo, n_components: int, run_dir: Path,
+                 writer) -> list[Path]:
     """run_dir/figures/*.png (and into TensorBoard ``writer``, if any): the LOOCV curve (Figs. 5,
-    8) and predictions (Fig. 6) where ``lo`` (a LOOCVResult) is given, and conditioning (Fig. 4)
-    of the mixture on the final tactile state of the first training demo."""
+    8) and predictions (Fig. 6) where ``lo`` (a LOOCVResult) is given, the conditioning (Fig. 4)
+    of the mixture on the final tactile state of the first training demo, and the EM curves.
+    Returns the files written."""
     fig_dir = run_dir / "figures"
     fig_dir.mkdir(exist_ok=True)
     figs = {}
     if lo is not None:
         scores = lo.summary()
-        figs["loocv_rmse"] = figures.loocv_curve(scores, n_components)
+        figs["loocv_rmse"] = figures.loocv_curve(scores, n_components, len(lo.ground_truth))
         if writer is not None:
             for n, (m, s) in scores.items():
                 writer.add_scalar("loocv/rmse_mean", m, n)
@@ -93,7 +186,7 @@ def make_figures(models: dict, demos, lo, n_components: int, run_dir: Path, writ
                 lo.ground_truth, {"single Gaussian (ProMPs)": lo.predictions[1],
                                   f"mixture of {n_components} (TacProMPs)":
                                   lo.predictions[n_components]}, arm0 + axis,
-                f"arm {'xyz'[axis]} [m]")
+                f"arm {'xyz'[axis]} position [m]")
     model = models["tacpromp"]
     raw = model.preprocess(demos)[0]
     target = raw[0, -1, model.layout.slices["tactile"]]
@@ -102,14 +195,58 @@ def make_figures(models: dict, demos, lo, n_components: int, run_dir: Path, writ
     c = int(post.component)
     tac0, hand0, arm0 = (model.layout.slices[g].start for g in ("tactile", "hand", "arm"))
     channels = [tac0 + 2, tac0 + 14, arm0, arm0 + 4, hand0 + 4]
-    names = ["thumb z [mN]", "little z [mN]", "arm x [m]", "arm q_x", "ring+little [rad]"]
+    names = ["thumb force z [mN]", "little finger force z [mN]", "arm x position [m]",
+             "arm orientation q_x [quaternion]", "hand: ring + little [rad]"]
     observed = {ch: ([model.num_steps - 1], [float(target[ch - tac0])])
                 for ch in channels if ch < tac0 + 15}
     figs["conditioning"] = figures.conditioning(raw, prior_mean[c], prior_var[c], post.mean,
-                                                post.variance, channels, names, observed)
+                                                post.variance, channels, names, observed, c)
+    histories = {label: models[key].history_ for key, label in MODELS
+                 if key in models and models[key].history_}
+    if histories:
+        figs["em_log_likelihood"] = figures.em_curve(histories)
+    written = []
     for name, fig in figs.items():
         fig.savefig(fig_dir / f"{name}.png", dpi=110)
+        written.append(fig_dir / f"{name}.png")
         if writer is not None:
             writer.add_figure(name, fig)
     if writer is not None:
         writer.flush()
+    return written
+
+
+def log_em_curve(model, writer) -> None:
+    """The chosen EM start's log-likelihood after every iteration (``model.history_``) as the
+    TensorBoard scalar ``em/log_likelihood_chosen_start``, step = iteration (1, 2, ...)."""
+    for i, value in enumerate(model.history_, 1):
+        writer.add_scalar("em/log_likelihood_chosen_start", value, i)
+    writer.flush()
+
+
+def log_hparams(logger, cfg, results: dict, name: str) -> None:
+    """The run's hyper-parameters with its final metrics into TensorBoard's HParams tab (and
+    ``hparams.yaml``) of the TensorBoard ``logger`` of model ``name``."""
+    model = {k: v for k, v in OmegaConf.to_container(cfg.model, resolve=True).items()
+             if k not in ("_target_", "layout")}
+    model["n_components"] = results["n_components"] if name == "tacpromp" else 1
+    params = {"experiment": cfg.experiment, "model_name": name, "seed": cfg.seed,
+              "data": {"arm": cfg.data.arm, "path": str(cfg.data.path)},
+              "eval": {"execute": cfg.eval.execute, "controller": cfg.eval.controller,
+                       "loocv_method": cfg.eval.loocv.method}, "model": model}
+    metrics = {}
+    entry = (results["table"] or {}).get(name)
+    if entry:
+        metrics.update({f"final/{m}": v[0] for m, v in entry.items()
+                        if m in MEASURES and v is not None})
+        metrics["final/failures"] = entry["failures"]
+        if entry["recognition_rate"] is not None:
+            metrics["final/recognition_rate"] = entry["recognition_rate"]
+    lo = results["loocv"]
+    if lo["n_components"] and model["n_components"] in lo["n_components"]:
+        metrics["final/loocv_rmse"] = lo["rmse_mean"][lo["n_components"].index(
+            model["n_components"])]
+    logger.log_hyperparams(params, metrics or None)
+    # Lightning writes hparams.yaml once, at the end of the fit (empty then): write it anew
+    (Path(logger.log_dir) / "hparams.yaml").unlink(missing_ok=True)
+    logger.save()

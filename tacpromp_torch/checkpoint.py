@@ -32,8 +32,17 @@ def atomic_write(path: str | os.PathLike, write) -> Path:
     return path
 
 
-def save_model(path: str | os.PathLike, model: TacProMPMixture, extra: dict | None = None) -> Path:
-    """Write a fitted model (and JSON-like ``extra`` values) to ``path`` atomically."""
+def save_model(model: TacProMPMixture, path: str | os.PathLike, extra: dict | None = None) -> Path:
+    """Write a fitted model (and JSON-like ``extra`` values) to ``path`` atomically; the
+    arguments in the order of ``torch.save(obj, path)``.
+
+    >>> save_model(model, "tacpromp.ckpt", {"dataset": "my_data"})     # doctest: +SKIP
+    """
+    if not isinstance(model, TacProMPMixture):
+        got = repr(model) if isinstance(model, (str, os.PathLike)) else type(model).__name__
+        raise TypeError(f"save_model(model, path) takes the model first, as torch.save(obj, path) "
+                        f"does; got {got} as the model"
+                        + (": swapped arguments?" if isinstance(path, TacProMPMixture) else ""))
     if not model.fitted:
         raise ValueError("refusing to save an unfitted model")
     payload = {"format": FORMAT, "version": VERSION, "class": type(model).__name__,

@@ -4,5 +4,6 @@ loocv:
   tolerance: 0.02           # auto rule: the smallest n within 2% of the best LOOCV RMSE
   method: update            # update (fast leave-one-out update of the full fit) | refit (EM per fold)
 controller: position        # position | inverse_dynamics (sim/executor.py)
-execute: true               # run the inferred motions in simulation (else score the predictions)
+execute: null               # run the inferred motions in simulation (else score the predictions);
+                            # null: when the test demos are the scene's own (not with data.path)
 figures: true

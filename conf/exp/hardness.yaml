@@ -2,4 +2,3 @@
 # Paper III-A: one object of non-uniform hardness, three interactions, 20 demos each.
 defaults:
   - override /scene: hardness
-experiment: hardness

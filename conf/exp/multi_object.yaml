@@ -2,4 +2,3 @@
 # Paper III-B: four objects at distinct places, eight grasps, 20 demos each.
 defaults:
   - override /scene: multi_object
-experiment: multi_object

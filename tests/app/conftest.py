@@ -1,12 +1,17 @@
-"""Fixtures of the application tests: configs composed from conf/ through Hydra's compose API."""
+"""Fixtures of the application tests: configs composed from conf/ through Hydra's compose API,
+and one tiny run of the main job through its command line."""
 from __future__ import annotations
 
+import json
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
 from hydra import compose, initialize_config_dir
 
-CONF = str(Path(__file__).resolve().parents[2] / "conf")
+ROOT = Path(__file__).resolve().parents[2]
+CONF = str(ROOT / "conf")
 
 # a small experiment: 2 demos per interaction, 2 test demos, a coarse basis
 TINY = ["data.demos_per_interaction=2", "scene.n_test=2", "model.num_basis=10",
@@ -40,8 +45,13 @@ def compose_cfg():
 
 @pytest.fixture(scope="session")
 def trained(tmp_path_factory):
-    """(tmp, cfg, results) of one tiny train() run (LOOCV-chosen components)."""
-    from tacpromp_app.train import train
+    """(tmp, cfg, results, process) of the README's main job, ``python train.py +exp=hardness``,
+    on the tiny configuration (LOOCV-chosen components), run as a command."""
     tmp = tmp_path_factory.mktemp("pipeline")
+    overrides = ["+exp=hardness", f"data.root={tmp / 'data'}", f"run_dir={tmp / 'run'}", *TINY,
+                 "model.n_components=auto", f"hydra.run.dir={tmp / 'run'}"]
+    proc = subprocess.run([sys.executable, str(ROOT / "train.py"), *overrides],
+                          capture_output=True, text=True, cwd=tmp, timeout=900)
+    assert proc.returncode == 0, proc.stderr[-3000:]
     cfg = tiny_config(tmp, "model.n_components=auto")
-    return tmp, cfg, train(cfg, log=lambda *a: None)
+    return tmp, cfg, json.loads((tmp / "run" / "results.json").read_text()), proc

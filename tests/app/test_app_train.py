@@ -7,6 +7,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
 import torch
 
 from tacpromp_app.train import train
@@ -16,7 +17,7 @@ ROOT = Path(__file__).resolve().parents[2]
 
 
 def test_train_writes_results_checkpoints_and_tensorboard(trained):
-    tmp, cfg, results = trained
+    tmp, cfg, results, _ = trained
     run = tmp / "run"
     saved = json.loads((run / "results.json").read_text())
     for key in ("experiment", "n_components", "recognition_rate", "loocv", "table"):
@@ -44,27 +45,41 @@ def test_train_writes_results_checkpoints_and_tensorboard(trained):
 
 
 def test_results_carry_the_papers_numbers_from_conf_paper(trained):
-    _, _, results = trained
+    _, _, results, _ = trained
     assert results["paper"]["tacpromp"]["arm_position_cm"] == [2.97, 1.46]
     assert results["paper"]["promp"]["tactile_N"] == [1.622, 1.669]
 
 
 def test_run_directory_holds_the_resolved_config(trained):
-    tmp, _, _ = trained
+    tmp, _, _, _ = trained
     text = (tmp / "run" / "config.yaml").read_text()
     assert "experiment: hardness" in text and "${" not in text
 
 
-def test_tensorboard_holds_the_em_curve(trained):
+def test_tensorboard_holds_the_em_curve_figures_and_hparams(trained):
+    import yaml
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
-    tmp, _, _ = trained
+    tmp, _, results, _ = trained
+    for name in ("tacpromp", "promp"):
+        log_dir = tmp / "run" / "tensorboard" / name
+        acc = EventAccumulator(str(log_dir)).Reload()
+        assert "em/log_likelihood" in acc.Tags()["scalars"]
+        model = load_checkpoint(tmp / "run" / f"{name}.ckpt")[0]
+        curve = acc.Scalars("em/log_likelihood_chosen_start")   # a point per EM iteration
+        assert [e.step for e in curve] == list(range(1, len(model.history_) + 1))
+        assert [e.value for e in curve] == pytest.approx(model.history_, rel=1e-6)
+        hparams = yaml.safe_load((log_dir / "hparams.yaml").read_text())
+        assert hparams["experiment"] == "hardness" and hparams["model_name"] == name
+        assert hparams["model"]["n_components"] == (results["n_components"]
+                                                    if name == "tacpromp" else 1)
+        assert "final/failures" in acc.Tags()["scalars"]   # the HParams tab's metrics
     acc = EventAccumulator(str(tmp / "run" / "tensorboard" / "tacpromp")).Reload()
-    assert "em/log_likelihood" in acc.Tags()["scalars"]
     assert "loocv/rmse_mean" in acc.Tags()["scalars"]
+    assert {"loocv_rmse", "conditioning", "em_log_likelihood"} <= set(acc.Tags()["images"])
 
 
 def test_checkpoint_reload_gives_the_same_posterior(trained):
-    tmp, cfg, _ = trained
+    tmp, cfg, _, _ = trained
     model, extra = load_checkpoint(tmp / "run" / "tacpromp.ckpt")
     assert extra["experiment"] == "hardness"
     s = torch.linspace(0, 500, 15, dtype=model.mean.dtype)
@@ -72,15 +87,23 @@ def test_checkpoint_reload_gives_the_same_posterior(trained):
     a, b = model.condition({"tactile": s}), twin.condition({"tactile": s})
     assert torch.equal(a.mean, b.mean) and torch.equal(a.variance, b.variance)
     # and the checkpoint is the fitted model: re-saving and loading changes nothing
-    save_model(tmp / "again.ckpt", model)
+    save_model(model, tmp / "again.ckpt")
     c = load_checkpoint(tmp / "again.ckpt")[0].condition({"tactile": s})
     assert torch.equal(a.mean, c.mean)
 
 
+def test_save_model_takes_torch_save_order_and_refuses_swapped_arguments(trained):
+    tmp, _, _, _ = trained
+    model = load_checkpoint(tmp / "run" / "tacpromp.ckpt")[0]
+    with pytest.raises(TypeError, match="model first.*swapped"):
+        save_model(tmp / "swapped.ckpt", model)
+    assert not (tmp / "swapped.ckpt").exists()
+
+
 def test_resume_reuses_the_fitted_models(trained, make_cfg):
-    tmp, cfg, results = trained
+    tmp, cfg, results, _ = trained
     again = train(make_cfg(tmp, "model.n_components=auto", "resume=true", "eval.execute=false",
-                           "eval.figures=false"), log=lambda *a: None)
+                           "eval.figures=false"))
     assert again["n_components"] == results["n_components"]
 
 
@@ -91,3 +114,45 @@ def test_command_line_error_is_one_line(tmp_path):
     assert proc.returncode == 2
     err = [line for line in proc.stderr.splitlines() if line.startswith("error:")]
     assert len(err) == 1 and "no dataset directory" in err[0]
+
+
+def test_the_console_is_short_and_the_chatter_is_in_the_log(trained):
+    tmp, _, results, proc = trained
+    run = tmp / "run"
+    out = proc.stdout.splitlines()
+    assert len(out) <= 30, proc.stdout
+    assert out[0] == "TacProMPs experiment: hardness" and out[1] == f"run dir: {run}"
+    for stage in ("data", "components", "fit", "evaluate", "figures"):
+        assert any(line.startswith(stage + " ") and line.endswith(" s") for line in out), stage
+    assert any(line.startswith("interaction recognition") and line.endswith("/2") for line in out)
+    assert f"tensorboard: tensorboard --logdir {run / 'tensorboard'}" in out
+    for name in ("results:", "figures:", "checkpoints:", "details:"):
+        assert any(line.startswith(name) for line in out), name
+    assert str(run / "tacpromp.ckpt") in proc.stdout and "loocv_rmse.png" in proc.stdout
+    noise = ("argv[0]", "b3Warning", "GPU available", "Tip", "Warning", "_target_")
+    assert not [n for n in noise if n in proc.stdout + proc.stderr]
+    log = (run / "train.log").read_text()
+    assert "GPU available" in log and "seed: 0" in log          # kept for whoever needs them
+    assert "_target_" in (run / "config.yaml").read_text()
+
+
+def test_verbose_brings_the_detail_back(tmp_path):
+    """verbose=true prints what a quiet run keeps in the log: the config and per-demo lines."""
+    from tacpromp_torch import Demonstration, save_dataset
+    from tacpromp_torch.synthetic import multimodal_demos
+    demos, labels, _ = multimodal_demos(4, 2, seed=0)
+    save_dataset(tmp_path / "mine", [Demonstration({"tactile": d[:, :15].numpy(),
+                                                    "hand": d[:, 15:20].numpy(),
+                                                    "arm_pose": d[:, 20:].numpy()}, int(lab), 0)
+                                     for d, lab in zip(demos, labels)])
+    args = [sys.executable, str(ROOT / "train.py"), f"data.path={tmp_path / 'mine'}",
+            f"data.test_path={tmp_path / 'mine'}", "model.n_components=2", "model.num_basis=8",
+            "model.num_steps=30", "model.n_init=1", "eval.loocv.enabled=false",
+            "eval.figures=false", f"hydra.run.dir={tmp_path / 'run'}"]
+    quiet = subprocess.run(args, capture_output=True, text=True, cwd=tmp_path, timeout=300)
+    loud = subprocess.run(args + ["verbose=true", f"hydra.run.dir={tmp_path / 'run2'}"],
+                          capture_output=True, text=True, cwd=tmp_path, timeout=300)
+    assert quiet.returncode == 0 == loud.returncode, quiet.stderr[-2000:] + loud.stderr[-2000:]
+    assert "test demo 0" not in quiet.stdout and "_target_" not in quiet.stdout
+    assert "test demo 0" in loud.stdout and "_target_" in loud.stdout
+    assert "GPU available" in loud.stdout + loud.stderr

@@ -4,7 +4,7 @@
 
 - :mod:`sim.config`       the typed scene config (:class:`sim.config.SceneConfig`)
 - :mod:`sim.robot`        URDF generation (Panda arm + hand) and the actuator coupling
-- :mod:`sim.kinematics`   Panda forward kinematics and waypoint IK (pytorch-kinematics)
+- :mod:`sim.kinematics`   Panda kinematics (pytorch-kinematics, PyBullet) and the waypoint IK
 - :mod:`sim.tactile`      fingertip force sensors and their noise models
 - :mod:`sim.scenes`       a scene's world: table, stands, objects of primitive parts, robot
 - :mod:`sim.demonstrator` scripted demonstrations (in place of the paper's glove teleoperation)

@@ -16,8 +16,9 @@ One demonstration of interaction ``label`` with seed ``seed`` (everything random
    by slerp, the hand pre-shaping on the way), a straight approach, closing the hand
    (minimum-jerk), holding. Phase lengths are drawn in ``timing``.
 
-The Cartesian path goes through the waypoint IK of :meth:`sim.robot.Robot.ik` and is played by
-:func:`sim.executor.rollout`; what is recorded is the robot's actual state.
+The Cartesian path goes through the waypoint IK :func:`sim.kinematics.inverse_kinematics` on
+PyBullet's kinematics of the world's robot and is played by :func:`sim.executor.rollout`; what
+is recorded is the robot's actual state.
 """
 from __future__ import annotations
 
@@ -25,6 +26,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+import torch
 
 from tacpromp_torch.data import Demonstration
 from tacpromp_torch.orientation import (axis_angle_to_matrix, make_continuous,
@@ -32,6 +34,7 @@ from tacpromp_torch.orientation import (axis_angle_to_matrix, make_continuous,
 
 from .config import InteractionConfig, SceneConfig
 from .executor import check_grasp, rollout
+from .kinematics import PyBulletArm, inverse_kinematics
 from .robot import ACTUATORS, ARM_HOME, actuator_ranges, mount_transform
 from .scenes import World
 from .tactile import TactileSensors, noise_free_reading
@@ -124,24 +127,14 @@ def sample_initial_pose(scene: SceneConfig, rng) -> np.ndarray:
     return np.concatenate([p, q / np.linalg.norm(q)])
 
 
-def _ik_world(world: World):
-    def ik(poses, q0, restarts=0, seed=0) -> np.ndarray:
-        """PyBullet-kinematics IK (fast) with random restarts for a cold start."""
-        r = world.robot
-        try:
-            return r.ik(poses, q0)
-        except ValueError:
-            if restarts == 0:
-                raise
-        rng = np.random.default_rng(seed)
-        err = None
-        for _ in range(restarts):
-            try:
-                return r.ik(poses, rng.uniform(r.arm_lower, r.arm_upper))
-            except ValueError as e:
-                err = e
-        raise err
-    return ik
+def _ik(world: World, poses, q0, restarts: int = 0, seed: int = 0) -> np.ndarray:
+    """Joints (T, 7) reaching flange poses (T, 7) [position, wxyz] on PyBullet's kinematics of
+    the world's robot (moves its arm); ``restarts`` random starts, tried in turn after ``q0``
+    for the first pose. Raises ``ValueError("unreachable pose at step t ...")``."""
+    q = inverse_kinematics(torch.as_tensor(np.atleast_2d(poses)), torch.as_tensor(q0),
+                           kinematics=PyBulletArm(world.robot), tol_pos=1e-3, tol_rot=2e-2,
+                           first_iters=120, restarts=restarts, seed=seed, pick="first")
+    return q.numpy()
 
 
 def _in_contact(world: World, margin: float = 0.01) -> bool:
@@ -177,7 +170,7 @@ def _nominal_pre_grasp_joints(world: World, label: int) -> np.ndarray:
         best, best_cost = ARM_HOME, np.inf
         for q0 in starts:
             try:
-                q = r.ik(pre, q0)[0]
+                q = _ik(world, pre, q0)[0]
             except ValueError:
                 continue
             cost = float(np.sum((q - ARM_HOME) ** 2)) + (100.0 if _path_hits(world, q) else 0.0)
@@ -189,7 +182,6 @@ def _nominal_pre_grasp_joints(world: World, label: int) -> np.ndarray:
 
 def plan_demo(world: World, label: int, rng) -> Plan:
     cfg = world.scene
-    _ik = _ik_world(world)
     inter = cfg.interactions[label]
     grasp, pre, var = grasp_pose(world, inter, rng)
     tm = cfg.timing
@@ -212,14 +204,14 @@ def plan_demo(world: World, label: int, rng) -> Plan:
     approach = np.array([np.concatenate([pre[:3] + si * (grasp[:3] - pre[:3]), grasp[3:]])
                          for si in s])
     # IK of the pre-grasp + approach, seeded by a few postures, then a reachable initial pose
-    q_pre = _ik(pre, _nominal_pre_grasp_joints(world, label), restarts=16,
+    q_pre = _ik(world, pre, _nominal_pre_grasp_joints(world, label), restarts=16,
                 seed=int(rng.integers(1 << 30)))[0]
-    q_approach = _ik(approach, q_pre)
+    q_approach = _ik(world, approach, q_pre)
     bump_max = cfg.path_bump
     for attempt in range(MAX_DRAWS):
         init = sample_initial_pose(cfg, rng)
         try:
-            q_init = _ik(init, q_pre, restarts=2, seed=int(rng.integers(1 << 30)))[0]
+            q_init = _ik(world, init, q_pre, restarts=2, seed=int(rng.integers(1 << 30)))[0]
         except ValueError:
             continue
         world.robot.reset(q_init, h0)
@@ -237,7 +229,7 @@ def plan_demo(world: World, label: int, rng) -> Plan:
                                             slerp(init[3:], pre[3:], ri)])
                             for si, ri in zip(s, s_rot)])
         try:
-            q_transit = _ik(transit, q_init)
+            q_transit = _ik(world, transit, q_init)
         except ValueError:
             # the straight Cartesian transit leaves the reachable set: move in joint space
             # (minimum jerk from q_init to q_pre, bent by a random joint offset)
@@ -250,7 +242,7 @@ def plan_demo(world: World, label: int, rng) -> Plan:
             continue
         # the transit must end on the pre-grasp IK branch for the approach to be smooth
         if np.abs(q_transit[-1] - q_pre).max() > 0.3:
-            q_approach = _ik(approach, q_transit[-1])
+            q_approach = _ik(world, approach, q_transit[-1])
         break
     else:
         raise PlanningError(f"no reachable initial pose in {MAX_DRAWS} draws")

@@ -29,7 +29,7 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from tacpromp_torch.orientation import matrix_to_rpy, quaternion_to_matrix
+from tacpromp_torch.orientation import matrix_to_rpy
 
 ASSETS = Path(__file__).parent / "assets"
 KINEMATICS_YAML = ASSETS / "rh8d_kinematics.yaml"
@@ -223,22 +223,6 @@ def urdf_path(finger_effort: float = 0.5) -> Path:
     return path
 
 
-def _rotvec(R) -> np.ndarray:
-    """Axis * angle of a rotation matrix."""
-    c = min(1.0, max(-1.0, (np.trace(R) - 1) / 2))
-    th = math.acos(c)
-    w = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
-    if th < 1e-6:
-        return w / 2
-    if th > math.pi - 1e-4:        # near 180 deg: axis from the symmetric part
-        B = (R + np.eye(3)) / 2
-        a = np.sqrt(np.clip(np.diag(B), 0, None))
-        k = int(np.argmax(a))
-        a = B[k] / max(a[k], 1e-12)
-        return th * a / np.linalg.norm(a)
-    return th * w / (2 * math.sin(th))
-
-
 # --------------------------------------------------------------------------------------------
 @dataclass
 class Robot:
@@ -314,52 +298,6 @@ class Robot:
         """(5,) measured actuator positions (the angle of each actuator's multiplier-1 joint)."""
         js = [self.finger_joints[ACTUATOR_SENSE_JOINT[a]] for a in ACTUATORS]
         return np.array([s[0] for s in self.p.getJointStates(self.body, js)])
-
-    # ---- planning IK (PyBullet's own kinematics, fast; execution uses sim.kinematics)
-    def ik(self, poses, q0, tol_pos: float = 1e-3, tol_rot: float = 2e-2, iters: int = 30,
-           damping: float = 0.02, margin: float = 0.01) -> np.ndarray:
-        """Joint angles (T, 7) reaching flange ``poses`` (T, 7) [position, wxyz], waypoint by
-        waypoint, warm-started, clamped to the joint limits. Moves the robot (reset after)!
-
-        Raises ``ValueError("unreachable pose at step t ...")``.
-        """
-        p, body = self.p, self.body
-        poses = np.atleast_2d(np.asarray(poses, dtype=float))
-        lo, hi = self.arm_lower + margin, self.arm_upper - margin
-        q = np.clip(np.asarray(q0, dtype=float), lo, hi)
-        n_dof = len(self.arm) + len(self.finger_joints)
-        zeros = [0.0] * n_dof
-        fingers = [0.0] * len(self.finger_joints)
-        out = np.empty((len(poses), 7))
-        eye = np.eye(6)
-        for t, pose in enumerate(poses):
-            R_t = quaternion_to_matrix(pose[3:])
-            for _ in range(iters if t else max(iters, 120)):
-                for j, v in zip(self.arm, q):
-                    p.resetJointState(body, j, float(v))
-                s = p.getLinkState(body, self.flange, computeForwardKinematics=True)
-                R = np.array(p.getMatrixFromQuaternion(s[5])).reshape(3, 3)
-                e_p = pose[:3] - np.array(s[4])
-                e_r = _rotvec(R_t @ R.T)
-                if np.linalg.norm(e_p) < tol_pos * 0.05 and np.linalg.norm(e_r) < tol_rot * 0.05:
-                    break
-                jl, ja = p.calculateJacobian(body, self.flange, [0.0, 0.0, 0.0],
-                                             [float(v) for v in q] + fingers, zeros, zeros)
-                J = np.vstack([np.asarray(jl)[:, :7], np.asarray(ja)[:, :7]])
-                e = np.concatenate([e_p, e_r])
-                dq = J.T @ np.linalg.solve(J @ J.T + damping ** 2 * eye, e)
-                dq /= max(1.0, np.abs(dq).max() / 0.5)
-                q = np.clip(q + dq, lo, hi)
-            for j, v in zip(self.arm, q):
-                p.resetJointState(body, j, float(v))
-            s = p.getLinkState(body, self.flange, computeForwardKinematics=True)
-            R = np.array(p.getMatrixFromQuaternion(s[5])).reshape(3, 3)
-            ep, er = np.linalg.norm(pose[:3] - np.array(s[4])), np.linalg.norm(_rotvec(R_t @ R.T))
-            if ep > tol_pos or er > tol_rot:
-                raise ValueError(f"unreachable pose at step {t}: position {pose[:3].round(3).tolist()},"
-                                 f" IK error {ep * 1000:.1f} mm / {er:.3f} rad")
-            out[t] = q
-        return out
 
     # ---- control ---------------------------------------------------------------------------
     def command_arm(self, q, qd=None, gain: float = 0.8) -> None:

@@ -12,3 +12,8 @@
 - :mod:`sim.render`       PNG / GIF pictures (DIRECT mode, TinyRenderer)
 - :mod:`sim.record`       the demonstrations of a dataset split (``generate``)
 """
+
+# The world's version: raised whenever a change to the world changes the demonstrations it
+# records for the same scene config and seed, so dataset caches keyed by it are recorded afresh.
+# 2: one IK for the demonstrator and the executor.
+WORLD_VERSION = 2

@@ -2,7 +2,8 @@
 
 A simulated dataset goes to ``data.root/<scene>-<split>-<key>`` (format: :mod:`tacpromp_torch.data`),
 where ``key`` hashes everything the demonstrations depend on (the resolved scene config, the
-seed, ``data.demos_per_interaction``, ``data.sensor_noise`` and the split), so a change of any of
+seed, ``data.demos_per_interaction``, ``data.sensor_noise``, the split and
+``sim.WORLD_VERSION``), so a change of any of
 these gives a fresh cache and an unchanged config reuses it.
 """
 from __future__ import annotations
@@ -22,9 +23,11 @@ SPLITS = ("train", "test")
 
 
 def dataset_key(cfg: DictConfig, split: str) -> str:
+    from sim import WORLD_VERSION
     blob = {"scene": OmegaConf.to_container(cfg.scene, resolve=True), "seed": int(cfg.seed),
             "demos_per_interaction": int(cfg.data.demos_per_interaction),
-            "sensor_noise": str(cfg.data.sensor_noise), "split": split, "format": 1}
+            "sensor_noise": str(cfg.data.sensor_noise), "split": split, "format": 1,
+            "world": WORLD_VERSION}
     return hashlib.sha1(json.dumps(blob, sort_keys=True).encode()).hexdigest()[:10]
 
 

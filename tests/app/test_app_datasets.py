@@ -35,11 +35,12 @@ def test_dataset_dir_changes_with_everything_the_demos_depend_on(tmp_path, compo
         dataset_dir(base, "val")
 
 
-def test_dataset_key_is_the_one_the_cached_datasets_were_recorded_under(compose_cfg):
-    names = [dataset_dir(compose_cfg(f"+exp={e}"), s).name
-             for e in ("hardness", "multi_object") for s in ("train", "test")]
-    assert names == ["hardness-train-9043d1944e", "hardness-test-caca0c6046",
-                     "multi_object-train-cb1265a128", "multi_object-test-4f33849fe8"]
+def test_a_new_world_version_records_afresh(compose_cfg, monkeypatch):
+    import sim
+    cfg = compose_cfg("+exp=hardness")
+    before = dataset_dir(cfg, "train").name
+    monkeypatch.setattr(sim, "WORLD_VERSION", sim.WORLD_VERSION + 1)
+    assert dataset_dir(cfg, "train").name != before
 
 
 @pytest.mark.slow

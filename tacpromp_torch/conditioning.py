@@ -55,10 +55,12 @@ class ObservationModel:
         return self.basis_obs.shape[0] * self.channels.shape[0]
 
     def project_factor(self, U: Tensor) -> Tensor:
-        """H U: (m, r) for U (P, r)."""
+        """H U: (..., m, r) for U (..., P, r)."""
         k = self.basis_obs.shape[1]
-        u = U.reshape(self.num_channels, k, -1)[self.channels]          # (n_c, K, r)
-        return torch.einsum("tk,ckr->tcr", self.basis_obs, u).reshape(self.size, -1)
+        u = U.reshape(*U.shape[:-2], self.num_channels, k, U.shape[-1])
+        u = u[..., self.channels, :, :]                                  # (..., n_c, K, r)
+        return torch.einsum("tk,...ckr->...tcr", self.basis_obs, u).reshape(
+            *U.shape[:-2], self.size, U.shape[-1])
 
     def project_mean(self, mean: Tensor) -> Tensor:
         """H mu: (..., m) for mu (..., P)."""
@@ -100,9 +102,10 @@ class Conditioned:
 
 def innovation_cholesky(hu: Tensor, c_hut: Tensor, sigma2: Tensor | float,
                         obs: ObservationModel) -> Tensor:
-    """chol(H Sigma H^T + Sigma_y*) of eqs. (7) and (10), from H U (m, r) and C (H U)^T
-    (..., r, m): H Sigma H^T = (HU) C (HU)^T + sigma2 (H H^T - (HU)(HU)^T)."""
-    hsh = hu @ c_hut + sigma2 * (obs.gram() - hu @ hu.T)
+    """chol(H Sigma H^T + Sigma_y*) of eqs. (7) and (10), from H U (..., m, r) and C (H U)^T
+    (..., r, m): H Sigma H^T = (HU) C (HU)^T + sigma2 (H H^T - (HU)(HU)^T); ``sigma2``
+    broadcasts with (..., m, m)."""
+    hsh = hu @ c_hut + sigma2 * (obs.gram() - hu @ hu.transpose(-1, -2))
     innov_cov = hsh + torch.diag_embed(obs.noise_diag())
     return cholesky(0.5 * (innov_cov + innov_cov.transpose(-1, -2)),
                     "innovation covariance H Sigma H^T + Sigma_y*")
@@ -171,7 +174,9 @@ class MixtureConditioning:
     The mixture has components d with weights ``log_weights`` (*b, C), means ``means``
     (*b, C, P) and covariances U ``covs`` U^T + sigma2 (I - U U^T), ``covs`` (*b, C, r, r). Either
     one mixture (``*b`` empty) is conditioned on each of the n rows of ``y`` (n, m), or a batch
-    of mixtures (``*b`` = (n,), e.g. cross-validation folds) each on its own row of ``y``.
+    of mixtures (``*b`` = (n,), e.g. cross-validation folds) each on its own row of ``y``. A batch
+    of mixtures may share one span (``factor`` (P, r), ``sigma2`` ()) or each have its own
+    (``factor`` (n, P, r), ``sigma2`` (n,)), as the folds of a true leave-one-out do.
 
     Computed at once: ``log_marginal`` (n, C), log p(y | d) of eq. (10); ``probs`` (n, C),
     p(d | y); and ``component`` (n,), the most probable component d*. The gain of a component,
@@ -183,17 +188,24 @@ class MixtureConditioning:
                  sigma2: Tensor, obs: ObservationModel, y: Tensor):
         self.means, self.factor, self.obs, self.y = means, factor, obs, y
         self.batched = means.ndim == 3
-        hu = obs.project_factor(factor)                                      # (m, r)
-        c_hut = covs @ hu.T                                                  # (*b, C, r, m)
-        self.chol = innovation_cholesky(hu, c_hut, sigma2, obs)              # (*b, C, m, m)
+        self.own_span = factor.ndim == 3
+        if self.own_span and not self.batched:
+            raise ValueError("a factor per mixture (n, P, r) needs a batch of mixtures")
+        sigma2 = torch.as_tensor(sigma2, dtype=means.dtype, device=means.device)
+        self.sigma2 = sigma2
+        s2 = sigma2.reshape(-1, 1, 1, 1) if self.own_span else sigma2      # broadcasts (n, C, ., .)
+        hu = obs.project_factor(factor)                                      # ([n], m, r)
+        hu_c = hu[:, None] if self.own_span else hu                          # ([n, 1], m, r)
+        c_hut = covs @ hu_c.transpose(-1, -2)                                # (*b, C, r, m)
+        self.chol = innovation_cholesky(hu_c, c_hut, s2, obs)                # (*b, C, m, m)
         self.prior_obs = obs.project_mean(means)                             # (*b, C, m)
         self.log_marginal = log_marginal(Conditioned(None, self.chol, self.prior_obs),
                                          y[:, None, :])                      # (n, C)
         self.probs = torch.softmax(self.log_marginal + log_weights, -1)
         self.component = self.probs.argmax(-1)
         # Sigma H^T = U (C - sigma2 I) (H U)^T + sigma2 H^T
-        self.inner = c_hut - sigma2 * hu.T                                   # (*b, C, r, m)
-        self.ht_scaled = sigma2 * obs.transpose_dense()                      # (P, m)
+        self.inner = c_hut - s2 * hu_c.transpose(-1, -2)                     # (*b, C, r, m)
+        self.ht = obs.transpose_dense()                                      # (P, m)
 
     def _index(self, component: int, rows: Tensor):
         return (rows, component) if self.batched else component
@@ -202,8 +214,12 @@ class MixtureConditioning:
         """Sigma H^T, chol(H Sigma H^T + Sigma_y*) and H mu of one component (of the mixtures
         of ``rows`` when batched)."""
         i = self._index(component, rows)
-        return Conditioned(self.factor @ self.inner[i] + self.ht_scaled, self.chol[i],
-                           self.prior_obs[i])
+        if self.own_span:
+            cross = self.factor[rows] @ self.inner[i] + \
+                self.sigma2[rows, None, None] * self.ht
+        else:
+            cross = self.factor @ self.inner[i] + self.sigma2 * self.ht
+        return Conditioned(cross, self.chol[i], self.prior_obs[i])
 
     def posterior_mean(self, component: int, rows: Tensor) -> Tensor:
         """mu_new of eq. (7) of ``component`` for the observations ``rows``: (len(rows), P)."""

@@ -97,70 +97,158 @@ def sufficient_stats(z: Tensor, resp: Tensor) -> tuple[Tensor, Tensor, Tensor]:
     """n_d (B, D), sum_i r_id z_i (B, D, r), sum_i r_id z_i z_i^T (B, D, r, r)."""
     nk = resp.sum(1)
     sz = torch.einsum("bnd,bnr->bdr", resp, z)
-    szz = torch.einsum("bnd,bnr,bns->bdrs", resp, z, z)
-    return nk, sz, szz
+    return nk, sz, second_moments(z, resp)
+
+
+def second_moments(z: Tensor, resp: Tensor) -> Tensor:
+    """sum_i r_id z_i z_i^T: (B, D, r, r) for z (B, N, r), resp (B, N, D).
+
+    Hard responsibilities (every entry 0 or 1, as the k-means starts) take a shortcut: the demos
+    of each component are gathered into a padded (B, D, n_max, r) block and multiplied by
+    themselves, n_max r^2 instead of N r^2 per component."""
+    b, n, r = z.shape
+    d = resp.shape[-1]
+    if d > 4 and bool(((resp == 0) | (resp == 1)).all()) and bool((resp.sum(-1) <= 1).all()):
+        member = resp.sum(-1) > 0                                         # (B, N)
+        label = resp.argmax(-1)
+        slot = (resp.cumsum(1) * resp).sum(-1).long() - 1                 # rank within component
+        n_max = max(1, int(resp.sum(1).max()))
+        block = z.new_zeros(b, d, n_max, r)
+        fit = torch.arange(b, device=z.device)[:, None].expand(b, n)
+        block[fit[member], label[member], slot[member]] = z[member]
+        return block.transpose(-1, -2) @ block
+    return torch.einsum("bnd,bnr,bns->bdrs", resp, z, z)
+
+
+def diagonal_m_step(nk: Tensor, sz: Tensor, sdiag: Tensor, n: Tensor, settings: "EMSettings",
+                    min_count: float = 1e-6) -> tuple[Tensor, Tensor, Tensor]:
+    """The log-weights (B, D), means (B, D, r) and covariance diagonals (B, D, r) that
+    :func:`m_step` would return, from n_d, sum_i r_id z_i and sum_i r_id z_i^2 (B, D, r) only:
+    what decides whether a fit sits at a fixed point, at a cost of D N r."""
+    safe = nk.clamp_min(min_count)
+    means = sz / safe[..., None]
+    scatter = sdiag - nk[..., None] * means * means
+    pooled = scatter.sum(1) / n[:, None]
+    if settings.cov_model == "full":
+        var = scatter / safe[..., None]
+    elif settings.cov_model == "tied":
+        var = pooled[:, None].expand_as(scatter)
+    else:
+        var = (scatter + settings.kappa * pooled[:, None]) / (nk + settings.kappa)[..., None]
+    log_weights = torch.log(safe / n[:, None])
+    log_weights = log_weights - torch.logsumexp(log_weights, -1, keepdim=True)
+    return log_weights, means, var + settings.reg
 
 
 def m_step(nk: Tensor, sz: Tensor, szz: Tensor, n: Tensor, *, cov_model: str, reg: float,
-           kappa: float, min_count: float = 1e-6) -> GMM:
+           kappa: float, min_count: float = 1e-6, symmetric: bool = True) -> GMM:
     """Eq. (9) from sufficient statistics, with the chosen covariance model.
 
     A component with (almost) no responsibility keeps a well-posed state: mean at the origin of
     the weight span, pooled covariance, and a tiny weight; ``EMState.update`` re-seeds it.
+    Every pass over the (B, D, r, r) covariances is one fused operation (this is the cost of a
+    fit). With ``symmetric=False`` the covariances are symmetric only up to rounding (the
+    Cholesky factorisations of the E-step read the lower triangle only); :meth:`EMState.result`
+    symmetrises what it returns.
     """
-    r = sz.shape[-1]
-    eye = torch.eye(r, device=sz.device, dtype=sz.dtype)
+    if cov_model not in COV_MODELS:
+        raise ValueError(f"unknown covariance model {cov_model!r}; choose from {COV_MODELS}")
     safe = nk.clamp_min(min_count)
     means = sz / safe[..., None]
-    scatter = szz - nk[..., None, None] * means[..., :, None] * means[..., None, :]  # n_d S_d
+    # n_d S_d = sum_i r_id z_i z_i^T - n_d m_d m_d^T
+    scatter = torch.addcmul(szz, (nk[..., None] * means)[..., :, None], means[..., None, :],
+                            value=-1.0)
     pooled = scatter.sum(1) / n[:, None, None]                                      # (B, r, r)
     if cov_model == "full":
-        covs = scatter / safe[..., None, None]
+        covs = scatter.div_(safe[..., None, None])
     elif cov_model == "tied":
-        covs = pooled[:, None].expand_as(scatter)
-    elif cov_model == "shrunk":
-        covs = (scatter + kappa * pooled[:, None]) / (nk + kappa)[..., None, None]
-    else:
-        raise ValueError(f"unknown covariance model {cov_model!r}; choose from {COV_MODELS}")
-    covs = 0.5 * (covs + covs.transpose(-1, -2)) + reg * eye
+        covs = pooled[:, None].repeat(1, nk.shape[1], 1, 1)
+    else:  # shrunk: (n_d S_d + kappa S_pool) / (n_d + kappa)
+        w = 1.0 / (nk + kappa)
+        covs = scatter.mul_(w[..., None, None]).addcmul_((kappa * w)[..., None, None],
+                                                          pooled[:, None])
+    if symmetric:
+        covs = symmetrise(covs)
+    covs.diagonal(dim1=-2, dim2=-1).add_(reg)
     log_weights = torch.log(safe / n[:, None])
     log_weights = log_weights - torch.logsumexp(log_weights, -1, keepdim=True)
     return GMM(log_weights, means, covs)
 
 
-def kmeans_plusplus(z: Tensor, mask: Tensor, n_components: int, generator: torch.Generator
-                    ) -> Tensor:
-    """k-means++ seeding, batched over fits: returns centres (B, D, r)."""
+def symmetrise(covs: Tensor) -> Tensor:
+    """(C + C^T) / 2 of covariances (..., r, r)."""
+    return 0.5 * (covs + covs.transpose(-1, -2))
+
+
+def inverse_cdf(weights: Tensor, u: Tensor) -> Tensor:
+    """Draw one index per row of ``weights`` (B, N) (non-negative, not all zero) from the
+    uniforms ``u`` (B,) in [0, 1): the first index whose cumulative weight exceeds u * total.
+    Entries of weight zero are never drawn."""
+    cdf = weights.cumsum(-1)
+    pick = torch.searchsorted(cdf, (u * cdf[:, -1])[:, None], right=True)[:, 0]
+    return pick.clamp(max=weights.shape[-1] - 1)
+
+
+def kmeans_plusplus(z: Tensor, mask: Tensor, n_components: int, uniforms: Tensor) -> Tensor:
+    """k-means++ seeding, batched over fits: returns centres (B, D, r).
+
+    ``uniforms`` (B, D) in [0, 1) drive the draws (inverse CDF), so a fit's seeding depends only
+    on its own points and uniforms, never on the other fits of the batch: a fit alone and the same
+    fit inside a batch (restarts, cross-validation folds) are seeded identically."""
     b, n, _ = z.shape
     rows = torch.arange(b, device=z.device)
     prob = mask.to(z.dtype)
-    first = torch.multinomial(prob, 1, generator=generator)[:, 0]
+    first = inverse_cdf(prob, uniforms[:, 0])
     centres = [z[rows, first]]
     d2 = ((z - centres[0][:, None]) ** 2).sum(-1)
-    for _ in range(1, n_components):
+    for j in range(1, n_components):
         w = d2 * mask
         w = torch.where(w.sum(-1, keepdim=True) > 0, w, prob)   # all remaining points coincide
-        nxt = torch.multinomial(w, 1, generator=generator)[:, 0]
+        nxt = inverse_cdf(w, uniforms[:, j])
         centres.append(z[rows, nxt])
         d2 = torch.minimum(d2, ((z - centres[-1][:, None]) ** 2).sum(-1))
     return torch.stack(centres, 1)
 
 
 def kmeans(z: Tensor, mask: Tensor, centres: Tensor, n_iter: int = 10) -> Tensor:
-    """Lloyd iterations from ``centres``; returns hard labels (B, N)."""
+    """At most ``n_iter`` Lloyd iterations from ``centres`` (fewer once no label changes);
+    returns hard labels (B, N)."""
+    previous = None
     for _ in range(n_iter):
-        labels = torch.cdist(z, centres).argmin(-1)
+        labels = sq_distances(z, centres).argmin(-1)
+        if previous is not None and torch.equal(labels, previous):
+            return labels      # the centres would not move again
+        previous = labels
         onehot = torch.nn.functional.one_hot(labels, centres.shape[1]).to(z.dtype) * mask[..., None]
         count = onehot.sum(1)
         new = torch.einsum("bnd,bnr->bdr", onehot, z) / count.clamp_min(1)[..., None]
         centres = torch.where(count[..., None] > 0, new, centres)
-    return torch.cdist(z, centres).argmin(-1)
+    return sq_distances(z, centres).argmin(-1)
 
 
-def initial_responsibilities(z: Tensor, mask: Tensor, n_components: int, seed: int) -> Tensor:
-    """Hard responsibilities (B, N, D) from k-means++ seeding and Lloyd iterations."""
-    gen = torch.Generator(device=z.device).manual_seed(seed)
-    labels = kmeans(z, mask, kmeans_plusplus(z, mask, n_components, gen))
+def sq_distances(z: Tensor, centres: Tensor) -> Tensor:
+    """Euclidean distances (B, N, D) of points z (B, N, r) to centres (B, D, r), computed per
+    pair from differences (no Gram-matrix shortcut, whose rounding depends on the batch): a fit
+    alone and inside a batch get the same distances."""
+    return torch.cdist(z, centres, compute_mode="donot_use_mm_for_euclid_dist")
+
+
+def restart_uniforms(n_restarts: int, n_components: int, seed: int, like: Tensor) -> Tensor:
+    """The uniforms (n_restarts, D) that seed restart j of every fit: drawn on the CPU from a
+    generator seeded with ``seed`` (the same numbers on every device), then moved to the device
+    and dtype of ``like``."""
+    gen = torch.Generator().manual_seed(seed)
+    u = torch.rand(n_restarts, n_components, generator=gen, dtype=torch.float64)
+    return u.to(device=like.device, dtype=like.dtype)
+
+
+def initial_responsibilities(z: Tensor, mask: Tensor, n_components: int, seed: int,
+                             n_restarts: int = 1) -> Tensor:
+    """Hard responsibilities (B, N, D) from k-means++ seeding and Lloyd iterations. The B fits
+    are ``n_restarts`` consecutive restarts of B / n_restarts problems; restart j of every problem
+    uses the j-th row of :func:`restart_uniforms`."""
+    u = restart_uniforms(n_restarts, n_components, seed, z).repeat(z.shape[0] // n_restarts, 1)
+    labels = kmeans(z, mask, kmeans_plusplus(z, mask, n_components, u))
     return torch.nn.functional.one_hot(labels, n_components).to(z.dtype) * mask[..., None]
 
 
@@ -178,11 +266,11 @@ def restarts(z: Tensor, mask: Tensor, n_components: int, n_init: int, seed: int,
     """
     zz = z.repeat_interleave(n_init, 0)
     mm = mask.repeat_interleave(n_init, 0)
-    resp = initial_responsibilities(zz, mm, n_components, seed)
+    resp = initial_responsibilities(zz, mm, n_components, seed, n_init)
     if features is None:
         return zz, mm, resp, n_init
     ff = features.repeat_interleave(n_init, 0)
-    resp_f = initial_responsibilities(ff, mm, n_components, seed + 1)
+    resp_f = initial_responsibilities(ff, mm, n_components, seed + 1, n_init)
     b, n, r = z.shape
     both = lambda a, c: torch.stack([a.view(b, n_init, *a.shape[1:]),  # noqa: E731
                                      c.view(b, n_init, *c.shape[1:])], 1).flatten(0, 2)
@@ -196,6 +284,14 @@ def best_restart(loglik: Tensor) -> Tensor:
     top = loglik.max(-1, keepdim=True).values
     near = loglik >= top - 1e-9 * (1 + top.abs())
     return near.to(torch.int8).argmax(-1)
+
+
+def unchanged(new: Tensor, old: Tensor) -> Tensor:
+    """Per fit (first axis): every entry of ``new`` equals ``old`` to rounding, i.e. within
+    1000 ulp relative (sums of the same statistics in another order, as in batches or
+    processes, still compare equal)."""
+    tol = 1e3 * torch.finfo(new.dtype).eps
+    return ((new - old).abs() <= tol * (1 + old.abs())).flatten(1).all(-1)
 
 
 def converged(mean_ll: Tensor, prev: Tensor, tol: float) -> Tensor:
@@ -221,23 +317,33 @@ class EMSettings:
             raise ValueError(f"unknown covariance model {self.cov_model!r}; choose from "
                              f"{COV_MODELS}")
 
-    def m_step(self, nk: Tensor, sz: Tensor, szz: Tensor, n: Tensor) -> GMM:
+    def m_step(self, nk: Tensor, sz: Tensor, szz: Tensor, n: Tensor, symmetric: bool = True
+               ) -> GMM:
         """Eq. (9) with these settings (see :func:`m_step`)."""
-        return m_step(nk, sz, szz, n, cov_model=self.cov_model, reg=self.reg, kappa=self.kappa)
+        return m_step(nk, sz, szz, n, cov_model=self.cov_model, reg=self.reg, kappa=self.kappa,
+                      symmetric=symmetric)
 
 
 @dataclass
 class Statistics:
     """The E-step of the active fits (A of them) over a set of demos: sums over those demos, so
-    the statistics of disjoint sets (batches, processes) add up to those of their union."""
+    the statistics of disjoint sets (batches, processes) add up to those of their union.
+
+    ``szz`` may be left out (``EMState.statistics(full=False)``): then ``resp`` and ``z`` are kept
+    so that :meth:`EMState.update` forms it only for the fits that are not at a fixed point."""
 
     nk: Tensor       # (A, D)        sum_i r_id
     sz: Tensor       # (A, D, r)     sum_i r_id z_i
-    szz: Tensor      # (A, D, r, r)  sum_i r_id z_i z_i^T
+    szz: Tensor | None  # (A, D, r, r)  sum_i r_id z_i z_i^T
     loglik: Tensor   # (A, N)        log p(z_i) of every demo of the set, 0 for the others
+    sdiag: Tensor    # (A, D, r)     sum_i r_id z_i^2 (the diagonal of szz)
+    resp: Tensor | None = None   # (A, N, D) when szz is left out
+    z: Tensor | None = None      # (A, N, r) when szz is left out
 
-    def fields(self) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-        return self.nk, self.sz, self.szz, self.loglik
+    def fields(self) -> tuple[Tensor, ...]:
+        if self.szz is None:
+            raise ValueError("statistics without second moments (full=False) cannot be summed")
+        return self.nk, self.sz, self.szz, self.loglik, self.sdiag
 
     def map(self, fn: Callable[[Tensor], Tensor]) -> "Statistics":
         """Apply ``fn`` to every field, e.g. a sum across processes."""
@@ -245,6 +351,12 @@ class Statistics:
 
     def __add__(self, other: "Statistics") -> "Statistics":
         return Statistics(*(a + b for a, b in zip(self.fields(), other.fields())))
+
+    def second_moments(self, rows: Tensor) -> Tensor:
+        """szz of the fits ``rows`` (of the A active ones)."""
+        if self.szz is not None:
+            return self.szz[rows]
+        return second_moments(self.z[rows], self.resp[rows])
 
 
 class EMState(nn.Module):
@@ -292,7 +404,7 @@ class EMState(nn.Module):
         self.register_buffer("z", z, persistent=False)
         self.register_buffer("mask", maskf, persistent=False)
         self.register_buffer("n", maskf.sum(-1), persistent=False)
-        gmm = self.settings.m_step(*sufficient_stats(z, resp), self.n)
+        gmm = self.settings.m_step(*sufficient_stats(z, resp), self.n, symmetric=False)
         self.register_buffer("log_weights", gmm.log_weights)
         self.register_buffer("means", gmm.means)
         self.register_buffer("covs", gmm.covs)
@@ -301,6 +413,8 @@ class EMState(nn.Module):
         self.register_buffer("history", torch.full((self.settings.max_iter, n_fits), math.nan,
                                                    **opts))
         self.register_buffer("n_iter", torch.zeros((), dtype=torch.long, device=z.device))
+        # mean log-likelihood of a fit stopped at a fixed point (NaN: still to be computed)
+        self.register_buffer("final", torch.full((n_fits,), math.nan, **opts))
         return self
 
     def _active(self) -> Tensor:
@@ -317,55 +431,85 @@ class EMState(nn.Module):
         d, (n, r) = self.settings.n_components, self.z.shape[1:]
         opts = dict(dtype=self.z.dtype, device=self.z.device)
         return Statistics(torch.zeros(a, d, **opts), torch.zeros(a, d, r, **opts),
-                          torch.zeros(a, d, r, r, **opts), torch.zeros(a, n, **opts))
+                          torch.zeros(a, d, r, r, **opts), torch.zeros(a, n, **opts),
+                          torch.zeros(a, d, r, **opts))
 
-    def statistics(self, demos: Tensor | None = None) -> Statistics:
+    def _take(self, x: Tensor, idx: Tensor) -> Tensor:
+        """Rows ``idx`` of a per-fit buffer (no copy when every fit is active)."""
+        return x if len(idx) == x.shape[0] else x[idx]
+
+    def statistics(self, demos: Tensor | None = None, full: bool = True) -> Statistics:
         """E-step of the active fits on the demos ``demos`` (indices; default all), in chunks of
-        CHUNK fits so that the (fits, D, r, N) intermediates stay in cache."""
+        CHUNK fits so that the (fits, D, r, N) intermediates stay in cache. ``full=False`` leaves
+        the second moments to :meth:`update` (see :class:`Statistics`)."""
         if self.done:
             return self.zero_statistics()
         idx = self._active()
-        z, mask = self.z[idx], self.mask[idx]
+        z, mask = self._take(self.z, idx), self._take(self.mask, idx)
         if demos is not None:
             z, mask = z[:, demos], mask[:, demos]
+        lw, mu, cov = (self._take(x, idx) for x in (self.log_weights, self.means, self.covs))
         parts = [e_step(z[i:i + CHUNK], mask[i:i + CHUNK],
-                        GMM(self.log_weights[idx[i:i + CHUNK]], self.means[idx[i:i + CHUNK]],
-                            self.covs[idx[i:i + CHUNK]]))
+                        GMM(lw[i:i + CHUNK], mu[i:i + CHUNK], cov[i:i + CHUNK]))
                  for i in range(0, len(idx), CHUNK)]
         resp = torch.cat([p[0] for p in parts]) if len(parts) > 1 else parts[0][0]
         loglik = torch.cat([p[1] for p in parts]) if len(parts) > 1 else parts[0][1]
         if demos is not None:
-            full = torch.zeros(len(idx), self.z.shape[1], dtype=loglik.dtype,
-                               device=loglik.device)
-            full[:, demos] = loglik
-            loglik = full
-        return Statistics(*sufficient_stats(z, resp), loglik)
+            full_ll = torch.zeros(len(idx), self.z.shape[1], dtype=loglik.dtype,
+                                  device=loglik.device)
+            full_ll[:, demos] = loglik
+            loglik = full_ll
+        nk = resp.sum(1)
+        sz = torch.einsum("bnd,bnr->bdr", resp, z)
+        sdiag = torch.einsum("bnd,bnr->bdr", resp, z * z)
+        if full:
+            return Statistics(nk, sz, second_moments(z, resp), loglik, sdiag)
+        return Statistics(nk, sz, None, loglik, sdiag, resp, z)
 
     def update(self, stats: Statistics) -> bool:
         """One EM iteration from the statistics of all demos; True when every fit has converged
-        (relative change of its mean log-likelihood below ``tol``, no component re-seeded) or
-        ``max_iter`` iterations have run. One component is done after its first iteration."""
+        or ``max_iter`` iterations have run. A fit has converged when the relative change of its
+        mean log-likelihood is below ``tol`` (no component re-seeded), or at a fixed point: when
+        the M-step would return the parameters it started from (mixture weights, means and
+        variances, to rounding: see :func:`unchanged`), every later iteration would repeat this
+        one, so the fit keeps its parameters, stops and keeps this iteration's log-likelihood as
+        its final one (``tol=0`` turns both rules off: exactly ``max_iter`` iterations). One
+        component is done after its first iteration."""
         if self.done:
             return True
         idx = self._active()
-        z, mask, n = self.z[idx], self.mask[idx], self.n[idx]
+        z, mask, n = self._take(self.z, idx), self._take(self.mask, idx), self._take(self.n, idx)
         mean_ll = (stats.loglik * mask).sum(-1) / n
         current = self.prev.clone()
         current[idx] = mean_ll
         self.history[int(self.n_iter)] = current
         self.n_iter += 1
-        nk, sz, szz = stats.nk, stats.sz, stats.szz
-        empty = nk < EMPTY
-        if bool(empty.any()):
-            nk, sz, szz = reseed_empty(z, mask, stats.loglik, nk, sz, szz)
-        new = self.settings.m_step(nk, sz, szz, n)
-        self.log_weights[idx], self.means[idx], self.covs[idx] = \
-            new.log_weights, new.means, new.covs
-        done = converged(mean_ll, self.prev[idx], self.settings.tol) & ~empty.any(-1)
         if self.settings.n_components == 1:
-            # the closed form: the M-step of the demos' statistics is the fit (summed over
-            # batches or processes, it equals the start's up to rounding)
-            done = torch.ones_like(done)
+            done = torch.ones_like(idx, dtype=torch.bool)
+        else:
+            nk, sz = stats.nk, stats.sz
+            empty = (nk < EMPTY).any(-1)
+            lw, mu, var = diagonal_m_step(nk, sz, stats.sdiag, n, self.settings)
+            fixed = (self.settings.tol > 0) & ~empty & \
+                unchanged(lw, self._take(self.log_weights, idx)) & \
+                unchanged(mu, self._take(self.means, idx)) & \
+                unchanged(var, self._take(self.covs, idx).diagonal(dim1=-2, dim2=-1))
+            move = (~fixed).nonzero()[:, 0]
+            if len(move):
+                nk_m, sz_m, szz_m = nk[move], sz[move], stats.second_moments(move)
+                if bool(empty[move].any()):
+                    nk_m, sz_m, szz_m = reseed_empty(z[move], mask[move], stats.loglik[move],
+                                                     nk_m, sz_m, szz_m)
+                new = self.settings.m_step(nk_m, sz_m, szz_m, n[move], symmetric=False)
+                rows = idx[move]
+                if len(rows) == self.means.shape[0]:
+                    self.log_weights, self.means, self.covs = \
+                        new.log_weights, new.means, new.covs
+                else:
+                    self.log_weights[rows], self.means[rows], self.covs[rows] = \
+                        new.log_weights, new.means, new.covs
+            self.final[idx[fixed]] = mean_ll[fixed]
+            done = fixed | (converged(mean_ll, self.prev[idx], self.settings.tol) & ~empty)
         self.prev.copy_(current)
         self.active[idx[done]] = False
         return self.done
@@ -378,22 +522,29 @@ class EMState(nn.Module):
         """Iterate to the end; ``callback(iteration, mean_log_likelihood (B,))`` after each."""
         done = False
         while not done:
-            done = self.update(self.statistics())
+            done = self.update(self.statistics(full=False))
             if callback is not None:
                 callback(int(self.n_iter), self.prev)
         return self
 
     def result(self) -> GMM:
-        """The final E-step and, per fit, the restart with the highest log-likelihood."""
-        gmm = GMM(self.log_weights, self.means, self.covs)
-        _, loglik = e_step(self.z, self.mask, gmm)
-        final = (loglik * self.mask).sum(-1) / self.n
+        """The final E-step (except for fits stopped at a fixed point, whose last E-step was
+        under the final parameters) and, per fit, the restart with the highest log-likelihood."""
+        final = self.final.clone()
+        todo = final.isnan().nonzero()[:, 0]
+        for i in range(0, len(todo), CHUNK):
+            rows = todo[i:i + CHUNK]
+            _, loglik = e_step(self.z[rows], self.mask[rows],
+                               GMM(self.log_weights[rows], self.means[rows], self.covs[rows]))
+            final[rows] = (loglik * self.mask[rows]).sum(-1) / self.n[rows]
         b = final.shape[0] // self.n_restarts
         best = best_restart(final.view(b, self.n_restarts)) + \
             torch.arange(b, device=final.device) * self.n_restarts
         n_iter = int(self.n_iter)
-        return GMM(gmm.log_weights, gmm.means, gmm.covs, final, self.history[:n_iter],
-                   n_iter).select(best)
+        gmm = GMM(self.log_weights, self.means, self.covs, final, self.history[:n_iter],
+                  n_iter).select(best)
+        gmm.covs = symmetrise(gmm.covs)
+        return gmm
 
 
 def fit_gmm(z: Tensor, mask: Tensor | None, n_components: int, *, n_init: int = 3,

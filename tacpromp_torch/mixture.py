@@ -354,16 +354,20 @@ class TacProMPMixture(nn.Module):
         return (final - final.mean(0)) / final.std(0).clamp_min(1e-9)
 
     # ------------------------------------------------------------------ the trajectory prior
-    def to_raw(self, traj: Tensor, var: Tensor | None = None):
+    def to_raw(self, traj: Tensor, var: Tensor | None = None, *, offset: Tensor | None = None,
+               scale: Tensor | None = None):
         """Normalised trajectories (..., T, D) (and per-step variances) in raw units: eq. (13)
-        undone and the orientation normalised to a unit quaternion."""
-        traj = traj * self.scale + self.offset
+        undone and the orientation normalised to a unit quaternion. ``offset`` and ``scale``
+        (..., 1, D) replace the model's scaler (e.g. one per cross-validation fold)."""
+        offset = self.offset if offset is None else offset
+        scale = self.scale if scale is None else scale
+        traj = traj * scale + offset
         if self._quat:
             quat = normalize(traj[..., self._quat])
             traj = torch.cat([traj[..., :self._quat[0]], quat, traj[..., self._quat[-1] + 1:]], -1)
         if var is None:
             return traj
-        return traj, var * self.scale ** 2
+        return traj, var * scale ** 2
 
     def mean_trajectory(self, w: Tensor) -> Tensor:
         """Psi w of eq. (3): normalised weight vectors (..., P) -> trajectories (..., T, D)."""

@@ -9,8 +9,9 @@ import torch
 from torch import Tensor
 
 from .conditioning import MixtureConditioning, ObservationModel
-from .em import GMM, EMSettings, e_step, sufficient_stats
-from .mixture import FitData, TacProMPMixture, WeightSpan
+from .basis import resample
+from .em import GMM, EMSettings, EMState, e_step, sufficient_stats
+from .mixture import FitData, TacProMPMixture, WeightSpan, as_demo_list
 
 
 @dataclass
@@ -27,30 +28,136 @@ class LOOCVResult:
         return {n: (float(e.mean()), float(e.std())) for n, e in self.errors.items()}
 
 
+METHODS = ("exact", "warm", "update")
+BUDGET = 1 << 22   # largest batch of component covariances (fits x D x r x r) per EM chunk
+
+
 def loocv(demos, n_components: Iterable[int], layout: Mapping[str, int] | None = None,
           noise: Mapping[str, float] | None = None, condition_on: str = "tactile",
-          at: int = -1, progress: bool = False, method: str = "refit", warm_start: bool = True,
-          fold_chunk: int = 32, **model_kwargs) -> LOOCVResult:
+          at: int = -1, progress: bool = False, method: str = "exact",
+          fold_chunk: int | None = None, **model_kwargs) -> LOOCVResult:
     """Leave each demo out in turn, fit on the rest, condition on the held-out demo's
     ``condition_on`` group at step ``at``, pick the most probable component (eq. 10) and score the
     predicted trajectory of every other group (hand and arm: the robot) against the held-out
     demo, as sqrt(mean_t ||q_pred - q_true||^2) in raw units.
 
-    The folds are fit in batches of ``fold_chunk``. They share the demos' weight span and the
-    tactile min-max scaling, both fit once on all demos: the span is exact for every fold (each
-    fold's covariances live inside it), while the scaling is a fixed feature transform.
+    ``method="exact"`` (default) is a true leave-one-out: fold i is exactly
+    ``TacProMPMixture(n, layout, noise, **model_kwargs).fit(demos without i)`` (same seed) then
+    ``condition`` on demo i: the fold's quaternion reference, min-max scaler (eq. 13), weight
+    span, restart features, k-means++ restarts and EM see only its N - 1 demos, so the held-out
+    demo influences nothing but its own conditioning target. The folds are independent problems
+    and run as one batch of EM fits (``fold_chunk`` folds at a time; default: as many as keep the
+    covariances below ``BUDGET`` elements); folds whose spans differ in rank run in separate
+    batches. Equal to separate fits to rounding (tested at 1e-8).
 
-    ``method="refit"`` (default) runs EM on every fold's demos to convergence. With
-    ``warm_start=True`` (default) it starts from the responsibilities of the full-data fit (with
-    its restarts) minus the held-out demo: the held-out demo influences only the starting point,
-    never the fitted statistics; ``warm_start=False`` gives every fold its own restarts (slower).
-    ``method="update"`` is the fast leave-one-out update: the held-out demo's responsibilities
-    are subtracted from the full-data fit's sufficient statistics and one M-step gives the fold's
-    mixture (the other demos' responsibilities are not re-estimated). It is exact for one
-    component and an approximation beyond.
+    Two faster approximations reuse the full-data fit, so the held-out demo shapes its own
+    fold's model (its scaler, span, quaternion reference and, through the starting point or the
+    statistics, the partition). Use them only for a quick look:
+
+    - ``"warm"``: EM per fold on the other demos, started from the full-data fit's
+      responsibilities.
+    - ``"update"``: the full-data fit's sufficient statistics minus the held-out demo's share and
+      one M-step (the others' responsibilities are not re-estimated); exact for one component.
+
+    Measured against ``"exact"`` on ``synthetic.multimodal_demos(20, 3, seed)`` (N = 60, K = 50,
+    T = 200, seeds 0-2): the mean RMSE of ``"update"`` is 0-2 % below the exact one for
+    1-3 components and up to 22 % below beyond (n = 4-20), that of ``"warm"`` within 3 %; the
+    issue that introduced ``"exact"`` found 12-14 % at n = 2 on other seeds and a different n
+    chosen by a 2 % rule in 2 of 5 seeds. ``scripts/bench_loocv.py`` re-measures both.
     """
-    if method not in ("refit", "update"):
-        raise ValueError(f"method must be 'refit' or 'update', got {method!r}")
+    if method not in METHODS:
+        raise ValueError(f"method must be one of {METHODS}, got {method!r}")
+    if method != "exact":
+        return _approximate_loocv(demos, n_components, layout, noise, condition_on, at,
+                                  progress, method, fold_chunk or 32, **model_kwargs)
+    template = TacProMPMixture(1, layout, noise, **model_kwargs)
+    demos = as_demo_list(demos, template.num_channels)
+    traj = resample([d.to(torch.float64) for d in demos], template.num_steps)
+    n = traj.shape[0]
+    if n < 3:
+        raise ValueError(f"leave-one-out needs at least 3 demonstrations, got {n}")
+    candidates = list(n_components)
+    for k in candidates:
+        if not isinstance(k, int) or isinstance(k, bool) or not 1 <= k <= n - 1:
+            raise ValueError(f"{k!r} components cannot be fit on {n - 1} demos per fold: "
+                             f"n_components must be ints in 1 .. {n - 1}")
+    folds = _prepare_folds(template, traj)
+    channels = template.layout.channels(condition_on)
+    robot = [c for g in template.layout.sizes if g != condition_on
+             for c in template.layout.channels(g)]
+    truth = torch.stack([f.held_out for f in folds])                       # (N, T, D)
+    obs, _, _ = template.observation({condition_on: truth[0, at, channels]}, at)
+    ch = obs.channels
+    offset = torch.stack([f.offset for f in folds])                        # (N, D)
+    scale = torch.stack([f.scale for f in folds])
+    y = (truth[:, at, channels] - offset[:, ch]) / scale[:, ch]            # (N, m)
+    groups: dict[int, list[int]] = {}
+    for i, f in enumerate(folds):
+        groups.setdefault(f.data.span.z.shape[1], []).append(i)
+    it = candidates
+    if progress:
+        from tqdm.auto import tqdm
+        it = tqdm(candidates, desc="LOOCV", unit="candidate")
+    n_restarts = 1 if template.init == "weights" else 2
+    errors, preds, comps = {}, {}, {}
+    for k in it:
+        traj_k = truth.new_empty(truth.shape)
+        comp_k = torch.empty(n, dtype=torch.long, device=truth.device)
+        for r, members in groups.items():
+            per_fold = max(1, (1 if k == 1 else n_restarts * template.n_init) * k * r * r)
+            chunk = fold_chunk or max(1, BUDGET // per_fold)
+            for lo in range(0, len(members), chunk):
+                idx = members[lo:lo + chunk]
+                sel = torch.tensor(idx, device=truth.device)
+                spans = [folds[i].data.span for i in idx]
+                feats = [folds[i].data.features for i in idx]
+                z = torch.stack([sp.z for sp in spans])
+                gmm = EMState(template.em_settings(k)).start(
+                    z, None, n_init=template.n_init, seed=template.seed,
+                    features=None if feats[0] is None else torch.stack(feats)).run().result()
+                factor = torch.stack([sp.factor for sp in spans])            # (F, P, r)
+                means = torch.stack([sp.mu0 for sp in spans])[:, None] + \
+                    gmm.means @ factor.transpose(-1, -2)                     # (F, k, P)
+                cm = MixtureConditioning(means, gmm.covs, gmm.log_weights, factor,
+                                         torch.stack([sp.sigma2 for sp in spans]), obs, y[sel])
+                w = cm.weights_mean()
+                traj_k[sel] = template.to_raw(template.mean_trajectory(w),
+                                              offset=offset[sel, None], scale=scale[sel, None])
+                comp_k[sel] = cm.component
+        errors[k] = ((traj_k[..., robot] - truth[..., robot]) ** 2).sum(-1).mean(-1).sqrt()
+        preds[k], comps[k] = traj_k, comp_k
+    return LOOCVResult(errors, preds, comps, truth)
+
+
+@dataclass
+class Fold:
+    """One fold of a true leave-one-out: what its fit needs and its held-out demo."""
+
+    data: FitData          # prepared on the N - 1 demos of the fold only
+    held_out: Tensor       # (T, D) raw units, quaternion signs by the fold's reference
+    offset: Tensor         # (D,) the fold's min-max scaler (eq. 13)
+    scale: Tensor
+
+
+def _prepare_folds(template: TacProMPMixture, traj: Tensor) -> list[Fold]:
+    """Prepare every fold from its own demos (``prepare_fit``), then bring its held-out demo into
+    the fold's quaternion signs (``preprocess`` with the fold's reference)."""
+    n = traj.shape[0]
+    folds = []
+    for i in range(n):
+        keep = torch.cat([torch.arange(i, device=traj.device),
+                          torch.arange(i + 1, n, device=traj.device)])
+        data = template.prepare_fit(traj[keep])
+        held, _ = template.preprocess(traj[i:i + 1])
+        folds.append(Fold(data, held[0], template.offset.clone(), template.scale.clone()))
+    return folds
+
+
+def _approximate_loocv(demos, n_components: Iterable[int], layout, noise, condition_on: str,
+                       at: int, progress: bool, method: str, fold_chunk: int,
+                       **model_kwargs) -> LOOCVResult:
+    """``method="warm"`` or ``"update"`` of :func:`loocv`: folds share the full-data scaler,
+    span and quaternion reference."""
     template = TacProMPMixture(1, layout, noise, **model_kwargs)
     data = template.prepare_fit(demos)
     raw, z0 = data.raw, data.span.z                                      # z0 (N, r)
@@ -69,7 +176,7 @@ def loocv(demos, n_components: Iterable[int], layout: Mapping[str, int] | None =
     for k in it:
         if k > n - 1:
             raise ValueError(f"{k} components cannot be fit on {n - 1} demos per fold")
-        full_resp = _full_data_responsibilities(template, data, k, method, warm_start)
+        full_resp = _full_data_responsibilities(template, data, k, method)
         parts = []
         for lo in range(0, n, fold_chunk):
             folds = torch.arange(lo, min(n, lo + fold_chunk), device=z0.device)
@@ -87,16 +194,14 @@ def loocv(demos, n_components: Iterable[int], layout: Mapping[str, int] | None =
     return LOOCVResult(errors, preds, comps, raw)
 
 
-def _full_data_responsibilities(template: TacProMPMixture, data: FitData, k: int, method: str,
-                                warm_start: bool) -> Tensor | None:
+def _full_data_responsibilities(template: TacProMPMixture, data: FitData, k: int, method: str
+                                ) -> Tensor | None:
     """Responsibilities (N, k) of the full-data fit of k components, where the folds need them:
-    for ``method="update"``, and as the warm start of ``"refit"`` with more than one component."""
+    for ``method="update"``, and as the warm start of ``"warm"`` with more than one component."""
     z0 = data.span.z
     if k == 1:
         return torch.ones(z0.shape[0], 1, dtype=z0.dtype, device=z0.device) \
             if method == "update" else None
-    if method == "refit" and not warm_start:
-        return None
     full = template.start_em(data, k).run().result()
     return e_step(z0[None], torch.ones(1, z0.shape[0], dtype=z0.dtype, device=z0.device),
                   full)[0][0]

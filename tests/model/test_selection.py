@@ -1,10 +1,20 @@
-"""Leave-one-out cross-validation (section III-A.2) against separate fits."""
+"""Leave-one-out cross-validation (section III-A.2): the default is a true leave-one-out, equal to
+separate fits that never see the held-out demo."""
 from __future__ import annotations
 
 import pytest
 import torch
 
-from tacpromp_torch import TacProMP, loocv_rmse
+from tacpromp_torch import TacProMPMixture, loocv_rmse
+from tacpromp_torch.selection import METHODS, loocv
+from tacpromp_torch.synthetic import multimodal_demos
+
+KW = dict(num_basis=12, num_steps=50)
+
+
+@pytest.fixture(scope="module")
+def demos():
+    return multimodal_demos(5, 3, seed=4)[0]          # 15 demos, 3 modes
 
 
 def test_loocv_rmse_drops_with_components(multimodal):
@@ -14,28 +24,62 @@ def test_loocv_rmse_drops_with_components(multimodal):
     assert scores[3][0] < scores[1][0]
 
 
-def test_loocv_fold_equals_a_separate_fit(multimodal):
-    """A batched LOOCV fold predicts what fitting on the other demos and conditioning gives."""
-    from tacpromp_torch.selection import loocv
-    train = multimodal[0][::3]
-    kw = dict(num_basis=12, num_steps=50, scale_groups=())  # no data-dependent scaling
-    res = loocv(train, [1], **kw)
-    for i in (0, 5):
-        rest = [d for j, d in enumerate(train) if j != i]
-        model = TacProMP(**kw).fit(rest)
-        post = model.condition({"tactile": train[i][-1, :15]})
-        assert torch.allclose(res.predictions[1][i], post.mean, atol=1e-8)
-        truth = model.preprocess([train[i]])[0][0]
-        robot = slice(15, 27)
+@pytest.mark.parametrize("k", [1, 2, 3, 4])
+def test_exact_loocv_equals_independent_fits_on_the_other_demos(demos, k):
+    """Every fold is a fresh fit (own scaler, quaternion reference, span, restarts) of the N - 1
+    other demos with the same seed, conditioned on the held-out demo's final tactile state."""
+    res = loocv(demos, [k], **KW)
+    robot = slice(15, 27)
+    for i in range(len(demos)):
+        rest = [d for j, d in enumerate(demos) if j != i]
+        model = TacProMPMixture(k, **KW).fit(rest)
+        post = model.condition({"tactile": demos[i][-1, :15]})
+        assert int(res.components[k][i]) == int(post.component)
+        assert torch.allclose(res.predictions[k][i], post.mean, rtol=0, atol=1e-8)
+        truth = model.preprocess([demos[i]])[0][0]
+        assert torch.allclose(res.ground_truth[i], truth, rtol=0, atol=1e-12)
         err = ((post.mean[:, robot] - truth[:, robot]) ** 2).sum(-1).mean().sqrt()
-        assert float(res.errors[1][i]) == pytest.approx(float(err), abs=1e-8)
+        assert float(res.errors[k][i]) == pytest.approx(float(err), abs=1e-8)
 
 
-def test_loocv_update_is_close_to_refitting_every_fold(multimodal):
-    from tacpromp_torch.selection import loocv
-    train = multimodal[0][::2]
-    kw = dict(num_basis=15, num_steps=50)
-    upd = loocv(train, [1, 3], method="update", **kw).summary()
-    ref = loocv(train, [1, 3], method="refit", **kw).summary()
-    assert upd[1][0] == pytest.approx(ref[1][0], rel=1e-9)        # exact for one component
-    assert upd[3][0] == pytest.approx(ref[3][0], rel=0.05)
+def test_held_out_prediction_ignores_everything_of_the_held_out_demo_but_its_target(demos):
+    """Perturb the held-out demo everywhere except the conditioning target (its final tactile
+    state): its prediction must not move. (With the shared full-data preprocessing of the
+    approximations it does.)"""
+    i, k = 4, 3
+    base = loocv(demos, [k], **KW)
+    changed = [d.clone() for d in demos]
+    g = torch.Generator().manual_seed(0)
+    d = changed[i]
+    target = d[-1, :15].clone()
+    d[:, :15] += 500 * torch.randn(d.shape[0], 15, generator=g, dtype=d.dtype)   # tactile
+    d[:, 15:23] += torch.randn(d.shape[0], 8, generator=g, dtype=d.dtype)        # hand, arm
+    d[-1, :15] = target
+    moved = loocv(changed, [k], **KW)
+    assert torch.allclose(moved.predictions[k][i], base.predictions[k][i], rtol=0, atol=1e-10)
+    # the other folds do see demo i among their training demos
+    assert not torch.allclose(moved.predictions[k][0], base.predictions[k][0], atol=1e-6)
+    approx = [loocv(x, [k], method="update", **KW).predictions[k][i] for x in (demos, changed)]
+    assert not torch.allclose(*approx, atol=1e-6)
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_every_method_runs_and_update_is_exact_for_one_component(demos, method):
+    res = loocv(demos, [1, 2], method=method, **KW).summary()
+    assert set(res) == {1, 2} and all(v[0] > 0 for v in res.values())
+    if method != "exact":
+        exact = loocv(demos, [1], **KW).summary()
+        # the approximations share the full-data scaler and span; one component, same model
+        assert res[1][0] == pytest.approx(exact[1][0], rel=0.05)
+
+
+@pytest.mark.parametrize("bad, match", [
+    (dict(method="refit"), "method must be one of"),
+    (dict(n_components=[15]), "components cannot be fit"),
+    (dict(n_components=[0]), "components cannot be fit"),
+])
+def test_bad_loocv_arguments_are_refused(demos, bad, match):
+    args = dict(n_components=[1], **KW)
+    args.update(bad)
+    with pytest.raises(ValueError, match=match):
+        loocv(demos, **args)

@@ -6,7 +6,8 @@ approximations, and how far the approximations are from it (issue 9, part 1).
     python scripts/bench_loocv.py --methods exact,update,warm --seeds 0,1,2 --compare
 
 Synthetic multimodal demos (``tacpromp_torch.synthetic.multimodal_demos``, 3 modes), 27 channels,
-1 torch thread by default. Prints the wall time per method and, with ``--compare``, the mean
+1 torch thread by default. Prints the wall and CPU time per method (on a shared machine the CPU
+time is the one to compare) and, with ``--compare``, the mean
 LOOCV RMSE per candidate of every method and its relative difference from ``exact``.
 """
 from __future__ import annotations
@@ -37,11 +38,12 @@ def main() -> None:
         demos, _, _ = multimodal_demos(args.n_per_mode, 3, seed=seed)
         res = {}
         for method in args.methods.split(","):
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             res[method] = loocv(demos, ks, num_basis=args.num_basis, num_steps=args.num_steps,
                                 method=method, covariance=args.covariance).summary()
             print(f"seed {seed} {method:7s} N={len(demos)} K={args.num_basis} "
-                  f"T={args.num_steps} n=1..{ks[-1]}: {time.perf_counter() - t0:.2f} s",
+                  f"T={args.num_steps} n=1..{ks[-1]}: {time.perf_counter() - t0:.2f} s wall, "
+                  f"{time.process_time() - c0:.2f} s CPU",
                   flush=True)
         if args.compare:
             names = list(res)

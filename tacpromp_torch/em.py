@@ -66,7 +66,7 @@ def component_log_prob(z: Tensor, means: Tensor, covs: Tensor) -> Tensor:
     for i in range(0, n, chunk):
         diff = (z[:, None, i:i + chunk, :] - means[:, :, None, :]).transpose(-1, -2)
         white = torch.linalg.solve_triangular(chol, diff, upper=False)     # (B, D, r, n_i)
-        parts.append((white ** 2).sum(-2))                                  # (B, D, n_i)
+        parts.append(white.square_().sum(-2))                               # (B, D, n_i)
     maha = torch.cat(parts, -1) if len(parts) > 1 else parts[0]
     return (-0.5 * (maha + logdet[..., None] + r * math.log(2 * math.pi))).transpose(-1, -2)
 
@@ -101,23 +101,34 @@ def sufficient_stats(z: Tensor, resp: Tensor) -> tuple[Tensor, Tensor, Tensor]:
 
 
 def second_moments(z: Tensor, resp: Tensor) -> Tensor:
-    """sum_i r_id z_i z_i^T: (B, D, r, r) for z (B, N, r), resp (B, N, D).
+    """sum_i r_id z_i z_i^T: (B, D, r, r) for z (B, N, r), resp (B, N, D)."""
+    return torch.einsum("bnd,bnr,bns->bdrs", resp, z, z)
 
-    Hard responsibilities (every entry 0 or 1, as the k-means starts) take a shortcut: the demos
-    of each component are gathered into a padded (B, D, n_max, r) block and multiplied by
-    themselves, n_max r^2 instead of N r^2 per component."""
+
+def is_hard(resp: Tensor) -> bool:
+    """Every demo belongs wholly to at most one component (k-means starts)."""
+    return bool(((resp == 0) | (resp == 1)).all()) and bool((resp.sum(-1) <= 1).all())
+
+
+def hard_statistics(z: Tensor, resp: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """n_d (B, D), sum_i r_id z_i (B, D, r) and the scatter n_d S_d (B, D, r, r) of hard
+    responsibilities: the demos of each component are gathered into a padded (B, D, n_max, r)
+    block, centred and multiplied by themselves, n_max r^2 instead of N r^2 per component."""
     b, n, r = z.shape
     d = resp.shape[-1]
-    if d > 4 and bool(((resp == 0) | (resp == 1)).all()) and bool((resp.sum(-1) <= 1).all()):
-        member = resp.sum(-1) > 0                                         # (B, N)
-        label = resp.argmax(-1)
-        slot = (resp.cumsum(1) * resp).sum(-1).long() - 1                 # rank within component
-        n_max = max(1, int(resp.sum(1).max()))
-        block = z.new_zeros(b, d, n_max, r)
-        fit = torch.arange(b, device=z.device)[:, None].expand(b, n)
-        block[fit[member], label[member], slot[member]] = z[member]
-        return block.transpose(-1, -2) @ block
-    return torch.einsum("bnd,bnr,bns->bdrs", resp, z, z)
+    nk = resp.sum(1)
+    sz = torch.einsum("bnd,bnr->bdr", resp, z)
+    member = resp.sum(-1) > 0                                             # (B, N)
+    label = resp.argmax(-1)
+    slot = (resp.cumsum(1) * resp).sum(-1).long() - 1                     # rank within component
+    n_max = max(1, int(nk.max()))
+    fit = torch.arange(b, device=z.device)[:, None].expand(b, n)
+    block = z.new_zeros(b, d, n_max, r)
+    block[fit[member], label[member], slot[member]] = z[member]
+    valid = z.new_zeros(b, d, n_max)
+    valid[fit[member], label[member], slot[member]] = 1.0
+    centred = block - valid[..., None] * (sz / nk.clamp_min(1)[..., None])[:, :, None, :]
+    return nk, sz, centred.transpose(-1, -2) @ centred
 
 
 def diagonal_m_step(nk: Tensor, sz: Tensor, sdiag: Tensor, n: Tensor, settings: "EMSettings",
@@ -140,14 +151,16 @@ def diagonal_m_step(nk: Tensor, sz: Tensor, sdiag: Tensor, n: Tensor, settings: 
     return log_weights, means, var + settings.reg
 
 
-def m_step(nk: Tensor, sz: Tensor, szz: Tensor, n: Tensor, *, cov_model: str, reg: float,
-           kappa: float, min_count: float = 1e-6, symmetric: bool = True) -> GMM:
+def m_step(nk: Tensor, sz: Tensor, szz: Tensor | None, n: Tensor, *, cov_model: str,
+           reg: float, kappa: float, min_count: float = 1e-6, symmetric: bool = True,
+           scatter: Tensor | None = None) -> GMM:
     """Eq. (9) from sufficient statistics, with the chosen covariance model.
 
     A component with (almost) no responsibility keeps a well-posed state: mean at the origin of
     the weight span, pooled covariance, and a tiny weight; ``EMState.update`` re-seeds it.
     Every pass over the (B, D, r, r) covariances is one fused operation (this is the cost of a
-    fit). With ``symmetric=False`` the covariances are symmetric only up to rounding (the
+    fit); ``scatter`` (n_d S_d, overwritten) may be given instead of ``szz``. With
+    ``symmetric=False`` the covariances are symmetric only up to rounding (the
     Cholesky factorisations of the E-step read the lower triangle only); :meth:`EMState.result`
     symmetrises what it returns.
     """
@@ -155,9 +168,9 @@ def m_step(nk: Tensor, sz: Tensor, szz: Tensor, n: Tensor, *, cov_model: str, re
         raise ValueError(f"unknown covariance model {cov_model!r}; choose from {COV_MODELS}")
     safe = nk.clamp_min(min_count)
     means = sz / safe[..., None]
-    # n_d S_d = sum_i r_id z_i z_i^T - n_d m_d m_d^T
-    scatter = torch.addcmul(szz, (nk[..., None] * means)[..., :, None], means[..., None, :],
-                            value=-1.0)
+    if scatter is None:  # n_d S_d = sum_i r_id z_i z_i^T - n_d m_d m_d^T
+        scatter = torch.addcmul(szz, (nk[..., None] * means)[..., :, None],
+                                means[..., None, :], value=-1.0)
     pooled = scatter.sum(1) / n[:, None, None]                                      # (B, r, r)
     if cov_model == "full":
         covs = scatter.div_(safe[..., None, None])
@@ -317,11 +330,11 @@ class EMSettings:
             raise ValueError(f"unknown covariance model {self.cov_model!r}; choose from "
                              f"{COV_MODELS}")
 
-    def m_step(self, nk: Tensor, sz: Tensor, szz: Tensor, n: Tensor, symmetric: bool = True
-               ) -> GMM:
+    def m_step(self, nk: Tensor, sz: Tensor, szz: Tensor | None, n: Tensor,
+               symmetric: bool = True, scatter: Tensor | None = None) -> GMM:
         """Eq. (9) with these settings (see :func:`m_step`)."""
         return m_step(nk, sz, szz, n, cov_model=self.cov_model, reg=self.reg, kappa=self.kappa,
-                      symmetric=symmetric)
+                      symmetric=symmetric, scatter=scatter)
 
 
 @dataclass
@@ -404,7 +417,11 @@ class EMState(nn.Module):
         self.register_buffer("z", z, persistent=False)
         self.register_buffer("mask", maskf, persistent=False)
         self.register_buffer("n", maskf.sum(-1), persistent=False)
-        gmm = self.settings.m_step(*sufficient_stats(z, resp), self.n, symmetric=False)
+        if k > 4 and is_hard(resp):
+            nk, sz, scatter = hard_statistics(z, resp)
+            gmm = self.settings.m_step(nk, sz, None, self.n, symmetric=False, scatter=scatter)
+        else:
+            gmm = self.settings.m_step(*sufficient_stats(z, resp), self.n, symmetric=False)
         self.register_buffer("log_weights", gmm.log_weights)
         self.register_buffer("means", gmm.means)
         self.register_buffer("covs", gmm.covs)

@@ -2,6 +2,7 @@
 ``torch.load(weights_only=True)`` (no arbitrary pickle)."""
 from __future__ import annotations
 
+import inspect
 import os
 import tempfile
 from pathlib import Path
@@ -63,13 +64,37 @@ def load_checkpoint(path: str | os.PathLike, map_location="cpu") -> tuple[TacPro
         raise ValueError(f"corrupt or unsafe checkpoint {path}: {e}") from None
     if not isinstance(payload, dict) or payload.get("format") != FORMAT:
         raise ValueError(f"{path} is not a tacpromp checkpoint")
+    if payload.get("version") != VERSION:
+        raise ValueError(f"{path}: unknown checkpoint version {payload.get('version')!r}; this "
+                         f"library reads version {VERSION}")
     cls = _CLASSES.get(payload.get("class"))
     if cls is None:
         raise ValueError(f"{path}: unknown model class {payload.get('class')!r}")
-    model = cls(**payload["config"])
-    model.load_state_dict(payload["state_dict"])
-    model.history_ = list(payload.get("history", []))
-    return model, payload.get("extra", {})
+    config = payload.get("config")
+    if not isinstance(config, dict):
+        raise ValueError(f"{path}: the checkpoint has no model config")
+    allowed = set(inspect.signature(cls.__init__).parameters) - {"self", "kwargs"}
+    if cls is TacProMP:
+        allowed |= set(inspect.signature(TacProMPMixture.__init__).parameters) - \
+            {"self", "n_components"}
+    unknown = sorted(set(config) - allowed)
+    if unknown:
+        raise ValueError(f"{path}: config has unknown key(s) {unknown}")
+    try:
+        model = cls(**config)
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"{path}: invalid model config: {e}") from None
+    state = payload.get("state_dict")
+    model.validate_state_dict(state, where=str(path))
+    model.load_state_dict(state)
+    history = payload.get("history", [])
+    if not isinstance(history, list) or not all(isinstance(h, (int, float)) for h in history):
+        raise ValueError(f"{path}: history must be a list of numbers")
+    model.history_ = list(history)
+    extra = payload.get("extra", {})
+    if not isinstance(extra, dict):
+        raise ValueError(f"{path}: extra must be a dict, got {type(extra).__name__}")
+    return model, extra
 
 
 def load_model(path: str | os.PathLike, map_location="cpu") -> TacProMPMixture:

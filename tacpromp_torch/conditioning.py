@@ -111,13 +111,41 @@ def innovation_cholesky(hu: Tensor, c_hut: Tensor, sigma2: Tensor | float,
                     "innovation covariance H Sigma H^T + Sigma_y*")
 
 
-def log_marginal(moments: Conditioned, y: Tensor) -> Tensor:
-    """log N(y | H mu, H Sigma H^T + Sigma_y*) of eq. (10); y (..., m) broadcasts with the prior."""
+def mahalanobis2(moments: Conditioned, y: Tensor) -> Tensor:
+    """Squared Mahalanobis distance (y - H mu)^T (H Sigma H^T + Sigma_y*)^-1 (y - H mu) of an
+    observation under the prior predictive (a triangular solve); chi-square with m degrees of
+    freedom when y comes from the model."""
     innov = y - moments.prior_obs_mean
     white = torch.linalg.solve_triangular(moments.chol, innov[..., None], upper=False)[..., 0]
-    m = innov.shape[-1]
+    return (white ** 2).sum(-1)
+
+
+def log_marginal(moments: Conditioned, y: Tensor, maha2: Tensor | None = None) -> Tensor:
+    """log N(y | H mu, H Sigma H^T + Sigma_y*) of eq. (10); y (..., m) broadcasts with the prior.
+    ``maha2``: :func:`mahalanobis2`, if already computed."""
+    if maha2 is None:
+        maha2 = mahalanobis2(moments, y)
+    m = y.shape[-1]
     logdet = moments.chol.diagonal(dim1=-2, dim2=-1).log().sum(-1)
-    return -0.5 * (white ** 2).sum(-1) - logdet - 0.5 * m * math.log(2 * math.pi)
+    return -0.5 * maha2 - logdet - 0.5 * m * math.log(2 * math.pi)
+
+
+def chi2_quantile(p: float, dof: int) -> float:
+    """The p-quantile of the chi-square distribution with ``dof`` degrees of freedom, by
+    bisection on its CDF P(dof / 2, x / 2) (torch.special.gammainc), to 1e-12 relative."""
+    if not 0 < p < 1 or dof < 1:
+        raise ValueError(f"chi2_quantile needs 0 < p < 1 and dof >= 1, got {p}, {dof}")
+    a = torch.tensor(dof / 2, dtype=torch.float64)
+    cdf = lambda x: float(torch.special.gammainc(a, torch.tensor(x / 2, dtype=torch.float64)))  # noqa: E731
+    lo, hi = 0.0, float(dof) + 10.0
+    while cdf(hi) < p:
+        hi *= 2
+    for _ in range(200):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if cdf(mid) < p else (lo, mid)
+        if hi - lo <= 1e-12 * hi:
+            break
+    return 0.5 * (lo + hi)
 
 
 def posterior_mean(mean: Tensor, moments: Conditioned, y: Tensor) -> Tensor:
@@ -178,8 +206,10 @@ class MixtureConditioning:
     of mixtures may share one span (``factor`` (P, r), ``sigma2`` ()) or each have its own
     (``factor`` (n, P, r), ``sigma2`` (n,)), as the folds of a true leave-one-out do.
 
-    Computed at once: ``log_marginal`` (n, C), log p(y | d) of eq. (10); ``probs`` (n, C),
-    p(d | y); and ``component`` (n,), the most probable component d*. The gain of a component,
+    Computed at once: ``log_marginal`` (n, C), log p(y | d) of eq. (10); ``mahalanobis2``
+    (n, C), the squared Mahalanobis distance of y under each component's predictive
+    N(H mu_d, H Sigma_d H^T + Sigma_y*); ``probs`` (n, C), p(d | y); and ``component`` (n,), the
+    most probable component d*. The gain of a component,
     :meth:`moments`, and the posterior weight means, :meth:`posterior_mean` and
     :meth:`weights_mean`, are formed on demand (each is P x m per component).
     """
@@ -199,8 +229,9 @@ class MixtureConditioning:
         c_hut = covs @ hu_c.transpose(-1, -2)                                # (*b, C, r, m)
         self.chol = innovation_cholesky(hu_c, c_hut, s2, obs)                # (*b, C, m, m)
         self.prior_obs = obs.project_mean(means)                             # (*b, C, m)
-        self.log_marginal = log_marginal(Conditioned(None, self.chol, self.prior_obs),
-                                         y[:, None, :])                      # (n, C)
+        prior = Conditioned(None, self.chol, self.prior_obs)
+        self.mahalanobis2 = mahalanobis2(prior, y[:, None, :])               # (n, C)
+        self.log_marginal = log_marginal(prior, y[:, None, :], self.mahalanobis2)
         self.probs = torch.softmax(self.log_marginal + log_weights, -1)
         self.component = self.probs.argmax(-1)
         # Sigma H^T = U (C - sigma2 I) (H U)^T + sigma2 H^T

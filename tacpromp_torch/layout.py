@@ -1,6 +1,7 @@
 """Named channel groups in a fixed order and their measurement noise (section II-C)."""
 from __future__ import annotations
 
+import math
 from typing import Mapping
 
 import torch
@@ -19,6 +20,10 @@ class ChannelLayout:
 
     def __init__(self, layout: Mapping[str, int] | None = None,
                  noise: Mapping[str, float] | None = None):
+        if layout is not None and not isinstance(layout, Mapping):
+            raise ValueError(f"layout must be a mapping {{group: size}}, got {layout!r}")
+        if noise is not None and not isinstance(noise, Mapping):
+            raise ValueError(f"noise must be a mapping {{group: variance}}, got {noise!r}")
         layout = dict(DEFAULT_LAYOUT if layout is None else layout)
         if not layout:
             raise ValueError("layout must name at least one channel group")
@@ -34,9 +39,14 @@ class ChannelLayout:
                              f"the layout has {list(layout)}")
         self.noise = {}
         for name in layout:
-            value = float(noise.get(name, DEFAULT_NOISE.get(name, 1e-3)))
-            if not value > 0:
-                raise ValueError(f"noise for group {name!r} must be > 0, got {value}")
+            raw = noise.get(name, DEFAULT_NOISE.get(name, 1e-3))
+            try:
+                value = float(raw)
+            except (TypeError, ValueError):
+                value = math.nan
+            if isinstance(raw, bool) or not (math.isfinite(value) and value > 0):
+                raise ValueError(f"noise for group {name!r} must be a finite number > 0, got "
+                                 f"{raw!r}")
             self.noise[name] = value
         self.slices = {}
         start = 0

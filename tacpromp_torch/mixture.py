@@ -8,10 +8,12 @@ probable component (eq. 10) -> posterior over trajectories in raw units.
 from __future__ import annotations
 
 import math
+import warnings
 from dataclasses import dataclass
 from functools import partial
 from typing import Mapping, Sequence
 
+import numpy as np
 import torch
 from torch import Tensor, nn
 
@@ -25,6 +27,31 @@ from .scaling import fit_minmax
 
 _FITTED = ("offset", "scale", "quat_ref", "mean", "factor", "core", "sigma2", "log_weights",
            "prior_var")
+INITS = ("both", "weights")
+
+
+class ExtrapolationWarning(UserWarning):
+    """A conditioning target lies far outside the training data (see ``condition``)."""
+
+HALF = (torch.float16, torch.bfloat16)
+
+
+def _is_int(value) -> bool:
+    return isinstance(value, (int, np.integer)) and not isinstance(value, (bool, np.bool_))
+
+
+def _is_real(value) -> bool:
+    return isinstance(value, (int, float, np.integer, np.floating)) and \
+        not isinstance(value, (bool, np.bool_)) and math.isfinite(value)
+
+
+def refuse_half(dtype: torch.dtype, what: str) -> None:
+    """Half precision (float16, bfloat16) is refused: the Cholesky factorisations and the
+    least-squares basis fit need float32 or float64 (float16 has 3 significant digits)."""
+    if dtype in HALF:
+        raise ValueError(f"{what} are {dtype}: half precision is not supported (the Cholesky "
+                         f"factorisations need float32 or float64); convert with .float() or "
+                         f".double()")
 
 
 def as_demo_list(demos, num_channels: int) -> list[Tensor]:
@@ -39,6 +66,7 @@ def as_demo_list(demos, num_channels: int) -> list[Tensor]:
                              f"{tuple(demos.shape)}")
         if demos.shape[0] == 0:
             raise ValueError("no demonstrations given")
+        refuse_half(demos.dtype, "the demonstrations")
         if demos.is_floating_point() and demos.shape[2] == num_channels and \
                 demos.shape[1] >= 2 and bool(torch.isfinite(demos).all()):
             return list(demos)        # one check for the whole batch
@@ -52,6 +80,9 @@ def as_demo_list(demos, num_channels: int) -> list[Tensor]:
         raise ValueError("no demonstrations given")
     out = []
     for i, d in enumerate(demos):
+        refuse_half(d.dtype, f"demo {i}")
+        if d.is_complex() or d.dtype == torch.bool:
+            raise ValueError(f"demo {i} has dtype {d.dtype}; demonstrations must be real numbers")
         if not d.is_floating_point():
             d = d.to(torch.float64)
         if d.ndim != 2 or d.shape[1] != num_channels:
@@ -158,15 +189,23 @@ class TacProMPMixture(nn.Module):
         for name, value, low in (("n_components", n_components, 1), ("num_basis", num_basis, 1),
                                  ("num_steps", num_steps, 2), ("n_init", n_init, 1),
                                  ("max_iter", max_iter, 1)):
-            if not isinstance(value, int) or isinstance(value, bool) or value < low:
+            if not _is_int(value) or value < low:
                 raise ValueError(f"{name} must be an int >= {low}, got {value!r}")
+        if not _is_int(seed) or not 0 <= seed < 2 ** 63:
+            raise ValueError(f"seed must be an int in 0 .. 2**63 - 1, got {seed!r}")
         if covariance not in COV_MODELS:
             raise ValueError(f"covariance must be one of {COV_MODELS}, got {covariance!r}")
-        for name, value in (("ridge", ridge), ("reg", reg), ("shrinkage", shrinkage)):
-            if not (isinstance(value, (int, float)) and value >= 0 and math.isfinite(value)):
+        for name, value in (("ridge", ridge), ("reg", reg), ("shrinkage", shrinkage),
+                            ("tol", tol)):
+            if not (_is_real(value) and value >= 0):
                 raise ValueError(f"{name} must be a finite number >= 0, got {value!r}")
         if reg <= 0:
             raise ValueError("reg must be > 0: it keeps the weight covariances well-posed")
+        if basis_width is not None and not (_is_real(basis_width) and basis_width > 0):
+            raise ValueError(f"basis_width must be None or a finite number > 0, got "
+                             f"{basis_width!r}")
+        if isinstance(scale_groups, str) or not isinstance(scale_groups, (list, tuple)):
+            raise ValueError(f"scale_groups must be a list of group names, got {scale_groups!r}")
         self.layout = ChannelLayout(layout, noise)
         self.n_components = n_components
         self.num_basis, self.num_steps, self.basis_width = num_basis, num_steps, basis_width
@@ -175,12 +214,15 @@ class TacProMPMixture(nn.Module):
         if max_rank is not None and (not isinstance(max_rank, int) or max_rank < 1):
             raise ValueError(f"max_rank must be None or an int >= 1, got {max_rank!r}")
         self.max_rank = max_rank
-        if init not in ("both", "weights"):
-            raise ValueError(f"init must be 'both' or 'weights', got {init!r}")
+        if init not in INITS:
+            raise ValueError(f"init must be one of {INITS}, got {init!r}")
         self.init = init
         for g in scale_groups:
             self.layout.channels(g)  # raises on an unknown group
         self.scale_groups = tuple(scale_groups)
+        if orientation is not None and not isinstance(orientation, str):
+            raise ValueError(f"orientation must be 'auto', None or a group name, got "
+                             f"{orientation!r}")
         if orientation == "auto":
             orientation = "arm" if self.layout.sizes.get("arm") == 7 else None
         if orientation is not None:
@@ -224,6 +266,58 @@ class TacProMPMixture(nn.Module):
     def _require_fitted(self):
         if not self.fitted:
             raise RuntimeError(f"{type(self).__name__} is not fitted: call .fit(demos) first")
+
+    def _apply(self, fn, *args, **kwargs):
+        # .half(), .bfloat16(), .to(torch.float16): refused before anything is converted
+        probe = fn(torch.zeros((), dtype=torch.float64))
+        refuse_half(probe.dtype, f"{type(self).__name__} parameters")
+        return super()._apply(fn, *args, **kwargs)
+
+    def validate_state_dict(self, state: Mapping[str, Tensor], where: str = "state dict") -> None:
+        """Check a fitted state (``state_dict()`` of a fitted model of this configuration)
+        before it is loaded: every buffer present, none extra, finite floating tensors of
+        mutually consistent shapes, positive-definite component covariances. Raises a
+        ValueError naming the problem."""
+        if not isinstance(state, Mapping):
+            raise ValueError(f"{where}: expected a mapping of tensors, got {type(state).__name__}")
+        missing = [k for k in _FITTED if k not in state]
+        extra = sorted(set(state) - set(_FITTED))
+        if missing or extra:
+            raise ValueError(f"{where}: " + "; ".join(
+                ([f"missing keys {missing}"] if missing else []) +
+                ([f"unexpected keys {extra}"] if extra else [])))
+        for k in _FITTED:
+            v = state[k]
+            if not isinstance(v, Tensor) or not v.is_floating_point():
+                raise ValueError(f"{where}: {k!r} must be a floating-point tensor, got "
+                                 f"{getattr(v, 'dtype', type(v).__name__)}")
+            if not bool(torch.isfinite(v).all()):
+                raise ValueError(f"{where}: {k!r} holds NaN or inf")
+        d, k_basis, t = self.num_channels, self.num_basis, self.num_steps
+        p = d * k_basis
+        c = state["log_weights"].shape[0] if state["log_weights"].ndim == 1 else -1
+        r = state["factor"].shape[-1] if state["factor"].ndim == 2 else -1
+        want = {"offset": (d,), "scale": (d,), "mean": (c, p), "factor": (p, r),
+                "core": (c, r, r), "sigma2": (), "log_weights": (c,), "prior_var": (c, t, d)}
+        for k, shape in want.items():
+            if tuple(state[k].shape) != shape or c < 1 or r < 1:
+                raise ValueError(f"{where}: {k!r} has shape {tuple(state[k].shape)}, expected "
+                                 f"{shape} for {d} channels, {k_basis} basis functions, "
+                                 f"{t} steps, {c} components and a span of rank {r}")
+        q = state["quat_ref"]
+        if (self._quat and (q.ndim != 2 or q.shape[1] != 4 or q.shape[0] < 1)) or \
+                (not self._quat and q.numel() != 0):
+            raise ValueError(f"{where}: 'quat_ref' has shape {tuple(q.shape)}, expected "
+                             f"{'(M, 4)' if self._quat else '(0,)'}")
+        if type(self) is TacProMPMixture and c != self.n_components:
+            raise ValueError(f"{where}: {c} components in the state, {self.n_components} in the "
+                             f"configuration")
+        if not bool((state["scale"] > 0).all()) or float(state["sigma2"]) <= 0:
+            raise ValueError(f"{where}: 'scale' and 'sigma2' must be positive")
+        _, info = torch.linalg.cholesky_ex(state["core"].to(torch.float64))
+        if bool((info != 0).any()):
+            raise ValueError(f"{where}: 'core' (the component covariances) is not positive "
+                             f"definite")
 
     def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
         # Fitted buffers have data-dependent shapes: take them from the checkpoint.
@@ -476,14 +570,25 @@ class TacProMPMixture(nn.Module):
                                    self.mean[comp])
 
     def condition(self, observations: Mapping[str, Tensor], at: int | Sequence[int] = -1,
-                  mixture: bool = False) -> TrajectoryPosterior:
+                  mixture: bool = False, extrapolation_level: float = 1 - 1e-6
+                  ) -> TrajectoryPosterior:
         """Condition on desired observations, e.g. ``{"tactile": s_star}`` at the last step.
 
         ``observations`` maps group names to raw-unit values of shape (c,) or (B, c) for an int
         ``at``, (len(at), c) or (B, len(at), c) for a list. Conditioning happens on the most
         probable component d* (eq. 10); with ``mixture=True`` every component is conditioned and
         the posterior mixture is returned moment-matched (mean and variance of the mixture).
+
+        Extrapolation: an observation whose squared Mahalanobis distance under d*'s predictive
+        exceeds the ``extrapolation_level`` quantile of the chi-square distribution with m (the
+        number of observed values) degrees of freedom is flagged (``posterior.extrapolating``,
+        ``posterior.mahalanobis``) and an :class:`ExtrapolationWarning` is issued: the
+        posterior then extrapolates the linear-Gaussian model far beyond the demonstrations
+        (e.g. arm poses far away) rather than inferring from them.
         """
+        if not (isinstance(extrapolation_level, float) and 0 < extrapolation_level < 1):
+            raise ValueError(f"extrapolation_level must be a float in (0, 1), got "
+                             f"{extrapolation_level!r}")
         self._require_fitted()
         if not isinstance(observations, Mapping):
             raise TypeError("observations must be a mapping {group: values}")
@@ -501,10 +606,25 @@ class TacProMPMixture(nn.Module):
             var = torch.stack([self._posterior_variance(cm, c) for c in comps.tolist()])[which]
         traj, var = self.to_raw(traj, var)
         shape = lambda x: x.reshape(*batch, *x.shape[1:])  # noqa: E731
+        rows = torch.arange(cm.y.shape[0], device=cm.y.device)
+        maha2 = cm.mahalanobis2[rows, cm.component]
+        limit = cond.chi2_quantile(extrapolation_level, cm.y.shape[-1])
+        extrapolating = maha2 > limit
+        if bool(extrapolating.any()):
+            worst = int(maha2.argmax())
+            warnings.warn(
+                f"{int(extrapolating.sum())} of {len(rows)} targets lie far outside the training "
+                f"data: Mahalanobis distance {float(maha2[worst].sqrt()):.3g} under component "
+                f"{int(cm.component[worst])} (threshold {math.sqrt(limit):.3g}, the "
+                f"{extrapolation_level:g} chi-square quantile for {cm.y.shape[-1]} observed "
+                f"values); the posterior is an extrapolation (see posterior.extrapolating)",
+                ExtrapolationWarning, stacklevel=2)
         return TrajectoryPosterior(shape(traj), shape(var), cm.component.reshape(batch),
                                    shape(cm.probs), shape(cm.log_marginal), shape(w),
                                    partial(self._posterior_weight_covariance, cm, batch),
-                                   partial(self._posterior_sample, cm, batch))
+                                   partial(self._posterior_sample, cm, batch),
+                                   maha2.sqrt().reshape(batch), extrapolating.reshape(batch),
+                                   math.sqrt(limit))
 
     def _posterior_variance(self, cm: cond.MixtureConditioning, c: int) -> Tensor:
         """Per-step variance (T, D) of component c after conditioning: eq. (7) through eq. (3)."""

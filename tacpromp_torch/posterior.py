@@ -19,8 +19,24 @@ class TrajectoryPosterior:
       component_probs   (*b, n_components)  p(d | y*)
       log_marginal      (*b, n_components)  log p(y* | d), eq. (10)
       weights_mean      (*b, P)      posterior mean of the (normalised) weight vector
+      mahalanobis       (*b,)        Mahalanobis distance of the observation under component d*'s
+                                     predictive N(H mu, H Sigma H^T + Sigma_y*) (None: prior)
+      extrapolating     (*b,)        bool: mahalanobis^2 above the chi-square quantile
+                                     ``extrapolation_threshold`` (squared) of the observed
+                                     dimension: the target lies far outside what the training
+                                     demos produced, and the posterior is an extrapolation of the
+                                     linear-Gaussian model, not an inference (a warning is issued)
     ``variance`` is that of the mean trajectory Psi w (the weight uncertainty); add the layout's
     noise for the predictive variance of eq. (3).
+
+    The orientation channels: ``mean`` is the model's (linear) mean quaternion Psi w normalised
+    to unit length; ``variance`` is the variance of the four quaternion components of Psi w
+    *before* that normalisation, in the same (w, x, y, z) coordinates. It is not projected onto
+    the unit sphere: to first order the normalised quaternion q / |q| has covariance
+    J Sigma_q J^T with J = (I - q_hat q_hat^T) / |q|, which removes the radial part of the spread
+    and scales the rest by 1 / |q|^2; near a unit-norm mean (|q| ~ 1, the usual case) the
+    tangential variances are those reported. Read it as an uncertainty scale, not as a
+    distribution on rotations.
     """
 
     mean: Tensor
@@ -31,6 +47,9 @@ class TrajectoryPosterior:
     weights_mean: Tensor
     _weight_covariance: Callable[[], Tensor] | None = None
     _sampler: Callable[[int, torch.Generator | None], Tensor] | None = None
+    mahalanobis: Tensor | None = None
+    extrapolating: Tensor | None = None
+    extrapolation_threshold: float | None = None
 
     @property
     def stddev(self) -> Tensor:

@@ -11,9 +11,25 @@ Covariance models (``cov_model``), each plus ``reg * I`` (diagonal loading):
                   ``covariance_type="full"`` with ``reg_covar=reg``). Singular without ``reg`` when a
                   component holds fewer demos than dimensions, as in the paper's setting.
   - ``"tied"``:   S_pool = sum_d n_d S_d / n, one covariance shared by all components.
-  - ``"shrunk"``: (n_d S_d + kappa S_pool) / (n_d + kappa): the MAP estimate under a
-                  normal-inverse-Wishart prior centred on the pooled covariance, kappa pseudo-demos
-                  strong. Well-posed with 4 demos per component and 1350 dimensions.
+  - ``"shrunk"``: (n_d S_d + kappa S_pool) / (n_d + kappa): linear shrinkage of each
+                  component's covariance towards the pooled within-component covariance S_pool of
+                  the same M-step, kappa / (n_d + kappa) of the way (the regularised
+                  discriminant analysis of Friedman, 1989). Well-posed with 4 demos per
+                  component in a span of 60 dimensions, where S_d alone is singular.
+
+What ``"shrunk"`` is not: it is not a MAP estimate, and its EM is not the EM of any objective.
+Matching (n_d S_d + kappa S_pool) / (n_d + kappa) with an inverse-Wishart prior needs
+nu = kappa - r - 1 < 0 (an improper prior), S_pool is re-estimated from the current
+responsibilities in every M-step (a prior may not depend on them), and the means are not shrunk.
+A proper inverse-Wishart prior (nu > r - 1) would weigh more than 2r pseudo-demos, in the
+r ~ N - 1 dimensional span of N demos more than all demos of a component together, so
+it is not used. Consequences, stated where they matter: the iteration is a fixed-point iteration
+whose mean log-likelihood may decrease (measured on overlapping synthetic data, ``tests/model/
+test_em.py``: in about a quarter of the iterations, by up to 1e-2 nats per demo); it stops by the
+same rules (relative change below ``tol``, or a fixed point); restarts are ranked by the mean
+log-likelihood of the demos under the mixture each one returns, the measure of fit that the
+estimator regularises and that the reported ``log_likelihood_`` is. ``"full"`` (plus ``reg``)
+and ``"tied"`` are maximum-likelihood EM, whose log-likelihood never decreases (tested).
 
 :class:`EMState` is the one EM loop: initialisation (restarts), E-step statistics, M-step,
 re-seeding of empty components, convergence, the choice of the best restart and the closed-form

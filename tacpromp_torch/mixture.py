@@ -163,19 +163,29 @@ class TacProMPMixture(nn.Module):
         ridge: lambda of the regularised least-squares weights (section II-B).
         reg: diagonal loading of every weight covariance (also the variance of weight directions
             no demonstration visits).
-        covariance: ``"shrunk"`` (default), ``"full"`` or ``"tied"``; see ``em.py``.
-        shrinkage: kappa, pseudo-demos of the pooled covariance in ``"shrunk"``.
+        covariance: ``"shrunk"`` (default): each component's covariance shrunk linearly towards
+            the pooled within-component covariance, (n_d S_d + kappa S_pool) / (n_d + kappa)
+            (regularised discriminant analysis; not a MAP estimate: see ``em.py``); ``"full"``:
+            maximum likelihood plus ``reg``; ``"tied"``: one pooled covariance.
+        shrinkage: kappa, the weight (in demos) of the pooled covariance in ``"shrunk"``.
         orientation: group whose last four channels are a unit quaternion (w, x, y, z);
             ``"auto"`` = ``"arm"`` if the layout has a 7-channel arm group; ``None`` for joints.
         scale_groups: groups min-max scaled by eq. (13) (default the tactile group).
         n_init, max_iter, tol: EM restarts (k-means++), iterations, relative tolerance.
-        seed: seeds the initialisation; the same seed gives the same fit.
+        seed: an int in 0 .. 2**63 - 1 seeding the k-means++ restarts; the same seed gives the
+            same fit, on any device and inside any batch (restart j of every fit draws the same
+            uniforms, see ``em.restart_uniforms``).
         max_rank: at most this many directions of the weights' span are modelled (exact when the
             demos span fewer, e.g. any set of <= 257 demos); beyond it the leading directions are
             kept and the rest becomes isotropic variance, as in probabilistic PCA. None: no limit.
         init: EM starting points: ``"both"`` (default) runs ``n_init`` k-means++ starts on the
             weights and ``n_init`` on the demos' final states, and keeps the most likely fit;
             ``"weights"`` only the former (see ``em.restarts``).
+
+    Every hyper-parameter is checked at construction (a ValueError naming it). Demonstrations
+    may be float32 or float64 (the fit is computed in float64 and stored in the demos' dtype);
+    half precision (float16, bfloat16) is refused, for demos and for ``.half()`` /
+    ``.to(torch.float16)`` of a model, since the Cholesky factorisations need at least float32.
     """
 
     def __init__(self, n_components: int = 14, layout: Mapping[str, int] | None = None,

@@ -79,6 +79,7 @@ def test_one_at_a_time_equals_all_at_once(fitted_small, dense_prior, block_basis
     np.testing.assert_allclose(post.weight_covariance().numpy(), cov, atol=1e-8)
 
 
+@pytest.mark.filterwarnings("ignore::tacpromp_torch.ExtrapolationWarning")  # shifts of 3 N
 @settings(max_examples=25, deadline=None)
 @given(step=st.integers(0, 39), shift=st.floats(-3000, 3000), group=st.sampled_from(
     ["tactile", "hand", "arm"]))

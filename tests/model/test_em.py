@@ -84,3 +84,35 @@ def test_em_history_is_that_of_the_chosen_restart_and_ends_at_its_log_likelihood
     assert gmm.history.shape == (gmm.n_iter, 1)
     assert not bool((gmm.history.diff(dim=0) < -1e-9).any())   # EM never lowers it
     assert float(gmm.history[-1, 0]) == pytest.approx(float(gmm.log_likelihood[0]), abs=1e-6)
+
+
+def _overlapping(seed):
+    g = torch.Generator().manual_seed(seed)
+    z = torch.randn(1, 40, 6, generator=g, dtype=torch.float64) * \
+        torch.linspace(0.3, 2, 6, dtype=torch.float64)
+    z[0, :20, 0] += 2.0
+    return z
+
+
+@pytest.mark.parametrize("cov, slack", [("tied", 1e-12), ("full", 1e-5)])
+def test_maximum_likelihood_covariance_models_never_lower_the_log_likelihood(cov, slack):
+    """EM of "tied" (and of "full", up to its diagonal loading reg) increases the likelihood."""
+    from tacpromp_torch.em import EMSettings, EMState
+    for seed in range(5):
+        state = EMState(EMSettings(3, cov, 1e-6, 4.0, 1e-10, 200)).start(
+            _overlapping(seed), None, n_init=3, seed=seed).run()
+        h = state.history[:int(state.n_iter)]
+        d = h.diff(dim=0)
+        assert not bool((d[torch.isfinite(d)] < -slack * (1 + h.abs().max())).any())
+
+
+def test_shrunk_covariance_is_not_an_em_of_the_likelihood():
+    """What the docstring of em.py states: the shrinkage M-step may lower the likelihood."""
+    from tacpromp_torch.em import EMSettings, EMState
+    drops = 0
+    for seed in range(5):
+        state = EMState(EMSettings(3, "shrunk", 1e-6, 4.0, 1e-10, 200)).start(
+            _overlapping(seed), None, n_init=3, seed=seed).run()
+        d = state.history[:int(state.n_iter)].diff(dim=0)
+        drops += int((d[torch.isfinite(d)] < -1e-9).sum())
+    assert drops > 0

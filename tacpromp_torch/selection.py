@@ -59,11 +59,14 @@ def loocv(demos, n_components: Iterable[int], layout: Mapping[str, int] | None =
     - ``"update"``: the full-data fit's sufficient statistics minus the held-out demo's share and
       one M-step (the others' responsibilities are not re-estimated); exact for one component.
 
-    Measured against ``"exact"`` on ``synthetic.multimodal_demos(20, 3, seed)`` (N = 60, K = 50,
-    T = 200, seeds 0-2): the mean RMSE of ``"update"`` is 0-2 % below the exact one for
-    1-3 components and up to 22 % below beyond (n = 4-20), that of ``"warm"`` within 3 %; the
-    issue that introduced ``"exact"`` found 12-14 % at n = 2 on other seeds and a different n
-    chosen by a 2 % rule in 2 of 5 seeds. ``scripts/bench_loocv.py`` re-measures both.
+    Measured against ``"exact"`` with ``scripts/bench_loocv.py --methods exact,update,warm
+    --seeds 0,1,2 --compare`` (``synthetic.multimodal_demos(20, 3, seed)``: N = 60, K = 50,
+    T = 200, n = 1..20): ``"update"`` and ``"warm"`` gave identical RMSEs there (the warm start
+    sits at its fixed point). Equal to exact at n = 1 and n = 3; 21-28 % *below* exact at n = 2
+    (the held-out demo helps place its own mode); between -5 % and +6 % for n = 4..20. The
+    2 %-rule (smallest n within 2 % of the best) picks n = 2 with either approximation and n = 3
+    with ``"exact"`` on all three seeds. Time (1 thread, CPU seconds): exact 14.6-16.7 s,
+    warm 2.5-3.6 s, update 1.3-1.4 s.
     """
     if method not in METHODS:
         raise ValueError(f"method must be one of {METHODS}, got {method!r}")

@@ -20,6 +20,7 @@ import copy
 import os
 import random
 import shutil
+import signal
 import subprocess
 import sys
 import tempfile
@@ -126,6 +127,7 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--tests", default="tests/model")
     args = ap.parse_args()
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))     # clean up the scratch copy
     scratch = Path(tempfile.mkdtemp(prefix="tacpromp-mutants-"))
     try:
         for item in ("tacpromp_torch", "tests", "pyproject.toml"):

@@ -83,3 +83,18 @@ def test_bad_loocv_arguments_are_refused(demos, bad, match):
     args.update(bad)
     with pytest.raises(ValueError, match=match):
         loocv(demos, **args)
+
+
+def test_folds_whose_spans_differ_in_rank_are_exact_too(demos):
+    """With a demo duplicated, the folds leaving out one copy keep a span of lower rank than the
+    others: they run in their own batch and still equal separate fits."""
+    dup = list(demos[:8]) + [demos[3].clone()]
+    res = loocv(dup, [2], **KW)
+    ranks = set()
+    for i in range(len(dup)):
+        rest = [d for j, d in enumerate(dup) if j != i]
+        model = TacProMPMixture(2, **KW).fit(rest)
+        ranks.add(model.factor.shape[1])
+        post = model.condition({"tactile": dup[i][-1, :15]})
+        assert torch.allclose(res.predictions[2][i], post.mean, rtol=0, atol=1e-8)
+    assert len(ranks) == 2

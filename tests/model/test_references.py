@@ -276,3 +276,43 @@ def test_robot_rmse_of_eq_12_by_hand():
     assert float(joints["arm_joints"]) == pytest.approx(ref, rel=1e-9)
     with pytest.raises(ValueError, match="trajectories must both be"):
         robot_rmse(desired[:, :26], real[:, :26])
+
+
+def test_a_channel_that_varies_below_resolution_is_treated_as_constant():
+    """eq. (13) would divide by a span of rounding noise: such a channel keeps scale 1."""
+    from tacpromp_torch.scaling import fit_minmax
+    x = torch.zeros(2, 5, 3, dtype=torch.float64)
+    x[..., 0] = 1000.0
+    x[0, 2, 0] += 1e-7                      # span 1e-7 < 1e-9 * (1 + 1000)
+    x[..., 1] = torch.arange(5, dtype=torch.float64)                    # span 4
+    x[..., 2] = 7.0
+    x[1, 1, 2] += 1e-3                      # span 1e-3 > 1e-9 * 8: scaled
+    offset, scale = fit_minmax(x, [0, 1, 2])
+    assert scale.tolist() == [1.0, 4.0, pytest.approx(1e-3, rel=1e-9)]
+    assert offset.tolist() == [1000.0, 0.0, 7.0]
+
+
+def test_quaternion_conversions_against_scipy():
+    from scipy.spatial.transform import Rotation
+    from tacpromp_torch.orientation import (make_continuous, matrix_to_quaternion,
+                                            matrix_to_rotation_vector, quaternion_to_matrix,
+                                            wxyz_to_xyzw, xyzw_to_wxyz)
+    g = torch.Generator().manual_seed(0)
+    q = torch.randn(50, 4, generator=g, dtype=torch.float64)
+    q = q / q.norm(dim=-1, keepdim=True)
+    ref = Rotation.from_quat(wxyz_to_xyzw(q).numpy())
+    np.testing.assert_allclose(quaternion_to_matrix(q).numpy(), ref.as_matrix(), atol=1e-12)
+    np.testing.assert_allclose(quaternion_to_matrix(q[3].numpy()), ref[3].as_matrix(),
+                               atol=1e-12)
+    back = matrix_to_quaternion(torch.as_tensor(ref.as_matrix()))
+    assert bool((back[:, 0] >= 0).all())
+    np.testing.assert_allclose((back * q).sum(-1).abs().numpy(), np.ones(50), atol=1e-12)
+    np.testing.assert_allclose(np.abs(matrix_to_quaternion(ref[7].as_matrix()) @ q[7].numpy()),
+                               1.0, atol=1e-12)
+    np.testing.assert_allclose(matrix_to_rotation_vector(torch.as_tensor(ref.as_matrix())),
+                               ref.as_rotvec(), atol=1e-9)
+    assert torch.equal(xyzw_to_wxyz(wxyz_to_xyzw(q)), q)
+    # make_continuous with a reference: the whole track takes the reference's hemisphere
+    track = torch.stack([q[0], -q[0], q[0]])[None]
+    out = make_continuous(track, reference=-q[0])
+    assert bool(((out[0] * -q[0]).sum(-1) > 0).all())

@@ -316,3 +316,16 @@ def test_quaternion_conversions_against_scipy():
     track = torch.stack([q[0], -q[0], q[0]])[None]
     out = make_continuous(track, reference=-q[0])
     assert bool(((out[0] * -q[0]).sum(-1) > 0).all())
+
+
+def test_cholesky_of_a_singular_matrix_retries_with_jitter_and_a_bad_one_is_refused():
+    from tacpromp_torch.conditioning import cholesky
+    g = torch.Generator().manual_seed(0)
+    a = torch.randn(6, 3, generator=g, dtype=torch.float64)
+    m = a @ a.T                                              # rank 3 of 6: needs jitter
+    assert int(torch.linalg.cholesky_ex(m).info) != 0       # plain Cholesky fails
+    chol = cholesky(m)
+    assert bool(torch.isfinite(chol).all())
+    assert torch.allclose(chol @ chol.T, m, atol=1e-6 * float(m.diagonal().mean()))
+    with pytest.raises(ValueError, match="not positive definite"):
+        cholesky(-torch.eye(3, dtype=torch.float64), "test matrix")

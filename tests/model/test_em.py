@@ -116,3 +116,52 @@ def test_shrunk_covariance_is_not_an_em_of_the_likelihood():
         d = state.history[:int(state.n_iter)].diff(dim=0)
         drops += int((d[torch.isfinite(d)] < -1e-9).sum())
     assert drops > 0
+
+
+@pytest.mark.parametrize("cov", ["full", "tied", "shrunk"])
+def test_diagonal_m_step_is_the_diagonal_of_the_m_step(cov):
+    """What the fixed-point stop compares must be what the M-step would return."""
+    from tacpromp_torch.em import EMSettings, diagonal_m_step, sufficient_stats
+    z = _overlapping(1)
+    g = torch.Generator().manual_seed(1)
+    resp = torch.softmax(torch.randn(1, 40, 3, generator=g, dtype=torch.float64), -1)
+    nk, sz, szz = sufficient_stats(z, resp)
+    n = torch.full((1,), 40.0, dtype=torch.float64)
+    settings = EMSettings(3, cov)
+    full = settings.m_step(nk, sz, szz, n)
+    lw, mu, var = diagonal_m_step(nk, sz, torch.einsum("bnd,bnr->bdr", resp, z * z), n, settings)
+    assert torch.allclose(lw, full.log_weights, atol=1e-12)
+    assert torch.allclose(mu, full.means, atol=1e-12)
+    assert torch.allclose(var, full.covs.diagonal(dim1=-2, dim2=-1), atol=1e-12)
+
+
+def test_inverse_cdf_draws_by_weight_and_never_a_zero_weight():
+    from tacpromp_torch.em import inverse_cdf
+    w = torch.tensor([[0.0, 1.0, 0.0, 3.0], [0.0, 0.0, 0.0, 2.0]], dtype=torch.float64)
+    for u, want in ((0.0, [1, 3]), (0.2, [1, 3]), (0.26, [3, 3]), (0.999999, [3, 3])):
+        assert inverse_cdf(w, torch.full((2,), u, dtype=torch.float64)).tolist() == want
+
+
+def test_kmeans_plusplus_seeds_one_centre_in_each_far_cluster():
+    from tacpromp_torch.em import kmeans_plusplus
+    g = torch.Generator().manual_seed(0)
+    centres = torch.tensor([[0.0, 0.0], [100.0, 0.0], [0.0, 100.0]], dtype=torch.float64)
+    z = (centres.repeat_interleave(10, 0) +
+         torch.randn(30, 2, generator=g, dtype=torch.float64))[None].repeat(20, 1, 1)
+    u = torch.rand(20, 3, generator=g, dtype=torch.float64)
+    seeds = kmeans_plusplus(z, torch.ones(20, 30, dtype=torch.float64), 3, u)   # (20, 3, 2)
+    cluster = torch.cdist(seeds, centres[None].expand(20, -1, -1)).argmin(-1)
+    assert all(len(set(c.tolist())) == 3 for c in cluster)
+
+
+def test_a_masked_fit_equals_the_fit_of_the_unmasked_demos():
+    from tacpromp_torch.em import fit_gmm
+    z = _overlapping(2)
+    keep = torch.arange(40) % 4 != 0
+    init = torch.nn.functional.one_hot(torch.arange(40) % 3, 3).to(torch.float64)
+    a = fit_gmm(z, keep[None], 3, init_resp=init[None], max_iter=20)
+    b = fit_gmm(z[:, keep], None, 3, init_resp=init[None, keep], max_iter=20)
+    assert torch.allclose(a.means, b.means, atol=1e-10)
+    assert torch.allclose(a.covs, b.covs, atol=1e-10)
+    assert float(a.log_likelihood[0]) == pytest.approx(float(b.log_likelihood[0]), abs=1e-10)
+    assert torch.allclose(a.history, b.history, atol=1e-10, equal_nan=True)

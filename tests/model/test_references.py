@@ -329,3 +329,14 @@ def test_cholesky_of_a_singular_matrix_retries_with_jitter_and_a_bad_one_is_refu
     assert torch.allclose(chol @ chol.T, m, atol=1e-6 * float(m.diagonal().mean()))
     with pytest.raises(ValueError, match="not positive definite"):
         cholesky(-torch.eye(3, dtype=torch.float64), "test matrix")
+
+
+def test_atre_and_rmse_of_a_batch_are_per_item():
+    g = torch.Generator().manual_seed(0)
+    desired = torch.randn(2, 3, 4, generator=g, dtype=torch.float64)
+    real = torch.randn(2, 3, 4, generator=g, dtype=torch.float64)
+    for i in range(2):
+        assert float(atre(desired, real)[i]) == pytest.approx(float(atre(desired[i], real[i])))
+        assert float(rmse(desired, real)[i]) == pytest.approx(float(rmse(desired[i], real[i])))
+    assert float(atre(desired, real)[1]) == pytest.approx(
+        float(sum((desired[1, t] - real[1, t]).norm() for t in range(3))))

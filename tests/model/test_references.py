@@ -290,6 +290,12 @@ def test_a_channel_that_varies_below_resolution_is_treated_as_constant():
     offset, scale = fit_minmax(x, [0, 1, 2])
     assert scale.tolist() == [1.0, 4.0, pytest.approx(1e-3, rel=1e-9)]
     assert offset.tolist() == [1000.0, 0.0, 7.0]
+    # just above the threshold 1e-9 * (1 + max) = 1.001e-6: scaled
+    y = torch.full((1, 4, 1), 1000.0, dtype=torch.float64)
+    y[0, 1, 0] += 1.0015e-6
+    assert float(fit_minmax(y, [0])[1][0]) == pytest.approx(1.0015e-6, rel=1e-6)
+    y[0, 1, 0] = 1000.0 + 1.0005e-6                       # just below: constant
+    assert float(fit_minmax(y, [0])[1][0]) == 1.0
 
 
 def test_quaternion_conversions_against_scipy():
@@ -340,3 +346,33 @@ def test_atre_and_rmse_of_a_batch_are_per_item():
         assert float(rmse(desired, real)[i]) == pytest.approx(float(rmse(desired[i], real[i])))
     assert float(atre(desired, real)[1]) == pytest.approx(
         float(sum((desired[1, t] - real[1, t]).norm() for t in range(3))))
+
+
+def test_rotation_helpers_against_scipy():
+    from scipy.spatial.transform import Rotation, Slerp
+    from tacpromp_torch.orientation import (axis_angle_to_matrix, axis_angle_to_quaternion,
+                                            matrix_to_quaternion, matrix_to_rpy, slerp)
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        axis, angle = rng.normal(size=3), float(rng.uniform(0.05, 3.1))
+        rotvec = axis / np.linalg.norm(axis) * angle
+        ref = Rotation.from_rotvec(rotvec)
+        np.testing.assert_allclose(axis_angle_to_matrix(axis, angle), ref.as_matrix(), atol=1e-12)
+        q = axis_angle_to_quaternion(axis, angle)
+        np.testing.assert_allclose(abs(q @ np.roll(ref.as_quat(), 1)), 1.0, atol=1e-12)
+        np.testing.assert_allclose(matrix_to_rpy(ref.as_matrix()), ref.as_euler("xyz"),
+                                   atol=1e-9)
+        # every branch of the numpy matrix -> quaternion (trace and the three diagonals)
+        m = matrix_to_quaternion(ref.as_matrix())
+        np.testing.assert_allclose(abs(m @ np.roll(ref.as_quat(), 1)), 1.0, atol=1e-12)
+        assert m[0] >= 0
+        other = Rotation.from_rotvec(rng.normal(size=3))
+        q0, q1 = np.roll(ref.as_quat(), 1), np.roll(other.as_quat(), 1)
+        for s in (0.0, 0.3, 1.0):
+            got = slerp(q0, q1, s)
+            want = np.roll(Slerp([0, 1], Rotation.concatenate([ref, other]))([s]).as_quat()[0], 1)
+            np.testing.assert_allclose(abs(got @ want), 1.0, atol=1e-9)
+    for k in range(3):                                     # 180 deg about each axis
+        axis = np.eye(3)[k]
+        m = matrix_to_quaternion(axis_angle_to_matrix(axis, math.pi))
+        np.testing.assert_allclose(np.abs(m), np.r_[0.0, axis], atol=1e-12)

@@ -100,7 +100,7 @@ def test_half_precision_model_is_refused_and_left_intact(fitted, demos, convert)
 
 # ---------------------------------------------------------------- checkpoints
 def _tampered(tmp_path, fitted, change):
-    good = save_model(tmp_path / "good.pt", fitted)
+    good = save_model(fitted, tmp_path / "good.pt")
     payload = torch.load(good, weights_only=True)
     change(payload)
     bad = tmp_path / "bad.pt"
@@ -137,7 +137,7 @@ def test_bad_checkpoints_are_refused_at_load_naming_the_problem(tmp_path, fitted
 
 def test_checkpoint_of_a_single_primitive_round_trips(tmp_path, demos):
     model = TacProMP(**SMALL).fit(demos)
-    back = load_model(save_model(tmp_path / "one.pt", model))
+    back = load_model(save_model(model, tmp_path / "one.pt"))
     assert type(back) is TacProMP
     s = demos[2][-1, :15]
     assert torch.equal(back.condition({"tactile": s}).mean, model.condition({"tactile": s}).mean)

@@ -176,7 +176,7 @@ def test_posterior_samples_have_the_posterior_mean_and_variance(fitted_small):
 def test_checkpoint_round_trip_equals_the_trained_model(tmp_path, multimodal):
     train = multimodal[0][::3]
     trained = TacProMPMixture(3, num_basis=10, num_steps=40).fit(train)
-    loaded = load_model(save_model(tmp_path / "m.pt", trained))
+    loaded = load_model(save_model(trained, tmp_path / "m.pt"))
     for name, value in trained.state_dict().items():
         assert torch.equal(loaded.state_dict()[name], value), name
     assert loaded.config() == trained.config() and loaded.history_ == trained.history_

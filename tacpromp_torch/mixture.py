@@ -186,6 +186,15 @@ class TacProMPMixture(nn.Module):
     may be float32 or float64 (the fit is computed in float64 and stored in the demos' dtype);
     half precision (float16, bfloat16) is refused, for demos and for ``.half()`` /
     ``.to(torch.float16)`` of a model, since the Cholesky factorisations need at least float32.
+
+    Example::
+
+        layout = {"tactile": 15, "hand": 5, "arm": 7}          # channel order in the data
+        noise = {"tactile": 1e-2, "hand": 1e-3, "arm": 1e-4}   # Sigma_y* per group (Table III)
+        model = TacProMPMixture(n_components=3, layout=layout, noise=noise, seed=0)
+        model.fit(demos)                        # (N, T, 27) raw units: mN, rad, m + wxyz
+        post = model.condition({"tactile": s_star}, at=-1)     # s_star (15,) mN
+        post.mean, post.variance, post.component                # (T, 27), (T, 27), ()
     """
 
     def __init__(self, n_components: int = 14, layout: Mapping[str, int] | None = None,
@@ -355,8 +364,9 @@ class TacProMPMixture(nn.Module):
             err = (q.norm(dim=-1) - 1).abs().mean()
             if float(err) > 0.05:
                 raise ValueError(f"channels {self._quat} of group {self.orientation!r} are not "
-                                 f"unit quaternions (mean | |q| - 1 | = {float(err):.3f}); pass "
-                                 f"orientation=None if that group holds joint angles")
+                                 f"unit quaternions (mean | |q| - 1 | = {float(err):.3f}); if "
+                                 f"that group holds joint angles, pass orientation=None "
+                                 f"(train.py: data.arm=joints)")
             ref = None if fit or self.quat_ref.numel() == 0 else self.quat_ref.to(q)
             q, finals = make_sign_consistent(q, ref)
             traj = traj.clone()
@@ -381,6 +391,13 @@ class TacProMPMixture(nn.Module):
         ``callback(iteration, log_likelihood)`` is called after every EM iteration with the
         highest mean per-demo log-likelihood over the restarts. The model's device and dtype
         become those of the demonstrations.
+
+        Example::
+
+            from tacpromp_torch.synthetic import multimodal_demos
+            demos, labels, _ = multimodal_demos(n_per_mode=10, n_modes=3)
+            model = TacProMPMixture(3, seed=0).fit(demos)
+            model.n_iter_, model.log_likelihood_, model.history_   # EM iterations, per-demo ll
         """
         data = self.prepare_fit(demos)
         const = data.span.const
@@ -595,6 +612,13 @@ class TacProMPMixture(nn.Module):
         ``posterior.mahalanobis``) and an :class:`ExtrapolationWarning` is issued: the
         posterior then extrapolates the linear-Gaussian model far beyond the demonstrations
         (e.g. arm poses far away) rather than inferring from them.
+
+        Example::
+
+            post = model.condition({"tactile": s_star}, at=-1)          # s_star (15,) or (B, 15)
+            post = model.condition({"tactile": S, "hand": H}, at=[150, 199])  # S (2, 15), H (2, 5)
+            post.mean[..., model.layout.slices["arm"]]     # the inferred arm trajectory (T, 7)
+            post.component_probs, post.extrapolating       # p(d | y*) (eq. 10); far from the demos?
         """
         if not (isinstance(extrapolation_level, float) and 0 < extrapolation_level < 1):
             raise ValueError(f"extrapolation_level must be a float in (0, 1), got "

@@ -345,8 +345,9 @@ class TacProMPMixture(nn.Module):
             if key in state_dict:
                 ref = getattr(self, name)
                 setattr(self, name, torch.empty_like(state_dict[key], device=ref.device))
-        if prefix + "log_weights" in state_dict:
-            self.n_components = state_dict[prefix + "log_weights"].shape[0]
+        weights = state_dict.get(prefix + "log_weights")
+        if weights is not None and weights.numel() > 0:   # an unfitted state keeps its config
+            self.n_components = weights.shape[0]
         super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
 
     # ------------------------------------------------------------------ preprocessing

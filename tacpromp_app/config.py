@@ -9,7 +9,9 @@ objects keep their own checks: ``scene`` is checked by :meth:`sim.config.SceneCo
 """
 from __future__ import annotations
 
+import inspect
 import json
+import re
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -48,7 +50,7 @@ class LOOCVConfig:
     enabled: bool = True
     max_components: int = 20
     tolerance: float = 0.02
-    method: str = "update"
+    method: str = "exact"
 
 
 @dataclass
@@ -101,6 +103,11 @@ def validate(cfg: DictConfig, schema: type = TrainConfig) -> DictConfig:
         OmegaConf.to_container(typed, resolve=True, throw_on_missing=True)
     except OmegaConfBaseException as e:
         raise ConfigError(f"{e.full_key}: {str(e).splitlines()[0]}") from None
+    for key, value in (("threads", typed.threads), ("data.workers", typed.data.workers),
+                       ("data.batch_size", typed.data.batch_size),
+                       ("data.demos_per_interaction", typed.data.demos_per_interaction)):
+        if value < 1:
+            raise ConfigError(f"{key} must be an int >= 1, got {value}")
     if typed.data.arm not in ARM_KINDS:
         raise ConfigError(f"data.arm must be 'pose' or 'joints', got {typed.data.arm!r}")
     if typed.eval.loocv.max_components < 1:
@@ -116,6 +123,12 @@ def validate(cfg: DictConfig, schema: type = TrainConfig) -> DictConfig:
     typed.eval.execute = execution(typed, scene)
     n = typed.model.n_components
     build_model(typed, 1 if n == "auto" else n)     # the model checks its own arguments
+    for key, callback in typed.callbacks.items():   # so do the callbacks
+        try:
+            hydra.utils.instantiate(callback)
+        except InstantiationException as e:
+            cause = e.__cause__ if e.__cause__ is not None else e
+            raise ConfigError(f"callbacks.{key}: {str(cause).splitlines()[0]}") from None
     return typed
 
 
@@ -181,8 +194,14 @@ def build_model(cfg: DictConfig, n_components) -> TacProMPMixture:
         return hydra.utils.instantiate({"_target_": cfg.model._target_, **model_kwargs(cfg)},
                                        n_components=n_components, _convert_="all")
     except InstantiationException as e:
+        unknown = re.search(r"unexpected keyword argument '(\w+)'", str(e))
+        if unknown:
+            known = sorted(set(inspect.signature(hydra.utils.get_class(cfg.model._target_))
+                               .parameters) - {"kwargs", "n_components"})
+            raise ConfigError(f"model.{unknown.group(1)}: not a key of the model (its keys: "
+                              f"{', '.join(known)})") from None
         cause = e.__cause__ if isinstance(e.__cause__, ValueError) else e
-        msg = str(cause)
+        msg = str(cause).splitlines()[0]
         raise ConfigError(f"model.{msg}" if msg.split()[0] in cfg.model else f"model: {msg}") \
             from None
 
@@ -194,3 +213,40 @@ def run_directory(cfg: DictConfig) -> Path:
     if HydraConfig.initialized():
         return Path(HydraConfig.get().runtime.output_dir)
     return Path("outputs") / time.strftime("%Y-%m-%d/%H-%M-%S")
+
+
+# What a fitted model depends on: resuming a run with another value of any of these would mix
+# two experiments (the data keys make the demonstrations, eval.loocv chooses n_components).
+CHECKPOINT_KEYS = ("seed", "scene", "model", "data.path", "data.arm", "data.demos_per_interaction",
+                   "data.sensor_noise", "data.batch_size", "eval.loocv", "trainer")
+NOT_CHECKPOINT_KEYS = ("trainer.enable_progress_bar",)
+
+
+def _flatten(value, prefix: str, out: dict) -> dict:
+    if isinstance(value, dict):
+        for k, v in value.items():
+            _flatten(v, f"{prefix}.{k}" if prefix else str(k), out)
+    else:
+        out[prefix] = value
+    return out
+
+
+def checkpoint_config(cfg) -> dict:
+    """The resolved values a fitted model depends on (:data:`CHECKPOINT_KEYS`), as a flat
+    ``{"model.num_basis": 50, ...}`` dict of plain values; ``cfg`` a DictConfig or plain dict."""
+    plain = OmegaConf.to_container(cfg, resolve=True) if isinstance(cfg, DictConfig) else cfg
+    flat = _flatten(plain, "", {})
+    return {k: v for k, v in flat.items()
+            if any(k == key or k.startswith(key + ".") for key in CHECKPOINT_KEYS)
+            and k not in NOT_CHECKPOINT_KEYS}
+
+
+def config_differences(old: dict, new: dict) -> list[str]:
+    """``key (old -> new)`` for every key whose value differs between two
+    :func:`checkpoint_config` dicts (a key only in one: ``unset``)."""
+    out = []
+    for key in sorted(set(old) | set(new)):
+        a, b = old.get(key, "unset"), new.get(key, "unset")
+        if a != b:
+            out.append(f"{key} ({a!r} -> {b!r})")
+    return out

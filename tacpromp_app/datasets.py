@@ -75,6 +75,31 @@ def sources(arm: str, hand: str = "hand") -> dict[str, str]:
     return {"arm": "arm_pose" if arm == "pose" else "arm_joints", "hand": hand}
 
 
+def read_demos(path: str | Path, layout, arm: str, hand: str = "hand"
+               ) -> tuple[DemoDataset, list]:
+    """(dataset, trajectories in ``layout`` order) of the dataset directory ``path``. Whatever
+    is wrong with its files (malformed meta.json, arrays of the wrong kind or shape) raises one
+    ValueError naming the dataset; a missing directory raises FileNotFoundError."""
+    try:
+        ds = load_dataset(path)
+        return ds, ds.trajectories(dict(layout), sources(arm, hand))
+    except (FileNotFoundError, ValueError) as e:
+        raise type(e)(f"{e}" if str(path) in str(e) else f"dataset {path}: {e}") from None
+    except (OSError, TypeError, AttributeError, KeyError, IndexError, EOFError) as e:
+        raise ValueError(f"dataset {path} cannot be read: {type(e).__name__}: {e}") from None
+
+
+def check_user_datasets(cfg: DictConfig) -> None:
+    """A user's ``data.path`` / ``data.test_path`` exist as dataset directories (checked before
+    any work, so a typo fails in a second, not after the LOOCV and the fits)."""
+    for key in ("path", "test_path"):
+        path = cfg.data[key]
+        if path and not (Path(path) / "meta.json").is_file():
+            what = "no dataset directory" if not Path(path).is_dir() else \
+                "not a tacpromp dataset (no meta.json)"
+            raise FileNotFoundError(f"data.{key}={path}: {what} at {path}")
+
+
 def load_demos(cfg: DictConfig, split: str, layout, log=print
                ) -> tuple[DemoDataset, list, Path] | tuple[None, None, None]:
     """(dataset, trajectories in ``layout`` order, path) of ``split``; Nones where there is no
@@ -82,5 +107,4 @@ def load_demos(cfg: DictConfig, split: str, layout, log=print
     path = dataset_path(cfg, split, log)
     if path is None:
         return None, None, None
-    ds = load_dataset(path)
-    return ds, ds.trajectories(dict(layout), sources(cfg.data.arm)), path
+    return (*read_demos(path, layout, cfg.data.arm), path)

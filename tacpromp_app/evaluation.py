@@ -5,12 +5,14 @@ eq. (11), interaction recognition and failures.
 """
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 import torch
 from omegaconf import DictConfig
 
 from sim.kinematics import forward_kinematics
-from tacpromp_torch import TacProMPMixture
+from tacpromp_torch import ExtrapolationWarning, TacProMPMixture
 from tacpromp_torch.metrics import atre, robot_rmse
 
 from .config import scene_config
@@ -18,7 +20,7 @@ from .console import Console
 from .datasets import sources
 
 MEASURES = ("arm_position_cm", "arm_orientation", "arm_orientation_geodesic_rad", "hand_rad",
-            "tactile_N", "arm_position_cm_traj", "arm_orientation_traj",
+            "tactile_N", "tactile_sq_N2", "arm_position_cm_traj", "arm_orientation_traj",
             "arm_orientation_geodesic_rad_traj", "hand_rad_traj")
 JOINT_MEASURES = ("arm_joints_rad", "arm_joints_rad_traj")     # data.arm=joints
 # robot_rmse's keys -> (results key, factor to its unit)
@@ -54,19 +56,35 @@ def robot_errors(arm_kind: str, want: torch.Tensor, got: torch.Tensor, layout) -
 def score_execution(arm_kind: str, want: torch.Tensor, s_star: torch.Tensor, res, layout) -> dict:
     """Errors of an executed motion against the demo it should reproduce: eq. (12) on the robot
     (arm pose from pytorch-kinematics FK of the executed joints), eq. (11) on the final tactile
-    state [N], and the failure, if any (unreachable pose, object not held)."""
+    state (``tactile_N``: the norm in N; ``tactile_sq_N2``: squared as eq. (11) prints it, N^2),
+    and the failure, if any (unreachable pose, object not held).
+
+    A motion refused before its first step (its grasp end unreachable from the start) is scored
+    by what the robot did: it stood at its home posture (``sim.robot.ARM_HOME``, hand open)
+    for the whole trajectory and touched nothing (tactile response 0); ``executed_steps`` is 0.
+    So every execution has every measure, and a failure cannot drop out of a mean.
+    """
     failure = res.failure or (None if res.grasped else "object not grasped")
-    if len(res.arm_joints) == 0:              # unreachable from the first step
-        return {"failure": failure}
     hand, arm = layout.slices["hand"], layout.slices["arm"]
-    q = torch.as_tensor(res.arm_joints, dtype=torch.float64)
+    steps = len(res.arm_joints)
+    if steps == 0:                            # refused before the first step: never moved
+        from sim.robot import ARM_HOME
+        q = torch.as_tensor(ARM_HOME, dtype=torch.float64).expand(len(want), -1)
+        hand_got = torch.zeros(len(want), hand.stop - hand.start, dtype=torch.float64)
+        s_real = torch.zeros_like(s_star, dtype=torch.float64, device="cpu")
+    else:
+        q = torch.as_tensor(res.arm_joints, dtype=torch.float64)
+        hand_got = torch.as_tensor(res.hand, dtype=torch.float64)
+        s_real = torch.as_tensor(res.tactile[-1], dtype=torch.float64)
     executed = torch.zeros_like(want)
     executed[:, arm] = forward_kinematics(q) if arm_kind == "pose" else q
-    executed[:, hand] = torch.as_tensor(res.hand, dtype=torch.float64)
+    executed[:, hand] = hand_got
     out = robot_errors(arm_kind, want, executed, layout)
-    s_real = torch.as_tensor(res.tactile[-1], dtype=torch.float64)
-    out["tactile_N"] = float(atre(s_star.double().cpu() / 1000, s_real / 1000))
+    desired = s_star.double().cpu() / 1000                         # mN -> N
+    out["tactile_N"] = float(atre(desired, s_real / 1000))
+    out["tactile_sq_N2"] = float(atre(desired, s_real / 1000, squared=True))
     out["failure"] = failure
+    out["executed_steps"] = steps
     # where a failure began: objects moved (first step), path stretches bridged, worst IK miss
     out["object_moved"] = res.extra.get("object_moved", {})
     out["bridged"] = [list(r) for r in res.extra.get("bridged", [])]
@@ -74,6 +92,15 @@ def score_execution(arm_kind: str, want: torch.Tensor, s_star: torch.Tensor, res
         finite = res.extra["ik_error"][np.isfinite(res.extra["ik_error"]).all(axis=1)]
         out["ik_miss_max"] = finite.max(axis=0).tolist() if len(finite) else None
     return out
+
+
+def condition_final(model: TacProMPMixture, s_star: torch.Tensor):
+    """The posterior given the final tactile state ``s_star`` (eq. 10 picks the component).
+    A target far outside the training data is flagged on the posterior (``extrapolating``,
+    ``mahalanobis``) and reported by the caller, not as a Python warning."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", ExtrapolationWarning)
+        return model.condition({"tactile": s_star}, at=-1)
 
 
 def robot_truth(model: TacProMPMixture, ds, arm_kind: str) -> torch.Tensor:
@@ -113,13 +140,15 @@ def evaluate(cfg: DictConfig, models: dict, train_demos, train_labels, test_ds, 
         rows, failures, recognised = [], [], []
         for i, demo in enumerate(test_demos):
             s_star = demo[-1, tac].to(model.mean)
-            post = model.condition({"tactile": s_star}, at=-1)
+            post = condition_final(model, s_star)
             label = int(test_ds.demos[i].label)
             interaction = mapping.get(int(post.component), -1) if name == "tacpromp" else None
             if interaction is not None and label >= 0:
                 recognised.append(interaction == label)
             row = {"demo": i, "label": label, "model": name,
-                   "component": int(post.component), "interaction": interaction}
+                   "component": int(post.component), "interaction": interaction,
+                   "mahalanobis": float(post.mahalanobis),
+                   "extrapolating": bool(post.extrapolating)}
             if scene is None:  # score the prediction itself against the test demo
                 row.update(robot_errors(cfg.data.arm, truth[i],
                                         post.mean.detach().double().cpu(), layout))
@@ -149,6 +178,8 @@ def evaluate(cfg: DictConfig, models: dict, train_demos, train_labels, test_ds, 
         entry["all"] = {m: summarise([r[m] for r in rows + failures if m in r])
                         for m in measures}
         entry.update(failures=len(failures), n_test=len(test_demos),
+                     extrapolating=sum(r["extrapolating"] for r in rows + failures),
+                     not_moved=sum(r.get("executed_steps") == 0 for r in failures),
                      recognition_rate=(sum(recognised) / len(recognised)) if recognised else None)
         table[name] = entry
     bar.close()

@@ -16,14 +16,14 @@ import numpy as np
 import torch
 from omegaconf import DictConfig
 
-from tacpromp_torch import load_dataset
-from tacpromp_torch.checkpoint import atomic_write, load_checkpoint
+from tacpromp_torch.checkpoint import atomic_write
 
 from .config import ConfigError, InferConfig, recorded_in, scene_config, validate
 from .console import Console
-from .datasets import dataset_path, sources
-from .evaluation import robot_truth, score_execution
+from .datasets import check_user_datasets, dataset_path, read_demos
+from .evaluation import condition_final, robot_truth, score_execution
 from .report import MEASURE_NAMES
+from .train import read_checkpoint
 
 
 def infer_directory(cfg: DictConfig) -> Path:
@@ -46,9 +46,14 @@ def infer(cfg: DictConfig) -> dict:
     "pictures"?, "output": path}; prints a table of the results and the files written."""
     cfg = validate(cfg, InferConfig)
     torch.set_num_threads(cfg.threads)
-    model, extra = load_checkpoint(cfg.checkpoint)
+    check_user_datasets(cfg)       # every input read before anything is written
+    model, extra = read_checkpoint(Path(cfg.checkpoint))
     arm_kind = extra.get("arm", cfg.data.arm)
     source = target_dataset(cfg)
+    ds, demos = read_demos(source, model.layout.sizes, arm_kind)
+    i = cfg.target.index
+    if not 0 <= i < len(demos):
+        raise ConfigError(f"target.index={i} is out of range: {source} has {len(demos)} demos")
     if cfg.execute or cfg.render:
         scene = scene_config(cfg)
         simulated = not (cfg.target.dataset or cfg.data.path or cfg.data.test_path)
@@ -60,26 +65,31 @@ def infer(cfg: DictConfig) -> dict:
     run_dir = infer_directory(cfg)
     run_dir.mkdir(parents=True, exist_ok=True)
     with Console(run_dir / "infer.log", cfg.verbose, cfg.progress_bar) as con:
-        return _infer(cfg, model, arm_kind, source, run_dir, con)
+        return _infer(cfg, model, arm_kind, source, ds, demos, run_dir, con)
 
 
-def _infer(cfg, model, arm_kind: str, source: Path, run_dir: Path, con: Console) -> dict:
-    ds = load_dataset(source)
-    demos = ds.trajectories(dict(model.layout.sizes), sources(arm_kind))
+def _infer(cfg, model, arm_kind: str, source: Path, ds, demos, run_dir: Path,
+           con: Console) -> dict:
     i = cfg.target.index
-    if not 0 <= i < len(demos):
-        raise ValueError(f"target.index={i} is out of range: the dataset has {len(demos)} demos")
     tac, hand, arm = (model.layout.slices[g] for g in ("tactile", "hand", "arm"))
     s_star = demos[i][-1, tac].to(model.mean)
-    post = model.condition({"tactile": s_star}, at=-1)
+    post = condition_final(model, s_star)
     out = {"mean": post.mean.detach().cpu().numpy(), "variance": post.variance.cpu().numpy(),
-           "component": int(post.component),
+           "component": int(post.component), "mahalanobis": float(post.mahalanobis),
+           "extrapolating": bool(post.extrapolating),
            "component_probs": post.component_probs.cpu().numpy(),
            "desired_tactile_mN": s_star.cpu().numpy()}
     con.line(f"checkpoint {cfg.checkpoint}; desired tactile response: the final state of demo "
              f"{i} of {len(demos)} in {source}")
+    if out["extrapolating"]:
+        con.line(f"warning: the desired tactile response lies far outside the training data "
+                 f"(Mahalanobis distance {out['mahalanobis']:.3g} under component "
+                 f"{out['component']}, threshold {post.extrapolation_threshold:.3g}): the "
+                 f"motion is an extrapolation of the model, not an inference")
     rows = [("most probable component (eq. 10)", str(out["component"]), ""),
-            ("its probability p(d | s*)", f"{float(post.component_probs.max()):.3f}", "")]
+            ("its probability p(d | s*)", f"{float(post.component_probs.max()):.3f}", ""),
+            ("Mahalanobis distance of s* (threshold)",
+             f"{out['mahalanobis']:.3g} ({post.extrapolation_threshold:.3g})", "")]
     if cfg.execute or cfg.render:
         from sim.executor import execute   # PyBullet is loaded only when something is executed
         scene = scene_config(cfg)
@@ -110,9 +120,9 @@ def _infer(cfg, model, arm_kind: str, source: Path, run_dir: Path, con: Console)
     atomic_write(path, lambda tmp: np.savez(open(tmp, "wb"), **arrays))
     out["output"] = str(path)
     con.line()
-    con.line(f"{'measure':<40s}{'value':>10s}  unit")
+    con.line(f"{'measure':<44s}{'value':>10s}  unit")
     for what, value, unit in rows:
-        con.line(f"{what:<40s}{value:>10s}  {unit}".rstrip())
+        con.line(f"{what:<44s}{value:>10s}  {unit}".rstrip())
     con.line()
     con.line(f"wrote: {path} (posterior mean and variance of every channel)")
     for picture in out.get("pictures", []):

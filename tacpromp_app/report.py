@@ -15,12 +15,19 @@ from .evaluation import MEASURES
 # results key -> (what it measures, unit)
 MEASURE_NAMES = {
     "arm_position_cm": ("arm position Delta_a^p, eq. (12)", "cm"),
-    "arm_orientation": ("arm orientation Delta_a^o (quaternion)", "-"),
+    "arm_orientation": ("arm orientation Delta_a^o, min over q, -q", "-"),
     "arm_orientation_geodesic_rad": ("arm orientation, rotation angle", "rad"),
     "arm_joints_rad": ("arm joints", "rad"),
     "hand_rad": ("hand Delta_h", "rad"),
-    "tactile_N": ("ATRE Delta_s, eq. (11)", "N"),
+    "tactile_N": ("ATRE Delta_s, eq. (11), norm", "N"),
+    "tactile_sq_N2": ("ATRE Delta_s, eq. (11) as printed, squared", "N^2"),
 }
+# what the table's rows mean beyond their labels (results.md)
+MEASURE_NOTES = (
+    "Delta_a^o is the smaller of ||q* - q|| and ||q* + q|| (q and -q are the same rotation); "
+    "'rotation angle' is the geodesic angle between the two orientations. ATRE, eq. (11), "
+    "squares the norm of the tactile difference: 'as printed, squared' is that [N^2]; 'norm' "
+    "is the norm itself [N], the unit of the paper's Tables I-II.")
 MODELS = (("promp", "ProMPs"), ("tacpromp", "TacProMPs"))
 
 
@@ -38,6 +45,11 @@ def recognition(results: dict) -> str | None:
     if not rows:
         return None
     return f"{sum(r['interaction'] == r['label'] for r in rows)}/{len(rows)}"
+
+
+def extrapolated(entry: dict) -> str:
+    """'k/n': test targets of a model's table ``entry`` flagged as outside its training data."""
+    return f"{entry.get('extrapolating', 0)}/{entry['n_test']}"
 
 
 def _fmt(v) -> str:
@@ -68,9 +80,10 @@ def results_markdown(results: dict) -> str:
                   "`data.test_path=DIR` to score the predicted trajectories against them.", ""]
     else:
         lines += [f"Robot trajectories {results['scored']}; mean +- 2 sigma over the successful "
-                  "test demos, failures counted apart. Eq. (12) at the conditioned (final) step; "
-                  "'whole trajectory': over all steps"
+                  "test demos, failures counted apart (and included in the second table). "
+                  "Eq. (12) at the conditioned (final) step; 'whole trajectory': over all steps"
                   + (" (the paper's numbers stand beside the first)." if paper else "."), "",
+                  MEASURE_NOTES, "",
                   "| measure | unit | ProMPs (this run) | TacProMPs (this run) |"
                   + (" ProMPs (paper) | TacProMPs (paper) |" if paper else ""),
                   "|---|---|---|---|" + ("---|---|" if paper else "")]
@@ -84,13 +97,26 @@ def results_markdown(results: dict) -> str:
         lines.append(f"| failures | | {t['promp']['failures']}/{t['promp']['n_test']} | "
                      f"{t['tacpromp']['failures']}/{t['tacpromp']['n_test']} |"
                      + (" | |" if paper else ""))
-        lines += ["", "Every execution, failed ones included:", "",
+        lines.append(f"| targets outside the training data (extrapolated) | | "
+                     f"{extrapolated(t['promp'])} | {extrapolated(t['tacpromp'])} |"
+                     + (" | |" if paper else ""))
+        lines += ["", "A test target is outside the training data where its Mahalanobis distance "
+                  "under the chosen component exceeds the chi-square threshold of the model "
+                  "(``posterior.extrapolating``): its motion is an extrapolation of the "
+                  "linear-Gaussian model, not an inference."]
+        lines += ["", "Every execution, failed ones included (a motion refused before its first "
+                  "step is scored as the robot standing at its home posture, hand open, touching "
+                  "nothing, for the whole trajectory):", "",
                   "| measure | unit | ProMPs (this run) | TacProMPs (this run) |",
                   "|---|---|---|---|"]
         for m in _measures(t):
             what, unit = measure_name(m)
             lines.append(f"| {what} | {unit} | {_fmt(t['promp']['all'].get(m))} | "
                          f"{_fmt(t['tacpromp']['all'].get(m))} |")
+        lines.append("| test demos scored (failed; refused before the first step) | | "
+                     + " | ".join(f"{t[k]['n_test']} ({t[k]['failures']}; "
+                                  f"{t[k].get('not_moved', 0)})" for k in ("promp", "tacpromp"))
+                     + " |")
     rows = [r for r in results["per_demo"] if r.get("failure")
             or (r.get("interaction") is not None and r["interaction"] != r["label"])]
     if rows:
@@ -126,7 +152,7 @@ def console_table(results: dict) -> list[str]:
             pairs = [f"{n}: {m:.4f}" for n, m in zip(lo["n_components"], lo["rmse_mean"])]
             out += ["  " + "  ".join(pairs[i:i + 8]) for i in range(0, len(pairs), 8)]
         return out
-    head = f"{'measure':<40s}{'unit':<6s}{'ProMPs':<19s}{'TacProMPs':<19s}"
+    head = f"{'measure':<44s}{'unit':<6s}{'ProMPs':<19s}{'TacProMPs':<19s}"
     if paper:
         head += f"{'ProMPs (paper)':<19s}{'TacProMPs (paper)'}"
     how = ("motions executed in simulation" if results["scored"] == "executed in simulation"
@@ -137,15 +163,23 @@ def console_table(results: dict) -> list[str]:
         if m.endswith("_traj"):
             continue
         what, unit = measure_name(m)
-        row = f"{what:<40s}{unit:<6s}" + "".join(f"{_fmt(t[k].get(m)):<19s}" for k, _ in MODELS)
+        row = f"{what:<44s}{unit:<6s}" + "".join(f"{_fmt(t[k].get(m)):<19s}" for k, _ in MODELS)
         if paper:
             row += "".join(f"{_fmt(paper.get(k, {}).get(m)):<19s}" for k, _ in MODELS)
         out.append(row.rstrip())
-    out.append(f"{'failures':<46s}" + "".join(f"{t[k]['failures']}/{t[k]['n_test']}".ljust(19)
+    every = "arm position Delta_a^p, every execution"
+    if any(t[k]["all"].get("arm_position_cm") for k, _ in MODELS):
+        out.append(f"{every:<44s}{'cm':<6s}" + "".join(
+            f"{_fmt(t[k]['all'].get('arm_position_cm')):<19s}" for k, _ in MODELS).rstrip())
+    out.append(f"{'failures':<50s}" + "".join(f"{t[k]['failures']}/{t[k]['n_test']}".ljust(19)
                                                for k, _ in MODELS).rstrip())
     rec = recognition(results)
     if rec:
-        out.append(f"{'interaction recognition':<46s}{'':<19s}{rec}")
+        out.append(f"{'interaction recognition':<50s}{'':<19s}{rec}")
+    far = {k: t[k].get("extrapolating", 0) for k, _ in MODELS}
+    if any(far.values()):
+        out.append("warning: test targets outside the training data (extrapolated): "
+                   + ", ".join(f"{label} {extrapolated(t[k])}" for k, label in MODELS))
     return out
 
 

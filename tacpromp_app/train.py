@@ -7,22 +7,29 @@ simulation or scored as predicted (a user's data without test demos: the LOOCV i
 from __future__ import annotations
 
 import time
+import zipfile
 from pathlib import Path
 
 import torch
 from hydra.utils import instantiate
+from lightning.fabric.plugins.io.torch_io import TorchCheckpointIO
+from lightning.pytorch.callbacks import Checkpoint
 from omegaconf import DictConfig, OmegaConf
 
 from tacpromp_torch import TacProMPMixture
-from tacpromp_torch.checkpoint import load_checkpoint, save_model
+from tacpromp_torch.checkpoint import atomic_write, load_checkpoint, save_model
 from tacpromp_torch.lightning import DemoDataModule, EMModule
 from tacpromp_torch.selection import loocv
 
-from .config import ConfigError, build_model, model_kwargs, run_directory, validate
+from .config import (ConfigError, build_model, checkpoint_config, config_differences,
+                     model_kwargs, run_directory, validate)
 from .console import Console
-from .datasets import load_demos
+from .datasets import check_user_datasets, load_demos
 from .evaluation import evaluate
 from .report import console_table, log_em_curve, log_hparams, make_figures, write_results
+
+
+MODELS = {"tacpromp": "TacProMPs", "promp": "ProMPs"}
 
 
 def choose_components(scores: dict[int, tuple[float, float]], tolerance: float) -> int:
@@ -31,10 +38,49 @@ def choose_components(scores: dict[int, tuple[float, float]], tolerance: float) 
     return min(n for n, (m, _) in scores.items() if m <= best * (1 + tolerance))
 
 
-def fit(cfg: DictConfig, model: TacProMPMixture, demos, run_dir: Path, name: str):
+class AtomicCheckpointIO(TorchCheckpointIO):
+    """Lightning's checkpoint writer, made atomic: a checkpoint is written beside its place and
+    moved there, so a kill while it is written leaves the previous one (conf/trainer/)."""
+
+    def save_checkpoint(self, checkpoint, path, storage_options=None) -> None:
+        write = super().save_checkpoint
+        atomic_write(path, lambda tmp: write(checkpoint, tmp, storage_options))
+
+
+class IterationCheckpoint(Checkpoint):
+    """``dirpath/last.ckpt`` after every ``every_n_epochs`` EM iterations (one epoch each) and
+    after the last, replacing the one before. (Lightning's ModelCheckpoint counts optimizer
+    steps, which an EM fit has none of: it saves only at the end.) A Checkpoint callback runs
+    after the module's epoch end, so the file holds the state after that iteration's M-step."""
+
+    def __init__(self, dirpath: str | None = None, every_n_epochs: int = 1):
+        if not isinstance(every_n_epochs, int) or every_n_epochs < 1:
+            raise ValueError(f"every_n_epochs must be an int >= 1, got {every_n_epochs!r}")
+        self.dirpath, self.every_n_epochs = dirpath, every_n_epochs
+
+    def on_train_epoch_end(self, trainer, pl_module) -> None:
+        epoch = trainer.current_epoch + 1
+        if self.dirpath and (epoch % self.every_n_epochs == 0 or trainer.should_stop
+                             or epoch >= trainer.max_epochs):
+            trainer.save_checkpoint(str(Path(self.dirpath) / "last.ckpt"))
+
+
+def readable(path: Path) -> bool:
+    """Whether ``path`` is a whole checkpoint file (a torch zip archive with its directory)."""
+    try:
+        with zipfile.ZipFile(path) as z:
+            return z.testzip() is None
+    except (OSError, zipfile.BadZipFile):
+        return False
+
+
+def fit(cfg: DictConfig, model: TacProMPMixture, demos, run_dir: Path, name: str, say: list):
     """Fit through the configured Lightning Trainer (``cfg.trainer``, ``cfg.logger``,
-    ``cfg.callbacks``): TensorBoard logs, per-iteration checkpoints, resumable. Returns the
-    fitted model and the logger."""
+    ``cfg.callbacks``): TensorBoard logs and a Lightning checkpoint after every EM iteration
+    (``run_dir/checkpoints/em-<name>/last.ckpt``, conf/callbacks/) that ``resume=true``
+    continues from; an unreadable one (a run killed while writing it, before writes were
+    atomic) is refitted, and ``say`` gets a word about it. Returns the fitted model and the
+    logger."""
     ckpt_dir = run_dir / "checkpoints" / f"em-{name}"
     callbacks = [instantiate(c, **({"dirpath": str(ckpt_dir)} if key == "model_checkpoint" else {}))
                  for key, c in cfg.callbacks.items()]
@@ -45,10 +91,58 @@ def fit(cfg: DictConfig, model: TacProMPMixture, demos, run_dir: Path, name: str
     trainer = instantiate(cfg.trainer, max_epochs=model.max_iter + 1, logger=logger,
                           callbacks=callbacks, enable_progress_bar=bar)
     last = ckpt_dir / "last.ckpt"
+    start = None
+    if cfg.resume and last.is_file():
+        if readable(last):
+            start = str(last)
+            say.append(f"{MODELS[name]} resumed from {last.relative_to(run_dir)}")
+        else:
+            say.append(f"{MODELS[name]}: {last.relative_to(run_dir)} unreadable, fitted anew")
     module = EMModule(model)
-    trainer.fit(module, datamodule=DemoDataModule(demos, cfg.data.batch_size),
-                ckpt_path=str(last) if (cfg.resume and last.is_file()) else None)
+    trainer.fit(module, datamodule=DemoDataModule(demos, cfg.data.batch_size), ckpt_path=start)
     return module.model, trainer.logger
+
+
+def check_resume(cfg: DictConfig, run_dir: Path) -> None:
+    """``resume=true`` continues the run in ``run_dir`` only with the config its checkpoints
+    were made with: a value of :data:`~tacpromp_app.config.CHECKPOINT_KEYS` that differs from
+    ``run_dir/config.yaml`` or from a fitted model's own record raises :class:`ConfigError`
+    naming the keys (nothing in ``run_dir`` is touched)."""
+    now = checkpoint_config(cfg)
+    saved = run_dir / "config.yaml"
+    sources = []
+    if saved.is_file():
+        try:
+            sources.append((saved, checkpoint_config(OmegaConf.to_container(
+                OmegaConf.load(saved), resolve=True))))
+        except Exception as e:  # noqa: BLE001 -- any unreadable YAML is the same refusal
+            raise ConfigError(f"resume=true: {saved} cannot be read ({type(e).__name__}); "
+                              f"use a new run_dir or resume=false") from None
+    for name in MODELS:
+        ckpt = run_dir / f"{name}.ckpt"
+        if ckpt.is_file():
+            recorded = read_checkpoint(ckpt)[1].get("config")
+            if recorded is not None:
+                sources.append((ckpt, recorded))
+    for where, old in sources:
+        diff = config_differences(old, now)
+        if diff:
+            raise ConfigError(
+                f"resume=true, but {where} was made with another config: {'; '.join(diff)}. "
+                f"Resume with the same values, use a new run_dir, or resume=false to fit anew")
+
+
+def read_checkpoint(path: Path):
+    """``load_checkpoint(path)``; whatever is wrong with the file raises one ValueError naming
+    it (a missing file: FileNotFoundError)."""
+    try:
+        return load_checkpoint(path)
+    except (FileNotFoundError, ValueError):
+        raise
+    except (OSError, RuntimeError, TypeError, KeyError, AttributeError, IndexError) as e:
+        first = str(e).strip().splitlines()[0] if str(e).strip() else ""
+        raise ValueError(f"{path} is not a usable checkpoint: {type(e).__name__}: {first}") \
+            from None
 
 
 def select_components(cfg: DictConfig, demos):
@@ -68,9 +162,6 @@ def select_components(cfg: DictConfig, demos):
     return n, rule, lo
 
 
-MODELS = {"tacpromp": "TacProMPs", "promp": "ProMPs"}
-
-
 def train(cfg: DictConfig) -> dict:
     """Run one experiment; returns the results dict (also written to run_dir/results.json).
 
@@ -79,17 +170,29 @@ def train(cfg: DictConfig) -> dict:
     PyBullet's and Lightning's messages) go to run_dir/config.yaml and run_dir/train.log
     (``verbose=true`` prints them too)."""
     cfg = validate(cfg)
+    run_dir = run_directory(cfg)
+    check_user_datasets(cfg)       # every input checked before anything is written
+    if cfg.resume:
+        check_resume(cfg, run_dir)
     torch.set_num_threads(cfg.threads)
     torch.manual_seed(cfg.seed)
-    run_dir = run_directory(cfg)
     run_dir.mkdir(parents=True, exist_ok=True)
-    config = OmegaConf.to_yaml(cfg, resolve=True)
-    (run_dir / "config.yaml").write_text(config)
     with Console(run_dir / "train.log", cfg.verbose, cfg.progress_bar) as con:
         con.line(f"TacProMPs experiment: {cfg.experiment}")
         con.line(f"run dir: {run_dir}")
-        con.detail(config)
         return experiment(cfg, run_dir, con)
+
+
+def start_run(cfg: DictConfig, run_dir: Path, con: Console) -> None:
+    """Once the inputs are read: the resolved config to ``run_dir/config.yaml`` (and the log);
+    a fresh run (``resume=false``) drops the Lightning checkpoints of an earlier run there, so
+    a later ``resume=true`` cannot continue a fit of another config."""
+    config = OmegaConf.to_yaml(cfg, resolve=True)
+    atomic_write(run_dir / "config.yaml", lambda tmp: Path(tmp).write_text(config))
+    con.detail(config)
+    if not cfg.resume:
+        for name in MODELS:
+            (run_dir / "checkpoints" / f"em-{name}" / "last.ckpt").unlink(missing_ok=True)
 
 
 def experiment(cfg: DictConfig, run_dir: Path, con: Console) -> dict:
@@ -97,7 +200,10 @@ def experiment(cfg: DictConfig, run_dir: Path, con: Console) -> dict:
     t_start = time.perf_counter()
     with con.stage("data") as say, con.shown():
         train_ds, demos, train_path = load_demos(cfg, "train", cfg.model.layout, con.detail)
-        say.append(f"{len(demos)} training demos from {train_path}")
+        test_ds, test_demos, test_path = load_demos(cfg, "test", cfg.model.layout, con.detail)
+        say.append(f"{len(demos)} training demos from {train_path}" +
+                   (f", {len(test_demos)} test demos" if test_demos is not None else ""))
+    start_run(cfg, run_dir, con)
     timings = {"data_s": time.perf_counter() - t_start}
 
     t0 = time.perf_counter()   # LOOCV over the number of components (Figs. 5 and 8)
@@ -113,13 +219,14 @@ def experiment(cfg: DictConfig, run_dir: Path, con: Console) -> dict:
         for name, n in (("tacpromp", n_components), ("promp", 1)):
             ckpt = run_dir / f"{name}.ckpt"
             if cfg.resume and ckpt.is_file():
-                models[name] = load_checkpoint(ckpt)[0]
+                models[name] = read_checkpoint(ckpt)[0]
                 say.append(f"{MODELS[name]} reused from {ckpt.name}")
                 continue
-            models[name], loggers[name] = fit(cfg, build_model(cfg, n), demos, run_dir, name)
+            models[name], loggers[name] = fit(cfg, build_model(cfg, n), demos, run_dir, name, say)
             save_model(models[name], ckpt, {"experiment": cfg.experiment, "arm": cfg.data.arm,
                                             "layout": dict(cfg.model.layout),
-                                            "n_demos": len(demos), "dataset": str(train_path)})
+                                            "n_demos": len(demos), "dataset": str(train_path),
+                                            "config": checkpoint_config(cfg)})
             k = models[name].n_iter_
             say.append(f"{MODELS[name]} {n} component{'s' * (n > 1)}, "
                        f"{k} EM iteration{'s' * (k != 1)}")
@@ -129,8 +236,6 @@ def experiment(cfg: DictConfig, run_dir: Path, con: Console) -> dict:
 
     t0 = time.perf_counter()   # evaluation on new test demonstrations, executed in simulation
     with con.stage("evaluate") as say:
-        with con.shown():
-            test_ds, test_demos, test_path = load_demos(cfg, "test", cfg.model.layout, con.detail)
         if test_demos is None:
             ev = {"table": None, "per_demo": [], "component_interactions": {},
                   "scored": "LOOCV only (no test demonstrations: data.test_path not given)"}

@@ -171,6 +171,9 @@ class TacProMPMixture(nn.Module):
         orientation: group whose last four channels are a unit quaternion (w, x, y, z);
             ``"auto"`` = ``"arm"`` if the layout has a 7-channel arm group; ``None`` for joints.
         scale_groups: groups min-max scaled by eq. (13) (default the tactile group).
+        scale_range: (a, b), the interval eq. (13) maps those groups to over the training demos:
+            (0, 1) as the paper's formula (default), (-1, 1) as its text. The noise of those
+            groups (``noise``) is in these normalised units.
         n_init, max_iter, tol: EM restarts (k-means++), iterations, relative tolerance.
         seed: an int in 0 .. 2**63 - 1 seeding the k-means++ restarts; the same seed gives the
             same fit, on any device and inside any batch (restart j of every fit draws the same
@@ -203,7 +206,8 @@ class TacProMPMixture(nn.Module):
                  reg: float = 1e-6, covariance: str = "shrunk", shrinkage: float = 4.0,
                  orientation: str | None = "auto", scale_groups: Sequence[str] = ("tactile",),
                  n_init: int = 5, max_iter: int = 200, tol: float = 1e-7, seed: int = 0,
-                 max_rank: int | None = 256, init: str = "both"):
+                 max_rank: int | None = 256, init: str = "both",
+                 scale_range: Sequence[float] = (0.0, 1.0)):
         super().__init__()
         for name, value, low in (("n_components", n_components, 1), ("num_basis", num_basis, 1),
                                  ("num_steps", num_steps, 2), ("n_init", n_init, 1),
@@ -239,6 +243,12 @@ class TacProMPMixture(nn.Module):
         for g in scale_groups:
             self.layout.channels(g)  # raises on an unknown group
         self.scale_groups = tuple(scale_groups)
+        if isinstance(scale_range, str) or not isinstance(scale_range, (list, tuple)) or \
+                len(scale_range) != 2 or not all(_is_real(v) for v in scale_range) or \
+                not scale_range[0] < scale_range[1]:
+            raise ValueError(f"scale_range must be two finite numbers (a, b) with a < b, got "
+                             f"{scale_range!r}")
+        self.scale_range = (float(scale_range[0]), float(scale_range[1]))
         if orientation is not None and not isinstance(orientation, str):
             raise ValueError(f"orientation must be 'auto', None or a group name, got "
                              f"{orientation!r}")
@@ -277,7 +287,7 @@ class TacProMPMixture(nn.Module):
                    covariance=self.covariance, shrinkage=self.shrinkage,
                    orientation=self.orientation, scale_groups=list(self.scale_groups),
                    n_init=self.n_init, max_iter=self.max_iter, tol=self.tol, seed=self.seed,
-                   max_rank=self.max_rank, init=self.init)
+                   max_rank=self.max_rank, init=self.init, scale_range=list(self.scale_range))
         if type(self) is TacProMPMixture:
             cfg["n_components"] = self.n_components
         return cfg
@@ -376,7 +386,7 @@ class TacProMPMixture(nn.Module):
                 self.quat_ref = finals.clone()
         if fit:
             chans = [c for g in self.scale_groups for c in self.layout.channels(g)]
-            self.offset, self.scale = fit_minmax(traj, chans)
+            self.offset, self.scale = fit_minmax(traj, chans, value_range=self.scale_range)
         offset, scale = self.offset.to(traj), self.scale.to(traj)
         return traj, (traj - offset) / scale
 

@@ -5,15 +5,18 @@ import torch
 from torch import Tensor
 
 
-def fit_minmax(trajectories: Tensor, channels: list[int], eps: float = 1e-9
-               ) -> tuple[Tensor, Tensor]:
+def fit_minmax(trajectories: Tensor, channels: list[int], eps: float = 1e-9,
+               value_range: tuple[float, float] = (0.0, 1.0)) -> tuple[Tensor, Tensor]:
     """Per-channel ``offset`` and ``scale`` (D,) so that y' = (y - offset) / scale.
 
     Channels in ``channels`` are mapped by eq. (13), s' = (s - min s) / (max s - min s), to [0, 1]
-    over the training demos (N, T, D); every other channel keeps its raw units (offset 0, scale 1).
-    A channel that is constant in the data (a finger that never touches) gets scale 1, so it is
-    shifted to 0 and never divided by zero.
+    over the training demos (N, T, D), or with ``value_range=(a, b)`` to [a, b],
+    s' = a + (b - a) (s - min s) / (max s - min s) (the paper's text says [-1, 1], its formula
+    gives [0, 1]); every other channel keeps its raw units (offset 0, scale 1). A channel that is
+    constant in the data (a finger that never touches) is taken to span 1, so it is shifted to a
+    and never divided by zero.
     """
+    a, b = value_range
     d = trajectories.shape[-1]
     offset = torch.zeros(d, device=trajectories.device, dtype=trajectories.dtype)
     scale = torch.ones_like(offset)
@@ -21,6 +24,7 @@ def fit_minmax(trajectories: Tensor, channels: list[int], eps: float = 1e-9
         flat = trajectories[..., channels].reshape(-1, len(channels))
         lo, hi = flat.min(0).values, flat.max(0).values
         span = hi - lo
-        offset[channels] = lo
-        scale[channels] = torch.where(span > eps * (1 + hi.abs()), span, torch.ones_like(span))
+        width = torch.where(span > eps * (1 + hi.abs()), span, torch.ones_like(span))
+        scale[channels] = width / (b - a)          # exact for [0, 1]: width / 1, lo - 0
+        offset[channels] = lo - a * scale[channels]
     return offset, scale

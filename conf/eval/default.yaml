@@ -2,7 +2,8 @@ loocv:
   enabled: true
   max_components: 20        # candidates 1..max_components
   tolerance: 0.02           # auto rule: the smallest n within 2% of the best LOOCV RMSE
-  method: update            # update (fast leave-one-out update of the full fit) | refit (EM per fold)
+  method: exact             # exact: true leave-one-out (each fold fit on its N-1 demos only);
+                            # warm | update: faster approximations that reuse the full-data fit
 controller: position        # position | inverse_dynamics (sim/executor.py)
 execute: null               # run the inferred motions in simulation (else score the predictions);
                             # null: when the test demos are the scene's own (not with data.path)

@@ -11,6 +11,7 @@ ridge: 1.0e-6
 reg: 1.0e-6
 covariance: shrunk          # shrunk | full | tied (tacpromp_torch/em.py)
 shrinkage: 4.0
+scale_range: [0.0, 1.0]      # eq. (13) maps the tactile channels to this range (paper text: [-1, 1])
 orientation: auto           # the arm group's last 4 channels are a wxyz quaternion (pose data)
 n_init: 5
 max_iter: 200

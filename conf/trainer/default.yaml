@@ -9,3 +9,5 @@ enable_model_summary: false
 use_distributed_sampler: false   # DemoDataModule shards the demos itself
 log_every_n_steps: 1
 num_sanity_val_steps: 0
+plugins:                         # checkpoints written beside their place and moved there
+  - _target_: tacpromp_app.train.AtomicCheckpointIO

@@ -30,7 +30,8 @@ def test_bad_configs_and_files_give_clear_errors(tmp_path, make_cfg):
     ("eval.loocv.max_components=0", "^eval.loocv.max_components"),
     ("scene.hand.max_torque=abc", "^scene.hand.max_torque: "),
     ("model.num_basis=0", "^model.num_basis "), ("model.covariance=diag", "^model.covariance "),
-    ("model.noise.hand=-1", "^model.noise "),
+    ("model.noise.hand=-1", "^model.noise "), ("model.scale_range=[1,0]", "^model.scale_range "),
+    ("threads=0", "^threads "), ("+model.foo=1", "^model.foo: not a key"),
 ])
 def test_a_bad_value_names_its_key(compose_cfg, override, key):
     with pytest.raises(ConfigError, match=key):
@@ -62,14 +63,18 @@ def test_paper_numbers_follow_the_scene(compose_cfg):
 
 def test_trainer_logger_and_callbacks_are_built_from_the_config(compose_cfg, tmp_path):
     import lightning as L
-    from lightning.pytorch.callbacks import ModelCheckpoint
+    from lightning.pytorch.callbacks import Checkpoint
     from lightning.pytorch.loggers import TensorBoardLogger
+    from tacpromp_app.train import AtomicCheckpointIO, IterationCheckpoint
     cfg = validate(compose_cfg("+exp=hardness", "progress_bar=false"))
     trainer = instantiate(cfg.trainer, max_epochs=3, logger=False)
     assert isinstance(trainer, L.Trainer) and trainer.max_epochs == 3
+    assert isinstance(trainer.strategy.checkpoint_io, AtomicCheckpointIO)
     assert isinstance(instantiate(cfg.logger, save_dir=str(tmp_path), version="x"),
                       TensorBoardLogger)
-    assert isinstance(instantiate(cfg.callbacks.model_checkpoint), ModelCheckpoint)
+    ckpt = instantiate(cfg.callbacks.model_checkpoint)
+    assert isinstance(ckpt, IterationCheckpoint) and isinstance(ckpt, Checkpoint)
+    assert ckpt.every_n_epochs == 1
 
 
 def test_ddp_trainer_uses_the_em_strategy(compose_cfg):
@@ -77,3 +82,22 @@ def test_ddp_trainer_uses_the_em_strategy(compose_cfg):
     cfg = validate(compose_cfg("+exp=hardness", "trainer=ddp"))
     assert cfg.trainer.devices == 2
     assert isinstance(instantiate(cfg.trainer.strategy), EMDDPStrategy)
+
+
+def test_model_scale_range_sets_the_range_of_eq_13(compose_cfg):
+    import torch
+    from tacpromp_torch.synthetic import multimodal_demos
+    demos = multimodal_demos(3, 3, seed=0)[0]
+    small = ["model.num_basis=8", "model.num_steps=30", "model.n_init=1"]
+    default = build_model(validate(compose_cfg("+exp=hardness", *small)), 2)
+    paper_text = build_model(validate(compose_cfg("+exp=hardness", *small,
+                                                  "model.scale_range=[-1.0,1.0]")), 2)
+    assert default.scale_range == (0.0, 1.0) and paper_text.scale_range == (-1.0, 1.0)
+    for model, (lo, hi) in ((default, (0, 1)), (paper_text, (-1, 1))):
+        model.fit(demos)
+        tactile = model.preprocess(demos)[1][..., :15]
+        assert float(tactile.min()) == pytest.approx(lo) and float(tactile.max()) == pytest.approx(hi)
+    # the default is eq. (13) exactly as before the option: (s - min) / (max - min)
+    raw = default.preprocess(demos)[0][..., :15]
+    lo, hi = raw.amin((0, 1)), raw.amax((0, 1))
+    assert torch.equal(default.preprocess(demos)[1][..., :15], (raw - lo) / (hi - lo))

@@ -1,6 +1,6 @@
 #!/usr/bin/env python
 """Benchmark of the true leave-one-out (``selection.loocv(method="exact")``) and its faster
-approximations, and how far the approximations are from it (issue 9, part 1).
+approximations, and how far the approximations are from it.
 
     python scripts/bench_loocv.py                      # N=60, T=200, K=50, 1..20 components
     python scripts/bench_loocv.py --methods exact,update,warm --seeds 0,1,2 --compare

@@ -1,5 +1,5 @@
 #!/usr/bin/env python
-"""Mutation testing of the model layer (issue 9, part 4): small deliberate bugs, one at a time,
+"""Mutation testing of the model layer: small deliberate bugs, one at a time,
 and whether the default model test run notices.
 
     python scripts/mutation_test.py                              # the six modules, sampled

@@ -1,5 +1,5 @@
 #!/usr/bin/env python
-"""Side-by-side benchmark of tacpromp_torch against peer ProMP libraries (issue 5, part 1).
+"""Side-by-side benchmark of tacpromp_torch against peer ProMP libraries.
 
 Run from the repository root::
 

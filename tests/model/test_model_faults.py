@@ -1,5 +1,5 @@
 """Bad input is refused at once with one clear ValueError naming the problem, and nothing that
-existed before is destroyed (issue 9, part 3): hyper-parameters, half precision, checkpoints,
+existed before is destroyed: hyper-parameters, half precision, checkpoints,
 dataset metadata and records, and publishing datasets."""
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Every documented value of every enumerated option works (issue 9): covariance, init,
+"""Every documented value of every enumerated option works: covariance, init,
 orientation, LOOCV method, conditioning mode, metric kinds."""
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Independent references for what mutation testing found untested (issue 9, part 4): min-max
+"""Independent references for what mutation testing found untested: min-max
 scaling (eq. 13), the basis (eq. 2), conditioning on several groups at several steps (eq. 7),
 posterior samples, the prior of condition({}), checkpoints against the trained model, quaternion
 signs against the true orientation and the error measures (eqs. 11-12). Every reference here is

@@ -3,8 +3,11 @@
     python tests/benchmarks/bench_scale.py                  # N in {60, 600, 6000}, D in {27, 100, 300}
     python tests/benchmarks/bench_scale.py --ns 60,600 --channels 27,100 --components 14
 
+    python tests/benchmarks/bench_scale.py --device cuda --dtype float32   # on a GPU, if present
+
 Each configuration runs in a fresh subprocess (so its peak resident memory is its own), on
-random smooth demos (T=200, K=50, float64, 1 torch thread). Reports the fit time of a single
+random smooth demos (T=200, K=50, float64 unless ``--dtype``, 1 torch thread, ``--device cpu``
+unless given; the results file records device, dtype and torch version). Reports the fit time of a single
 primitive and of a mixture, the latency of one conditioning on the D_tactile channels of the last
 step (posterior mean and variance of all channels), peak RSS, and the growth exponents (slopes of
 log time against log N and log D).
@@ -20,9 +23,19 @@ import sys
 import time
 
 
-def one(n: int, channels: int, components: int, steps: int, basis: int) -> dict:
+def _sync(device: str) -> None:
+    import torch
+    if device.startswith("cuda"):
+        torch.cuda.synchronize()
+
+
+def one(n: int, channels: int, components: int, steps: int, basis: int,
+        device: str = "cpu", dtype: str = "float64") -> dict:
     import torch
     torch.set_num_threads(1)
+    if device.startswith("cuda") and not torch.cuda.is_available():
+        raise SystemExit(f"--device {device}: no CUDA device is available")
+    dt = getattr(torch, dtype)
     from tacpromp_torch import TacProMP, TacProMPMixture
     tactile = channels - 12
     layout = {"tactile": tactile, "hand": 5, "arm": 7}
@@ -33,13 +46,17 @@ def one(n: int, channels: int, components: int, steps: int, basis: int) -> dict:
     freq = 1 + 3 * torch.rand(n, 1, channels, generator=g, dtype=torch.float64)
     demos = amp * torch.sin(freq * t[None, :, None] * 3) + \
         0.3 * torch.randn(n // 3 + 1, 1, channels, generator=g, dtype=torch.float64).repeat(3, 1, 1)[:n]
-    out = {"n": n, "channels": channels}
+    demos = demos.to(device=device, dtype=dt)
+    out = {"n": n, "channels": channels, "device": device, "dtype": dtype}
     kw = dict(layout=layout, num_basis=basis, num_steps=steps, orientation=None)
     t0 = time.perf_counter()
-    single = TacProMP(**kw).fit(demos)
+    single = TacProMP(**kw).fit(demos)               # a model follows its demos' device and dtype
+    _sync(device)
     out["fit_single_s"] = time.perf_counter() - t0
     t0 = time.perf_counter()
-    mix = TacProMPMixture(components, **kw, n_init=1, max_iter=50).fit(demos)
+    mix = TacProMPMixture(components, **kw, n_init=1, max_iter=50)
+    mix.fit(demos)
+    _sync(device)
     out["fit_mixture_s"] = time.perf_counter() - t0
     out["em_iterations"] = mix.n_iter_
     out["rank"] = int(mix.factor.shape[1])
@@ -51,8 +68,11 @@ def one(n: int, channels: int, components: int, steps: int, basis: int) -> dict:
         t0 = time.perf_counter()
         for _ in range(reps):
             post = model.condition({"tactile": s})
+        _sync(device)
         out[f"condition_{name}_ms"] = (time.perf_counter() - t0) / reps * 1e3
     out["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    if device.startswith("cuda"):
+        out["peak_gpu_mb"] = torch.cuda.max_memory_allocated() / 2 ** 20
     return out
 
 
@@ -69,19 +89,27 @@ def main() -> None:
     ap.add_argument("--components", type=int, default=14)
     ap.add_argument("--steps", type=int, default=200)
     ap.add_argument("--basis", type=int, default=50)
+    ap.add_argument("--device", default="cpu", help="cpu or cuda[:i]")
+    ap.add_argument("--dtype", default="float64", choices=("float32", "float64"))
     ap.add_argument("--json", default="scale.json")
     ap.add_argument("--one", default=None, help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.one:
         n, c = map(int, args.one.split(","))
-        print(json.dumps(one(n, c, args.components, args.steps, args.basis)))
+        print(json.dumps(one(n, c, args.components, args.steps, args.basis, args.device,
+                             args.dtype)))
         return
+    if args.device.startswith("cuda"):
+        import torch
+        if not torch.cuda.is_available():
+            raise SystemExit(f"--device {args.device}: no CUDA device is available here")
     rows = []
     for n in map(int, args.ns.split(",")):
         for c in map(int, args.channels.split(",")):
             proc = subprocess.run([sys.executable, __file__, "--one", f"{n},{c}",
                                    "--components", str(args.components), "--steps",
-                                   str(args.steps), "--basis", str(args.basis)],
+                                   str(args.steps), "--basis", str(args.basis),
+                                   "--device", args.device, "--dtype", args.dtype],
                                   capture_output=True, text=True)
             if proc.returncode != 0:
                 print(f"N={n} D={c}: failed\n{proc.stderr[-2000:]}", file=sys.stderr)
@@ -111,7 +139,12 @@ def main() -> None:
     for k, v in exps.items():
         print(f"  {k}: {v:.2f}")
     with open(args.json, "w") as f:
-        json.dump({"rows": rows, "exponents": exps}, f, indent=2)
+        import platform
+        import torch
+        env = {"device": args.device, "dtype": args.dtype, "torch": torch.__version__,
+               "cpu": platform.processor() or platform.machine(), "threads": 1,
+               "gpu": torch.cuda.get_device_name() if args.device.startswith("cuda") else None}
+        json.dump({"environment": env, "rows": rows, "exponents": exps}, f, indent=2)
 
 
 if __name__ == "__main__":

@@ -88,6 +88,102 @@ class ObservationModel:
         return self.noise.repeat(self.basis_obs.shape[0])
 
 
+class StackedObservation:
+    """The observation operator H of eq. (5) for observations of several kinds at once: channel
+    groups each at its own steps, and entries of a context appended to the weight vector.
+
+    ``blocks``: [(basis_obs (n_t, K), channels (n_c,) long, noise (n_c,))], one per observed
+    group, each observed at its own steps; ``context_index`` (n_x,) long: observed context
+    entries (indices into the c context values that follow the P = D K trajectory weights),
+    ``context_noise`` (n_x,) their measurement variance. The weight vector is (P + c,) with
+    c = ``context_size``. The observation index runs over the blocks in order (each t-major:
+    entry j = t * n_c + c within its block), then the context entries. The same duck type as
+    :class:`ObservationModel`.
+    """
+
+    def __init__(self, blocks: list, num_channels: int, num_basis: int,
+                 context_index: Tensor | None = None, context_noise: Tensor | None = None,
+                 context_size: int = 0):
+        self.blocks = blocks
+        self.num_channels, self.num_basis, self.context_size = num_channels, num_basis, context_size
+        ref = blocks[0][0] if blocks else context_noise
+        self.context_index = context_index if context_index is not None else \
+            torch.zeros(0, dtype=torch.long, device=ref.device)
+        self.context_noise = context_noise if context_noise is not None else \
+            torch.zeros(0, dtype=ref.dtype, device=ref.device)
+        self.traj_size = sum(b.shape[0] * ch.shape[0] for b, ch, _ in blocks)
+        self.size = self.traj_size + self.context_index.shape[0]
+        if self.size == 0:
+            raise ValueError("nothing observed")
+
+    def _rows(self) -> tuple[Tensor, Tensor]:
+        """Basis row (m_traj, K) and channel (m_traj,) of every trajectory observation."""
+        rb, rc = [], []
+        for basis_obs, ch, _ in self.blocks:
+            n_t, n_c = basis_obs.shape[0], ch.shape[0]
+            rb.append(basis_obs[:, None, :].expand(n_t, n_c, -1).reshape(n_t * n_c, -1))
+            rc.append(ch[None, :].expand(n_t, n_c).reshape(-1))
+        return torch.cat(rb), torch.cat(rc)
+
+    def project_factor(self, U: Tensor) -> Tensor:
+        """H U: (..., m, r) for U (..., P + c, r)."""
+        k, p = self.num_basis, self.num_channels * self.num_basis
+        u = U[..., :p, :].reshape(*U.shape[:-2], self.num_channels, k, U.shape[-1])
+        parts = [torch.einsum("tk,...ckr->...tcr", b, u[..., ch, :, :]).reshape(
+            *U.shape[:-2], b.shape[0] * ch.shape[0], U.shape[-1]) for b, ch, _ in self.blocks]
+        if self.context_index.numel():
+            parts.append(U[..., p + self.context_index, :])
+        return torch.cat(parts, -2)
+
+    def project_mean(self, mean: Tensor) -> Tensor:
+        """H mu: (..., m) for mu (..., P + c)."""
+        k, p = self.num_basis, self.num_channels * self.num_basis
+        mu = mean[..., :p].reshape(*mean.shape[:-1], self.num_channels, k)
+        parts = [torch.einsum("tk,...ck->...tc", b, mu[..., ch, :]).reshape(*mean.shape[:-1], -1)
+                 for b, ch, _ in self.blocks]
+        if self.context_index.numel():
+            parts.append(mean[..., p + self.context_index])
+        return torch.cat(parts, -1)
+
+    def gram(self) -> Tensor:
+        """H H^T: (m, m). Trajectory rows: basis rows' inner product where the channels agree;
+        context rows: the identity (each entry is observed once); no cross terms."""
+        ref = self.blocks[0][0] if self.blocks else self.context_noise
+        g = torch.zeros(self.size, self.size, dtype=ref.dtype, device=ref.device)
+        if self.blocks:
+            rb, rc = self._rows()
+            g[:self.traj_size, :self.traj_size] = (rb @ rb.T) * (rc[:, None] == rc[None, :])
+        n_x = self.context_index.shape[0]
+        if n_x:
+            same = self.context_index[:, None] == self.context_index[None, :]
+            g[self.traj_size:, self.traj_size:] = same.to(g.dtype)
+        return g
+
+    def transpose_dense(self) -> Tensor:
+        """H^T: (P + c, m), dense but only ((P + c) x m)."""
+        k, p = self.num_basis, self.num_channels * self.num_basis
+        ref = self.blocks[0][0] if self.blocks else self.context_noise
+        ht = torch.zeros(p + self.context_size, self.size, dtype=ref.dtype, device=ref.device)
+        if self.blocks:
+            rb, rc = self._rows()
+            cols = torch.arange(self.traj_size, device=ref.device)
+            rows = rc[:, None] * k + torch.arange(k, device=ref.device)[None, :]   # (m_traj, K)
+            ht[rows, cols[:, None]] = rb
+        n_x = self.context_index.shape[0]
+        if n_x:
+            ht[p + self.context_index, self.traj_size + torch.arange(n_x, device=ref.device)] = 1
+        return ht
+
+    def noise_diag(self) -> Tensor:
+        parts = [noise.repeat(b.shape[0]) for b, _, noise in self.blocks]
+        parts.append(self.context_noise)
+        return torch.cat(parts)
+
+    def dense(self) -> Tensor:
+        """H (m, P + c), dense: for tests and inspection."""
+        return self.transpose_dense().T
+
+
 @dataclass
 class Conditioned:
     """What conditioning one weight Gaussian on one observation layout yields.

@@ -18,8 +18,10 @@ import torch
 from torch import Tensor, nn
 
 from . import conditioning as cond
+from . import frames
 from .basis import fit_weights, gaussian_basis, phase, resample, trajectories_from_weights
-from .em import COV_MODELS, GMM, EMSettings, EMState
+from .context import ContextSpec, standardiser
+from .em import COV_MODELS, GMM, EMSettings, EMState, component_log_prob
 from .layout import ChannelLayout
 from .orientation import make_sign_consistent, normalize
 from .posterior import TrajectoryPosterior
@@ -27,7 +29,9 @@ from .scaling import fit_minmax
 
 _FITTED = ("offset", "scale", "quat_ref", "mean", "factor", "core", "sigma2", "log_weights",
            "prior_var")
+_CONTEXT_FITTED = ("ctx_offset", "ctx_scale")
 INITS = ("both", "weights")
+ARM_FRAMES = ("world", "object")
 
 
 class ExtrapolationWarning(UserWarning):
@@ -149,6 +153,7 @@ class FitData:
     features: Tensor | None     # (N, f) what seeds half the EM restarts
     device: torch.device        # of the demonstrations: the fitted model's device and dtype
     dtype: torch.dtype
+    frame_index: Tensor | None = None   # (N,) long: each demo's frame object (arm_frame="object")
 
 
 class TacProMPMixture(nn.Module):
@@ -184,6 +189,27 @@ class TacProMPMixture(nn.Module):
         init: EM starting points: ``"both"`` (default) runs ``n_init`` k-means++ starts on the
             weights and ``n_init`` on the demos' final states, and keeps the most likely fit;
             ``"weights"`` only the former (see ``em.restarts``).
+        context: static per-demo context groups ``{name: size}``, e.g. ``{"object": 3}`` for an
+            object's measured planar pose (x [m], y [m], yaw [rad]); None (default): no context.
+            The context, standardised over the training demos, is appended to every weight
+            vector and modelled jointly with it in every component (see ``context.py``); the
+            weight span is extended by the context axes themselves, so the context's covariance
+            is the components' (shrunk) covariance, never the isotropic ``sigma2`` of unvisited
+            weight directions. ``fit`` and ``responsibilities`` then need the demos' context.
+        context_noise: measurement variance per context group in raw units^2 (one number, or one
+            per value of the group), like the per-group ``noise`` of eq. (7) (default 1e-6).
+        arm_frame: ``"world"`` (default): the arm group as recorded; ``"object"``: the arm pose
+            (position + quaternion, the orientation group of 7 channels) is modelled relative to
+            a frame that blends from the world frame at the start to the frame of the object
+            given by ``frame_context`` at the grasp (``frames.py``); the posterior is mapped back
+            to the world with the observed (else the inferred) context.
+        frame_context: the context group holding the frame's planar pose(s) (x, y, yaw [rad]),
+            3 values per object; with several objects (size 3 M) each demo takes the object
+            nearest (in x, y) to its final arm position, and each component the object most of
+            its demos took (``frame_object``). Default: the only context group.
+        frame_ramp: (start, end) phases over which the frame blends from world to object
+            (a smoothstep; default (0, 0.4): the transit of the demonstrations ends at phase
+            0.3-0.5, the approach and the grasp follow in the object frame).
 
     Every hyper-parameter is checked at construction (a ValueError naming it). Demonstrations
     may be float32 or float64 (the fit is computed in float64 and stored in the demos' dtype);
@@ -207,7 +233,10 @@ class TacProMPMixture(nn.Module):
                  orientation: str | None = "auto", scale_groups: Sequence[str] = ("tactile",),
                  n_init: int = 5, max_iter: int = 200, tol: float = 1e-7, seed: int = 0,
                  max_rank: int | None = 256, init: str = "both",
-                 scale_range: Sequence[float] = (0.0, 1.0)):
+                 scale_range: Sequence[float] = (0.0, 1.0),
+                 context: Mapping[str, int] | None = None, context_noise: Mapping | None = None,
+                 arm_frame: str = "world", frame_context: str | None = None,
+                 frame_ramp: Sequence[float] = (0.0, 0.4)):
         super().__init__()
         for name, value, low in (("n_components", n_components, 1), ("num_basis", num_basis, 1),
                                  ("num_steps", num_steps, 2), ("n_init", n_init, 1),
@@ -261,19 +290,82 @@ class TacProMPMixture(nn.Module):
                                  f"its last four must be a quaternion (w, x, y, z)")
         self.orientation = orientation
         self._quat = self.layout.channels(orientation)[-4:] if orientation else []
+        self._init_context(context, context_noise, arm_frame, frame_context, frame_ramp)
         self.register_buffer("basis", gaussian_basis(phase(num_steps), num_basis, basis_width),
                              persistent=False)
         self.register_buffer("noise_var", self.layout.noise_vector(), persistent=False)
-        for name in _FITTED:
+        if self.arm_frame == "object":
+            self.register_buffer("frame_alpha", frames.ramp(phase(num_steps), *self.frame_ramp),
+                                 persistent=False)
+        for name in self._fitted:
             self.register_buffer(name, torch.empty(0, dtype=torch.float64))
         self.history_: list[float] = []      # mean log-likelihood per EM iteration
         self.n_iter_ = 0
         self.log_likelihood_: float | None = None
 
+    def _init_context(self, context, context_noise, arm_frame, frame_context, frame_ramp):
+        if context is None:
+            if context_noise is not None:
+                raise ValueError("context_noise given to a model without context: pass "
+                                 "context={group: size} too")
+            self.context_spec = None
+        else:
+            self.context_spec = ContextSpec(context, context_noise)
+        if arm_frame not in ARM_FRAMES:
+            raise ValueError(f"arm_frame must be one of {ARM_FRAMES}, got {arm_frame!r}")
+        self.arm_frame = arm_frame
+        if isinstance(frame_ramp, str) or not isinstance(frame_ramp, (list, tuple)) or \
+                len(frame_ramp) != 2 or not all(_is_real(v) for v in frame_ramp) or \
+                not 0 <= frame_ramp[0] < frame_ramp[1] <= 1:
+            raise ValueError(f"frame_ramp must be two phases (start, end) with 0 <= start < end "
+                             f"<= 1, got {frame_ramp!r}")
+        self.frame_ramp = (float(frame_ramp[0]), float(frame_ramp[1]))
+        if arm_frame == "world":
+            if frame_context is not None:
+                raise ValueError("frame_context is used only with arm_frame='object'")
+            self.frame_context = None
+        else:
+            if self.context_spec is None:
+                raise ValueError("arm_frame='object' needs a context holding the object pose: "
+                                 "pass context={'object': 3} (x, y, yaw)")
+            if frame_context is None:
+                if len(self.context_spec.sizes) != 1:
+                    raise ValueError(f"arm_frame='object' with several context groups "
+                                     f"{list(self.context_spec.sizes)}: name the one holding "
+                                     f"the object pose(s) with frame_context=")
+                frame_context = next(iter(self.context_spec.sizes))
+            size = self.context_spec.sizes.get(frame_context)
+            if size is None:
+                raise ValueError(f"frame_context {frame_context!r} is not a context group; the "
+                                 f"context has {list(self.context_spec.sizes)}")
+            if size % 3:
+                raise ValueError(f"frame_context {frame_context!r} has {size} values; it must "
+                                 f"hold planar poses (x, y, yaw), 3 values per object")
+            if self.orientation is None or len(self.layout.channels(self.orientation)) != 7:
+                raise ValueError("arm_frame='object' needs an orientation group of 7 channels "
+                                 "(position then quaternion wxyz), e.g. 'arm'")
+            self.frame_context = frame_context
+        fitted = _FITTED
+        if self.context_spec is not None:
+            fitted = fitted + _CONTEXT_FITTED
+        if self.arm_frame == "object":
+            fitted = fitted + ("frame_object",)
+        self._fitted = fitted
+
     # ------------------------------------------------------------------ bookkeeping
     @property
     def num_channels(self) -> int:
         return self.layout.num_channels
+
+    @property
+    def num_weights(self) -> int:
+        """P = D K, the trajectory weights of eq. (4) (the context, if any, follows them)."""
+        return self.layout.num_channels * self.num_basis
+
+    @property
+    def context_size(self) -> int:
+        """c, the number of context values appended to every weight vector (0: no context)."""
+        return 0 if self.context_spec is None else self.context_spec.size
 
     @property
     def fitted(self) -> bool:
@@ -288,6 +380,11 @@ class TacProMPMixture(nn.Module):
                    orientation=self.orientation, scale_groups=list(self.scale_groups),
                    n_init=self.n_init, max_iter=self.max_iter, tol=self.tol, seed=self.seed,
                    max_rank=self.max_rank, init=self.init, scale_range=list(self.scale_range))
+        if self.context_spec is not None:
+            cfg["context"], cfg["context_noise"] = self.context_spec.config()
+        if self.arm_frame != "world":
+            cfg.update(arm_frame=self.arm_frame, frame_context=self.frame_context,
+                       frame_ramp=list(self.frame_ramp))
         if type(self) is TacProMPMixture:
             cfg["n_components"] = self.n_components
         return cfg
@@ -309,13 +406,13 @@ class TacProMPMixture(nn.Module):
         ValueError naming the problem."""
         if not isinstance(state, Mapping):
             raise ValueError(f"{where}: expected a mapping of tensors, got {type(state).__name__}")
-        missing = [k for k in _FITTED if k not in state]
-        extra = sorted(set(state) - set(_FITTED))
+        missing = [k for k in self._fitted if k not in state]
+        extra = sorted(set(state) - set(self._fitted))
         if missing or extra:
             raise ValueError(f"{where}: " + "; ".join(
                 ([f"missing keys {missing}"] if missing else []) +
                 ([f"unexpected keys {extra}"] if extra else [])))
-        for k in _FITTED:
+        for k in self._fitted:
             v = state[k]
             if not isinstance(v, Tensor) or not v.is_floating_point():
                 raise ValueError(f"{where}: {k!r} must be a floating-point tensor, got "
@@ -323,11 +420,15 @@ class TacProMPMixture(nn.Module):
             if not bool(torch.isfinite(v).all()):
                 raise ValueError(f"{where}: {k!r} holds NaN or inf")
         d, k_basis, t = self.num_channels, self.num_basis, self.num_steps
-        p = d * k_basis
+        p = d * k_basis + self.context_size
         c = state["log_weights"].shape[0] if state["log_weights"].ndim == 1 else -1
         r = state["factor"].shape[-1] if state["factor"].ndim == 2 else -1
         want = {"offset": (d,), "scale": (d,), "mean": (c, p), "factor": (p, r),
                 "core": (c, r, r), "sigma2": (), "log_weights": (c,), "prior_var": (c, t, d)}
+        if self.context_spec is not None:
+            want.update(ctx_offset=(self.context_size,), ctx_scale=(self.context_size,))
+        if self.arm_frame == "object":
+            want["frame_object"] = (c,)
         for k, shape in want.items():
             if tuple(state[k].shape) != shape or c < 1 or r < 1:
                 raise ValueError(f"{where}: {k!r} has shape {tuple(state[k].shape)}, expected "
@@ -343,6 +444,13 @@ class TacProMPMixture(nn.Module):
                              f"configuration")
         if not bool((state["scale"] > 0).all()) or float(state["sigma2"]) <= 0:
             raise ValueError(f"{where}: 'scale' and 'sigma2' must be positive")
+        if self.context_spec is not None and not bool((state["ctx_scale"] > 0).all()):
+            raise ValueError(f"{where}: 'ctx_scale' must be positive")
+        if self.arm_frame == "object":
+            fo = state["frame_object"]
+            m = self.context_spec.sizes[self.frame_context] // 3
+            if not bool(((fo == fo.round()) & (fo >= 0) & (fo < m)).all()):
+                raise ValueError(f"{where}: 'frame_object' must hold object indices 0 .. {m - 1}")
         _, info = torch.linalg.cholesky_ex(state["core"].to(torch.float64))
         if bool((info != 0).any()):
             raise ValueError(f"{where}: 'core' (the component covariances) is not positive "
@@ -350,7 +458,7 @@ class TacProMPMixture(nn.Module):
 
     def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
         # Fitted buffers have data-dependent shapes: take them from the checkpoint.
-        for name in _FITTED:
+        for name in self._fitted:
             key = prefix + name
             if key in state_dict:
                 ref = getattr(self, name)
@@ -361,15 +469,24 @@ class TacProMPMixture(nn.Module):
         super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
 
     # ------------------------------------------------------------------ preprocessing
-    def preprocess(self, demos, fit: bool = False) -> tuple[Tensor, Tensor]:
+    def preprocess(self, demos, fit: bool = False, context=None) -> tuple[Tensor, Tensor]:
         """Demos -> (raw, normalised) trajectories (N, T, D) in float64.
 
         ``raw`` is resampled to T phase steps with sign-consistent quaternions (the ground truth
         that predictions are scored against); ``normalised`` has eq. (13) applied. With
         ``fit=True`` the quaternion reference and the min-max scaler are fit on these demos.
+        With ``arm_frame="object"`` the demos' ``context`` (raw, see :meth:`fit`) is needed:
+        ``normalised`` then holds the arm relative to the blended frame, ``raw`` stays in the world.
         """
         demos = as_demo_list(demos, self.num_channels)
         traj = resample([d.to(torch.float64) for d in demos], self.num_steps)
+        if self.arm_frame == "object":
+            raw_ctx = self.context_spec.stack(context, traj.shape[0], device=traj.device)
+            poses, _ = self._demo_frames(traj, raw_ctx)
+            chans = self.layout.channels(self.orientation)
+            traj = traj.clone()
+            alpha = self.frame_alpha.to(traj)
+            traj[..., chans] = frames.to_frame(traj[..., chans], poses[:, None, :], alpha)
         if self._quat:
             q = traj[..., self._quat]
             err = (q.norm(dim=-1) - 1).abs().mean()
@@ -388,7 +505,41 @@ class TacProMPMixture(nn.Module):
             chans = [c for g in self.scale_groups for c in self.layout.channels(g)]
             self.offset, self.scale = fit_minmax(traj, chans, value_range=self.scale_range)
         offset, scale = self.offset.to(traj), self.scale.to(traj)
-        return traj, (traj - offset) / scale
+        normalised = (traj - offset) / scale
+        if self.arm_frame == "object":
+            chans = self.layout.channels(self.orientation)
+            traj = traj.clone()
+            traj[..., chans] = frames.from_frame(traj[..., chans], poses[:, None, :],
+                                                 self.frame_alpha.to(traj))
+        return traj, normalised
+
+    def _demo_frames(self, traj: Tensor, raw_ctx: Tensor) -> tuple[Tensor, Tensor]:
+        """Each demo's frame pose (N, 3) and frame object (N,) long: of the frame context's
+        objects, the one nearest (x, y) to the demo's final arm position."""
+        poses = raw_ctx[:, self.context_spec.slices[self.frame_context]]
+        poses = poses.reshape(poses.shape[0], -1, 3)                          # (N, M, 3)
+        final = traj[:, -1, self.layout.channels(self.orientation)[:3]]
+        index = frames.nearest_object(final, poses)
+        return poses[torch.arange(poses.shape[0], device=poses.device), index], index
+
+    def standardise_context(self, raw_ctx: Tensor) -> Tensor:
+        """Raw context (..., c) -> the standardised values appended to the weights."""
+        return (raw_ctx - self.ctx_offset.to(raw_ctx)) / self.ctx_scale.to(raw_ctx)
+
+    def extended_weights(self, demos, context=None) -> Tensor:
+        """Weight vectors (N, P + c) of whole demonstrations: eq. (4) and the standardised
+        context (what the mixture is fit on)."""
+        self._require_fitted()
+        if self.context_spec is None:
+            if context is not None:
+                raise ValueError("context given to a model without context")
+            _, normalised = self.preprocess(demos)
+            return self.weights(normalised.to(self.mean))
+        demos = as_demo_list(demos, self.num_channels)
+        raw_ctx = self.context_spec.stack(context, len(demos), device=self.mean.device)
+        _, normalised = self.preprocess(demos, context=raw_ctx)
+        w = self.weights(normalised.to(self.mean))
+        return torch.cat([w, self.standardise_context(raw_ctx.to(self.mean))], -1)
 
     def weights(self, normalised: Tensor) -> Tensor:
         """Stacked weight vectors (N, D*K) of normalised trajectories (N, T, D), eq. (4)."""
@@ -396,8 +547,11 @@ class TacProMPMixture(nn.Module):
         return w.reshape(w.shape[0], -1)
 
     # ------------------------------------------------------------------ fitting
-    def fit(self, demos, callback=None) -> "TacProMPMixture":
+    def fit(self, demos, callback=None, *, context=None) -> "TacProMPMixture":
         """Fit on demonstrations: (N, T, D) or a list of (T_i, D) tensors, raw units.
+
+        A model with context needs ``context``: a mapping {group: (N, size)} naming every group,
+        or an (N, c) tensor in group order (raw units, e.g. metres and radians).
 
         ``callback(iteration, log_likelihood)`` is called after every EM iteration with the
         highest mean per-demo log-likelihood over the restarts. The model's device and dtype
@@ -410,26 +564,39 @@ class TacProMPMixture(nn.Module):
             model = TacProMPMixture(3, seed=0).fit(demos)
             model.n_iter_, model.log_likelihood_, model.history_   # EM iterations, per-demo ll
         """
-        data = self.prepare_fit(demos)
+        data = self.prepare_fit(demos, context=context)
         const = data.span.const
         report = None if callback is None else \
             (lambda it, ll: callback(it, float(ll.max()) + const))
         return self.store_fit(data, self.start_em(data).run(report).result())
 
-    def prepare_fit(self, demos) -> FitData:
+    def prepare_fit(self, demos, context=None) -> FitData:
         """Everything a fit needs before EM: the quaternion reference and the min-max scaling fit
         on ``demos`` (``preprocess(fit=True)``), the demos' weight span and the features that seed
-        half the restarts. The model is float64 until :meth:`store_fit`."""
+        half the restarts; with context, its standardisation and the span extended by the
+        context axes (see :meth:`span_with_context`). The model is float64 until
+        :meth:`store_fit`."""
         demos = as_demo_list(demos, self.num_channels)
         need = max(2, self.n_components)
         if len(demos) < need:
             raise ValueError(f"{len(demos)} demonstrations for {self.n_components} components: "
                              f"need at least {need}")
         device, dtype = demos[0].device, demos[0].dtype
+        if self.context_spec is None:
+            if context is not None:
+                raise ValueError("context given to a model without context: construct it with "
+                                 "context={group: size}")
+            self.to(device=device, dtype=torch.float64)
+            raw, normalised = self.preprocess(demos, fit=True)
+            span = self.span(self.weights(normalised))
+            return FitData(raw, span, self.init_features(normalised), device, dtype)
+        raw_ctx = self.context_spec.stack(context, len(demos), device=device)
         self.to(device=device, dtype=torch.float64)
-        raw, normalised = self.preprocess(demos, fit=True)
-        span = self.span(self.weights(normalised))
-        return FitData(raw, span, self.init_features(normalised), device, dtype)
+        self.ctx_offset, self.ctx_scale = standardiser(raw_ctx)
+        raw, normalised = self.preprocess(demos, fit=True, context=raw_ctx)
+        span = self.span_with_context(self.weights(normalised), self.standardise_context(raw_ctx))
+        index = self._demo_frames(raw, raw_ctx)[1] if self.arm_frame == "object" else None
+        return FitData(raw, span, self.init_features(normalised), device, dtype, index)
 
     def em_settings(self, n_components: int | None = None) -> EMSettings:
         """This model's EM settings, for ``n_components`` (default: the model's)."""
@@ -458,8 +625,16 @@ class TacProMPMixture(nn.Module):
         self.core = gmm.covs[0]
         self.log_weights = gmm.log_weights[0]
         self.sigma2 = span.sigma2
-        self.prior_var = cond.trajectory_prior_variance(self.basis.to(factor), factor, self.core,
-                                                        self.sigma2, self.num_channels)
+        self.prior_var = cond.trajectory_prior_variance(
+            self.basis.to(factor), factor[:self.num_weights] if self.context_spec else factor,
+            self.core, self.sigma2, self.num_channels)
+        if self.arm_frame == "object":
+            # each component's frame object: the one most of its demos (by responsibility) took
+            logp = component_log_prob(span.z[None], gmm.means, gmm.covs)[0] + self.log_weights
+            resp = torch.softmax(logp, -1)                                       # (N, C)
+            m = self.context_spec.sizes[self.frame_context] // 3
+            votes = resp.T @ torch.nn.functional.one_hot(data.frame_index, m).to(resp)
+            self.frame_object = votes.argmax(-1).to(resp)
         self.history_ = (gmm.history[:, 0] + span.const).tolist()
         self.n_iter_ = gmm.n_iter
         self.log_likelihood_ = float(gmm.log_likelihood[0]) + span.const
@@ -477,6 +652,27 @@ class TacProMPMixture(nn.Module):
         const = -0.5 * (p - r) * math.log(2 * math.pi * sigma2) - 0.5 * resid / sigma2
         return WeightSpan(mu0, factor, z, torch.tensor(sigma2, dtype=w.dtype, device=w.device),
                           const)
+
+    def span_with_context(self, w: Tensor, ctx: Tensor) -> WeightSpan:
+        """The span of weights (N, P) (:meth:`span`, unchanged) extended by the axes of the
+        standardised context ctx (N, c): U_ext = blockdiag(U, I_c), z_ext = [z, ctx - mean].
+
+        The context axes are always in the span, so the context's covariance (and its
+        correlation with the weights) is what EM fits in every component, shrinkage and ``reg``
+        included, and never the ``sigma2`` of weight directions no demo visits (with N <= P
+        the joint span of [w, ctx] would generally not contain the context axes); the part
+        outside the span is that of the weights alone, so ``sigma2`` and ``const`` are the
+        same as without context.
+        """
+        base = self.span(w)
+        p, r = base.factor.shape
+        c = ctx.shape[1]
+        factor = torch.zeros(p + c, r + c, dtype=w.dtype, device=w.device)
+        factor[:p, :r] = base.factor
+        factor[p:, r:] = torch.eye(c, dtype=w.dtype, device=w.device)
+        mu_c = ctx.mean(0)
+        return WeightSpan(torch.cat([base.mu0, mu_c]), factor,
+                          torch.cat([base.z, ctx - mu_c], -1), base.sigma2, base.const)
 
     def init_features(self, normalised: Tensor) -> Tensor | None:
         """Standardised final states (N, D) of normalised demos, seeding half the EM starts."""
@@ -502,14 +698,80 @@ class TacProMPMixture(nn.Module):
         return traj, var * scale ** 2
 
     def mean_trajectory(self, w: Tensor) -> Tensor:
-        """Psi w of eq. (3): normalised weight vectors (..., P) -> trajectories (..., T, D)."""
+        """Psi w of eq. (3): normalised weight vectors (..., P) -> trajectories (..., T, D).
+        Extended vectors (..., P + c) are taken as their first P entries."""
+        if w.shape[-1] != self.num_weights:
+            w = w[..., :self.num_weights]
         w = w.reshape(*w.shape[:-1], self.num_channels, self.num_basis)
         return trajectories_from_weights(w, self.basis.to(w))
 
     def trajectory_distribution(self) -> tuple[Tensor, Tensor]:
-        """Prior mean and per-step variance of every component, eq. (3): (n_components, T, D)."""
+        """Prior mean and per-step variance of every component, eq. (3): (n_components, T, D).
+        With ``arm_frame="object"`` the arm is mapped to the world with each component's mean
+        context (see :meth:`condition` for the variance)."""
         self._require_fitted()
-        return self.to_raw(self.mean_trajectory(self.mean), self.prior_var)
+        if self.arm_frame != "object":
+            return self.to_raw(self.mean_trajectory(self.mean), self.prior_var)
+        comps = torch.arange(self.n_components, device=self.mean.device)
+        pose = self._frame_pose(self.raw_context(self.mean), comps)
+        cov = torch.stack([self._arm_covariance(c) for c in range(self.n_components)])
+        return self._to_world(self.mean_trajectory(self.mean), self.prior_var, pose, cov)
+
+    # ------------------------------------------------------------------ context and frames
+    def raw_context(self, w: Tensor) -> Tensor:
+        """The context part of extended weight vectors (..., P + c) in raw units (..., c)."""
+        return w[..., self.num_weights:] * self.ctx_scale + self.ctx_offset
+
+    def _frame_pose(self, raw_ctx: Tensor, comp: Tensor) -> Tensor:
+        """The planar frame pose (..., 3) of component(s) ``comp`` (...) given raw context
+        (..., c): the pose of the component's frame object."""
+        poses = raw_ctx[..., self.context_spec.slices[self.frame_context]]
+        poses = poses.reshape(*poses.shape[:-1], -1, 3)                      # (..., M, 3)
+        j = self.frame_object[comp].long()
+        return poses.gather(-2, j[..., None, None].expand(*j.shape, 1, 3))[..., 0, :]
+
+    def _arm_covariance(self, c: int, moments: cond.Conditioned | None = None) -> Tensor:
+        """Per-step covariance (T, 7, 7) of the arm channels (orientation group) of component c
+        in the model frame, normalised units; after conditioning with ``moments``."""
+        chans = self.layout.channels(self.orientation)
+        p, k = self.num_weights, self.num_basis
+        basis = self.basis.to(self.mean)
+        u = self.factor[:p].reshape(self.num_channels, k, -1)[chans]          # (7, K, r)
+        a = torch.einsum("tk,dkr->tdr", basis, u)                            # (T, 7, r)
+        eye = torch.eye(self.core.shape[-1], dtype=a.dtype, device=a.device)
+        cov = a @ (self.core[c] - self.sigma2 * eye) @ a.transpose(-1, -2)
+        cov = cov + self.sigma2 * (basis ** 2).sum(-1)[:, None, None] * \
+            torch.eye(len(chans), dtype=a.dtype, device=a.device)
+        if moments is not None:
+            white = torch.linalg.solve_triangular(moments.chol,
+                                                  moments.cross[..., :p, :].transpose(-1, -2),
+                                                  upper=False)                  # (m, P)
+            q = white.reshape(white.shape[0], self.num_channels, k)[:, chans] @ basis.T
+            cov = cov - torch.einsum("mit,mjt->tij", q, q)                     # (T, 7, 7)
+        return cov
+
+    def _to_world(self, traj: Tensor, var: Tensor | None, pose: Tensor,
+                  cov: Tensor | None = None, linear: bool = False):
+        """Normalised model-frame trajectories (n, T, D) (and variances (n | 1, T, D) with the
+        arm's model-frame covariances ``cov`` (n | 1, T, 7, 7)) -> raw world units for frame
+        poses ``pose`` (n, 3): eq. (13) undone, the arm mapped by :func:`frames.from_frame` and
+        its covariance by J cov J^T (the frame taken as known), quaternions normalised (not
+        with ``linear``)."""
+        chans = self.layout.channels(self.orientation)
+        alpha = self.frame_alpha.to(traj)
+        lin = traj * self.scale + self.offset
+        lin = lin.clone()
+        lin[..., chans] = frames.from_frame(lin[..., chans], pose[..., None, :], alpha)
+        out = lin if linear else self.to_raw(lin, offset=torch.zeros_like(self.offset),
+                                             scale=torch.ones_like(self.scale))
+        if var is None:
+            return out
+        var = (var * self.scale ** 2).expand(*out.shape).clone()
+        s = self.scale[chans]
+        jac = frames.frame_jacobian(alpha * pose[..., None, 2])                 # (n, T, 7, 7)
+        world = jac @ (cov * s[:, None] * s[None, :]) @ jac.transpose(-1, -2)
+        var[..., chans] = world.diagonal(dim1=-2, dim2=-1).clamp_min(0)
+        return out, var
 
     @property
     def mixture_weights(self) -> Tensor:
@@ -532,7 +794,11 @@ class TacProMPMixture(nn.Module):
         """Trajectories from the prior mixture: (n, T, D), raw units."""
         self._require_fitted()
         comp = torch.multinomial(self.mixture_weights, n, replacement=True, generator=generator)
-        return self.to_raw(self.mean_trajectory(self._sample_weights(comp, generator)))
+        w = self._sample_weights(comp, generator)
+        if self.arm_frame == "object":      # each draw mapped with its own context
+            return self._to_world(self.mean_trajectory(w), None,
+                                  self._frame_pose(self.raw_context(w), comp))
+        return self.to_raw(self.mean_trajectory(w))
 
     def log_prob_weights(self, w: Tensor) -> Tensor:
         """log N(w | mu_d, Sigma_d) of normalised weight vectors w (N, P): (N, n_components)."""
@@ -547,18 +813,36 @@ class TacProMPMixture(nn.Module):
         maha = (white ** 2).sum(-1) + resid.clamp_min(0) / self.sigma2
         return -0.5 * (maha + logdet + p * math.log(2 * math.pi))
 
-    def responsibilities(self, demos) -> Tensor:
-        """p(d | whole demonstration) (N, n_components), eq. (8) for new demos."""
-        _, normalised = self.preprocess(demos)
-        w = self.weights(normalised.to(self.mean))
+    def responsibilities(self, demos, context=None) -> Tensor:
+        """p(d | whole demonstration) (N, n_components), eq. (8) for new demos (and their
+        ``context``, as in :meth:`fit`, for a model with context)."""
+        if self.context_spec is None and context is None:
+            _, normalised = self.preprocess(demos)
+            w = self.weights(normalised.to(self.mean))
+        else:
+            w = self.extended_weights(demos, context)
         return torch.softmax(self.log_prob_weights(w) + self.log_weights, -1)
 
     # ------------------------------------------------------------------ conditioning
-    def observation(self, observations: Mapping, at: int | Sequence[int] = -1
-                    ) -> tuple[cond.ObservationModel, Tensor, tuple]:
+    def observation(self, observations: Mapping, at=-1, context=None
+                    ) -> tuple[cond.ObservationModel | cond.StackedObservation, Tensor, tuple]:
         """The observation model H of eq. (5) for ``observations`` {group: raw values} at steps
-        ``at`` (see :meth:`condition` for the shapes), the normalised targets y (*b, m) and the
-        batch shape *b."""
+        ``at`` (and ``context``; see :meth:`condition` for the shapes), the normalised targets
+        y (*b, m) and the batch shape *b."""
+        if self._legacy(at, context):
+            return self._observation_legacy(observations, at)
+        return self._observe(observations, at, context)[:3]
+
+    def _legacy(self, at, context) -> bool:
+        """One set of steps for every group, no context: the original observation model."""
+        if context is not None and self.context_spec is None:
+            raise ValueError("context given to a model without context: construct it with "
+                             "context={group: size}")
+        return self.context_spec is None and not isinstance(at, Mapping)
+
+    def _observation_legacy(self, observations: Mapping, at: int | Sequence[int] = -1
+                            ) -> tuple[cond.ObservationModel, Tensor, tuple]:
+        """The original observation model: one set of steps for all groups, no context."""
         scalar_at = isinstance(at, int) and not isinstance(at, bool)
         idx = self._steps([at] if scalar_at else list(at))
         channels, values, batch = [], [], None
@@ -587,6 +871,109 @@ class TacProMPMixture(nn.Module):
                                     self.noise_var.to(**opts)[ch], self.num_channels)
         return obs, y.reshape(*batch, -1), batch
 
+    def _observe(self, observations: Mapping, at, context):
+        """The general observation model (:class:`conditioning.StackedObservation`): every group
+        at its own steps, and context. Returns (H, y (*b, m), *b, observed raw frame context
+        (*b, 3 M) or None)."""
+        opts = dict(device=self.offset.device, dtype=self.offset.dtype)
+        if isinstance(at, Mapping):
+            unknown = sorted(set(at) - set(observations))
+            if unknown:
+                raise ValueError(f"at names group(s) {unknown} that are not observed; observed: "
+                                 f"{list(observations)}")
+            missing = [g for g in observations if g not in at]
+            if missing:
+                raise ValueError(f"at gives no step for observed group(s) {missing}")
+            steps_of = dict(at)
+        else:
+            steps_of = {g: at for g in observations}
+        parsed, batches = [], []
+        for group, value in observations.items():
+            chans = self.layout.channels(group)  # raises on an unknown group
+            a = steps_of[group]
+            scalar = _is_int(a)
+            if not scalar and not isinstance(a, (list, tuple, range)):
+                raise TypeError(f"at for group {group!r} must be an int or a list of ints, got "
+                                f"{a!r}")
+            idx = self._steps([int(a)] if scalar else list(a))
+            v = torch.as_tensor(value).to(**opts)
+            want = (len(chans),) if scalar else (len(idx), len(chans))
+            if tuple(v.shape[-len(want):]) != want or v.ndim > len(want) + 1:
+                raise ValueError(f"observation of {group!r} has shape {tuple(v.shape)}; expected "
+                                 f"{want} or (B, {', '.join(map(str, want))})")
+            if not bool(torch.isfinite(v).all()):
+                raise ValueError(f"observation of {group!r} holds NaN or inf")
+            if scalar:
+                v = v.unsqueeze(-2)
+            batches.append(tuple(v.shape[:-2]))
+            parsed.append((group, chans, idx, v))
+        ctx = [] if context is None else self.context_spec.observed(context, **opts)
+        batches += [tuple(v.shape[:-1]) for _, _, v in ctx]
+        try:
+            batch = tuple(torch.broadcast_shapes(*batches))
+        except RuntimeError:
+            raise ValueError(f"observations disagree in batch shape: {batches}") from None
+        frame_ctx = None
+        if self.arm_frame == "object":
+            frame_ctx = next((v for g, _, v in ctx if g == self.frame_context), None)
+        blocks, values = [], []
+        for group, chans, idx, v in parsed:
+            if self._quat and group == self.orientation:
+                v = self._observed_arm(v, idx, frame_ctx)
+            ch = torch.tensor(chans, device=opts["device"], dtype=torch.long)
+            y = (v - self.offset[ch]) / self.scale[ch]
+            values.append(y.expand(*batch, *y.shape[-2:]).reshape(*batch, -1))
+            blocks.append((self.basis.to(**opts)[idx], ch, self.noise_var.to(**opts)[ch]))
+        cidx, cnoise = None, None
+        if ctx:
+            cidx = torch.tensor([i for _, ii, _ in ctx for i in ii], device=opts["device"],
+                                dtype=torch.long)
+            raw = torch.cat([v.expand(*batch, v.shape[-1]) for _, _, v in ctx], -1)
+            values.append(self.standardise_context_at(raw, cidx))
+            cnoise = self.context_spec.noise_vector(**opts)[cidx] / self.ctx_scale[cidx] ** 2
+        obs = cond.StackedObservation(blocks, self.num_channels, self.num_basis, cidx, cnoise,
+                                      self.context_size)
+        if frame_ctx is not None:
+            frame_ctx = frame_ctx.expand(*batch, frame_ctx.shape[-1])
+        return obs, torch.cat(values, -1), batch, frame_ctx
+
+    def standardise_context_at(self, raw: Tensor, index: Tensor) -> Tensor:
+        """Standardise raw values (..., n) of the context entries ``index`` (n,)."""
+        return (raw - self.ctx_offset[index]) / self.ctx_scale[index]
+
+    def _observed_arm(self, v: Tensor, idx: list[int], frame_ctx: Tensor | None) -> Tensor:
+        """Observed arm poses (*b, n_t, 7) (world) -> the model's coordinates: into the blended
+        frame (``arm_frame="object"``), quaternion signs in the hemisphere of the prior mixture
+        mean at those steps (q and -q are one rotation; the model's quaternions are
+        sign-consistent)."""
+        chans = self.layout.channels(self.orientation)
+        if self.arm_frame == "object":
+            alpha = self.frame_alpha.to(v)[idx]                               # (n_t,)
+            if bool((alpha > 0).any()):
+                if frame_ctx is None:
+                    raise ValueError(f"observing {self.orientation!r} at a step past the start "
+                                     f"(frame blend > 0) in an arm_frame='object' model needs "
+                                     f"context={{{self.frame_context!r}: pose}} too")
+                objs = torch.unique(self.frame_object)
+                if objs.numel() > 1:
+                    raise ValueError(f"observing {self.orientation!r} at a step past the start "
+                                     f"is not supported when components use different frame "
+                                     f"objects ({objs.long().tolist()}); observe it at step 0")
+                j = int(objs[0])
+                pose = frame_ctx[..., 3 * j:3 * j + 3]
+                v = frames.to_frame(v, pose[..., None, :], alpha)
+        k = self.num_basis
+        mean = self.mean[:, :self.num_weights].reshape(self.n_components, self.num_channels, k)
+        q_mean = torch.einsum("tk,cqk->ctq", self.basis.to(v)[idx], mean[:, self._quat])
+        q_mean = (self.mixture_weights[:, None, None] * q_mean).sum(0)          # (n_t, 4)
+        q_mean = q_mean * self.scale[self._quat] + self.offset[self._quat]
+        q_pos = [chans.index(c) for c in self._quat]
+        q = v[..., q_pos]
+        sign = torch.where((q * q_mean).sum(-1, keepdim=True) < 0, -1.0, 1.0).to(v)
+        out = v.clone()
+        out[..., q_pos] = q * sign
+        return out
+
     def _steps(self, steps: list) -> list[int]:
         """Time steps (ints in -T .. T-1) as indices 0 .. T-1."""
         if not steps:
@@ -607,15 +994,28 @@ class TacProMPMixture(nn.Module):
         return TrajectoryPosterior(mean[comp], var[comp], comp, probs, torch.zeros_like(probs),
                                    self.mean[comp])
 
-    def condition(self, observations: Mapping[str, Tensor], at: int | Sequence[int] = -1,
-                  mixture: bool = False, extrapolation_level: float = 1 - 1e-6
-                  ) -> TrajectoryPosterior:
+    def condition(self, observations: Mapping[str, Tensor], at=-1, mixture: bool = False,
+                  extrapolation_level: float = 1 - 1e-6, *, context=None) -> TrajectoryPosterior:
         """Condition on desired observations, e.g. ``{"tactile": s_star}`` at the last step.
 
         ``observations`` maps group names to raw-unit values of shape (c,) or (B, c) for an int
-        ``at``, (len(at), c) or (B, len(at), c) for a list. Conditioning happens on the most
-        probable component d* (eq. 10); with ``mixture=True`` every component is conditioned and
-        the posterior mixture is returned moment-matched (mean and variance of the mixture).
+        ``at``, (len(at), c) or (B, len(at), c) for a list. ``at`` is one int or list for every
+        group, or a mapping {group: int | list} giving each observed group its own steps.
+        ``context`` (models with context): {group: (size,) or (B, size)} for any subset of the
+        context groups (or a (c,) / (B, c) tensor of all), raw units, observed with the model's
+        ``context_noise``. Unbatched values broadcast against batched ones.
+
+        Conditioning happens on the most probable component d* (eq. 10), chosen by the marginal
+        likelihood of everything observed, context included; with ``mixture=True`` every
+        component is conditioned and the posterior mixture is returned moment-matched (mean and
+        variance of the mixture).
+
+        With ``arm_frame="object"`` the posterior is computed in the blended frame and mapped
+        to the world with the observed frame context (else the posterior mean of the context):
+        the mean exactly, the variance as diag(J Sigma J^T) of the model-frame covariance Sigma
+        of each step's arm pose with the frame held fixed (the frame's own measurement
+        uncertainty is not propagated). Arm observations are mapped into the blended frame
+        with the observed context before conditioning.
 
         Extrapolation: an observation whose squared Mahalanobis distance under d*'s predictive
         exceeds the ``extrapolation_level`` quantile of the chi-square distribution with m (the
@@ -628,6 +1028,9 @@ class TacProMPMixture(nn.Module):
 
             post = model.condition({"tactile": s_star}, at=-1)          # s_star (15,) or (B, 15)
             post = model.condition({"tactile": S, "hand": H}, at=[150, 199])  # S (2, 15), H (2, 5)
+            post = model.condition({"tactile": s_star, "arm": a0, "hand": h0},
+                                   at={"tactile": -1, "arm": 0, "hand": 0},
+                                   context={"object": pose})     # a context model
             post.mean[..., model.layout.slices["arm"]]     # the inferred arm trajectory (T, 7)
             post.component_probs, post.extrapolating       # p(d | y*) (eq. 10); far from the demos?
         """
@@ -637,19 +1040,28 @@ class TacProMPMixture(nn.Module):
         self._require_fitted()
         if not isinstance(observations, Mapping):
             raise TypeError("observations must be a mapping {group: values}")
-        if not observations:
+        legacy = self._legacy(at, context)
+        if not observations and context is None:
             return self._prior_posterior()
-        obs, y, batch = self.observation(observations, at)
+        frame_ctx = None
+        if legacy:
+            obs, y, batch = self._observation_legacy(observations, at)
+        else:
+            obs, y, batch, frame_ctx = self._observe(observations, at, context)
         cm = cond.MixtureConditioning(self.mean, self.core, self.log_weights, self.factor,
                                       self.sigma2, obs, y.reshape(-1, y.shape[-1]))
-        if mixture:
+        if self.arm_frame == "object":
+            fc = None if frame_ctx is None else frame_ctx.reshape(-1, frame_ctx.shape[-1])
+            w, traj, var = self._condition_object_frame(cm, fc, mixture)
+        elif mixture:
             w, traj, var = self._moment_matched(cm)
+            traj, var = self.to_raw(traj, var)
         else:
             w = cm.weights_mean()
             traj = self.mean_trajectory(w)
             comps, which = torch.unique(cm.component, return_inverse=True)
             var = torch.stack([self._posterior_variance(cm, c) for c in comps.tolist()])[which]
-        traj, var = self.to_raw(traj, var)
+            traj, var = self.to_raw(traj, var)
         shape = lambda x: x.reshape(*batch, *x.shape[1:])  # noqa: E731
         rows = torch.arange(cm.y.shape[0], device=cm.y.device)
         maha2 = cm.mahalanobis2[rows, cm.component]
@@ -664,16 +1076,67 @@ class TacProMPMixture(nn.Module):
                 f"{extrapolation_level:g} chi-square quantile for {cm.y.shape[-1]} observed "
                 f"values); the posterior is an extrapolation (see posterior.extrapolating)",
                 ExtrapolationWarning, stacklevel=2)
+        ctx_mean = None if self.context_spec is None else shape(self.raw_context(w))
         return TrajectoryPosterior(shape(traj), shape(var), cm.component.reshape(batch),
                                    shape(cm.probs), shape(cm.log_marginal), shape(w),
                                    partial(self._posterior_weight_covariance, cm, batch),
-                                   partial(self._posterior_sample, cm, batch),
+                                   partial(self._posterior_sample, cm, batch, frame_ctx),
                                    maha2.sqrt().reshape(batch), extrapolating.reshape(batch),
-                                   math.sqrt(limit))
+                                   math.sqrt(limit), ctx_mean)
+
+    def _map_pose(self, w: Tensor, comp: Tensor, frame_ctx: Tensor | None) -> Tensor:
+        """Frame pose (n, 3) for mapping a posterior to the world: from the observed frame
+        context (n, 3 M) if given, else from the context part of the weights w (n, P + c)."""
+        raw = self.raw_context(w)
+        if frame_ctx is not None:
+            raw = raw.clone()
+            raw[..., self.context_spec.slices[self.frame_context]] = frame_ctx
+        return self._frame_pose(raw, comp)
+
+    def _condition_object_frame(self, cm: cond.MixtureConditioning, frame_ctx: Tensor | None,
+                                mixture: bool) -> tuple[Tensor, Tensor, Tensor]:
+        """Posterior weights (n, P + c), world mean (n, T, D) and variance (n, T, D) of an
+        ``arm_frame="object"`` model (on d*, or moment-matched over components)."""
+        n = cm.y.shape[0]
+        rows = torch.arange(n, device=cm.y.device)
+        if not mixture:
+            w = cm.weights_mean()
+            pose = self._map_pose(w, cm.component, frame_ctx)
+            traj = self.mean_trajectory(w)
+            var = torch.empty_like(traj)
+            cov = torch.empty(*traj.shape[:2], 7, 7, dtype=traj.dtype, device=traj.device)
+            for c in torch.unique(cm.component).tolist():
+                sel = cm.component == c
+                var[sel] = self._posterior_variance(cm, c)
+                cov[sel] = self._arm_covariance(c, cm.moments(c))
+            traj, var = self._to_world(traj, var, pose, cov)
+            return w, traj, var
+        ws, trajs, varis = [], [], []
+        for c in range(self.n_components):
+            comp = torch.full((n,), c, device=cm.y.device, dtype=torch.long)
+            w_c = cm.posterior_mean(c, rows)
+            # the mixture's moments are those of Psi w: quaternions normalised after mixing
+            t_c, v_c = self._to_world(self.mean_trajectory(w_c), self._posterior_variance(cm, c),
+                                      self._map_pose(w_c, comp, frame_ctx),
+                                      self._arm_covariance(c, cm.moments(c)), linear=True)
+            ws.append(w_c)
+            trajs.append(t_c)
+            varis.append(v_c)
+        pw = cm.probs[..., None, None]
+        traj_all, var_all = torch.stack(trajs, 1), torch.stack(varis, 1)
+        traj = (pw * traj_all).sum(1)
+        var = ((pw * (var_all + traj_all ** 2)).sum(1) - traj ** 2).clamp_min(0)
+        traj = traj.clone()
+        traj[..., self._quat] = normalize(traj[..., self._quat])
+        return (cm.probs[..., None] * torch.stack(ws, 1)).sum(1), traj, var
 
     def _posterior_variance(self, cm: cond.MixtureConditioning, c: int) -> Tensor:
         """Per-step variance (T, D) of component c after conditioning: eq. (7) through eq. (3)."""
-        red = cond.trajectory_variance_reduction(self.basis, cm.moments(c), self.num_channels)
+        mom = cm.moments(c)
+        if self.context_spec is not None:      # the trajectory weights' rows of Sigma H^T
+            mom = cond.Conditioned(mom.cross[..., :self.num_weights, :], mom.chol,
+                                   mom.prior_obs_mean)
+        red = cond.trajectory_variance_reduction(self.basis, mom, self.num_channels)
         return (self.prior_var[c] - red).clamp_min(0)
 
     def _moment_matched(self, cm: cond.MixtureConditioning) -> tuple[Tensor, Tensor, Tensor]:
@@ -697,11 +1160,17 @@ class TacProMPMixture(nn.Module):
                 for c in cm.component.tolist()]
         return torch.stack(covs).reshape(*batch, *covs[0].shape)
 
-    def _posterior_sample(self, cm: cond.MixtureConditioning, batch: tuple, k: int,
+    def _posterior_sample(self, cm: cond.MixtureConditioning, batch: tuple,
+                          frame_ctx: Tensor | None, k: int,
                           generator: torch.Generator | None = None) -> Tensor:
         """k trajectories (k, *b, T, D) from the posterior of every observation's component d*,
         by Matheron's rule: a prior draw moved by the gain times the innovation of a noisy
-        draw of the observation is an exact posterior draw."""
+        draw of the observation is an exact posterior draw. With ``arm_frame="object"`` every
+        draw is mapped to the world with the frame the posterior mean uses."""
+        if self.arm_frame == "object":
+            w = cm.weights_mean()
+            fc = None if frame_ctx is None else frame_ctx.reshape(-1, frame_ctx.shape[-1])
+            pose = self._map_pose(w, cm.component, fc)                        # (n, 3)
         out = []
         for i, c in enumerate(cm.component.tolist()):
             mom = cm.moments(c)
@@ -709,8 +1178,13 @@ class TacProMPMixture(nn.Module):
             eps = torch.randn(k, cm.obs.size, generator=generator, device=w0.device,
                               dtype=w0.dtype) * cm.obs.noise_diag().sqrt()
             shifted = cond.Conditioned(mom.cross, mom.chol, cm.obs.project_mean(w0) + eps)
-            out.append(self.mean_trajectory(cond.posterior_mean(w0, shifted, cm.y[i])))
+            draw = self.mean_trajectory(cond.posterior_mean(w0, shifted, cm.y[i]))
+            if self.arm_frame == "object":
+                draw = self._to_world(draw, None, pose[i].expand(k, 3))
+            out.append(draw)
         draws = torch.stack(out, 1)                                            # (k, n, T, D)
+        if self.arm_frame == "object":
+            return draws.reshape(k, *batch, *draws.shape[-2:])
         return self.to_raw(draws).reshape(k, *batch, *draws.shape[-2:])
 
     def forward(self, tactile: Tensor, at: int | Sequence[int] = -1) -> Tensor:

@@ -18,7 +18,11 @@ class TrajectoryPosterior:
       component         (*b,)        the most probable component d* of eq. (10)
       component_probs   (*b, n_components)  p(d | y*)
       log_marginal      (*b, n_components)  log p(y* | d), eq. (10)
-      weights_mean      (*b, P)      posterior mean of the (normalised) weight vector
+      weights_mean      (*b, P)      posterior mean of the (normalised) weight vector; (*b, P + c)
+                                     for a model with context: the standardised context follows
+      context_mean      (*b, c)      posterior mean of the context in raw units (None: the model
+                                     has no context); equal to an observed context up to its
+                                     measurement noise
       mahalanobis       (*b,)        Mahalanobis distance of the observation under component d*'s
                                      predictive N(H mu, H Sigma H^T + Sigma_y*) (None: prior)
       extrapolating     (*b,)        bool: mahalanobis^2 above the chi-square quantile
@@ -37,6 +41,13 @@ class TrajectoryPosterior:
     and scales the rest by 1 / |q|^2; near a unit-norm mean (|q| ~ 1, the usual case) the
     tangential variances are those reported. Read it as an uncertainty scale, not as a
     distribution on rotations.
+
+    A model with ``arm_frame="object"`` computes the posterior relative to the blended object
+    frame and maps it to the world with the observed context: ``mean`` exactly; ``variance`` of
+    the arm as diag(J Sigma J^T) with J the frame's (rotation, quaternion-product) Jacobian,
+    i.e. the weight uncertainty with the frame held at the observed pose (the context's own
+    measurement noise is not propagated into it); ``weight_covariance()`` and
+    ``weights_mean`` stay in the model frame.
     """
 
     mean: Tensor
@@ -50,6 +61,7 @@ class TrajectoryPosterior:
     mahalanobis: Tensor | None = None
     extrapolating: Tensor | None = None
     extrapolation_threshold: float | None = None
+    context_mean: Tensor | None = None
 
     @property
     def stddev(self) -> Tensor:

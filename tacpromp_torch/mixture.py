@@ -204,9 +204,10 @@ class TacProMPMixture(nn.Module):
             given by ``frame_context`` at the grasp (``frames.py``); the posterior is mapped back
             to the world with the observed (else the inferred) context.
         frame_context: the context group holding the frame's planar pose(s) (x, y, yaw [rad]),
-            3 values per object; with several objects (size 3 M) each demo takes the object
-            nearest (in x, y) to its final arm position, and each component the object most of
-            its demos took (``frame_object``). Default: the only context group.
+            3 values per object, or a list of such groups (their objects in that order); with
+            several objects (3 M values) each demo takes the object nearest (in x, y) to its
+            final arm position, and each component the object most of its demos took
+            (``frame_object``). Default: the only context group.
         frame_ramp: (start, end) phases over which the frame blends from world to object
             (a smoothstep; default (0, 0.4): the transit of the demonstrations ends at phase
             0.3-0.5, the approach and the grasp follow in the object frame).
@@ -235,7 +236,7 @@ class TacProMPMixture(nn.Module):
                  max_rank: int | None = 256, init: str = "both",
                  scale_range: Sequence[float] = (0.0, 1.0),
                  context: Mapping[str, int] | None = None, context_noise: Mapping | None = None,
-                 arm_frame: str = "world", frame_context: str | None = None,
+                 arm_frame: str = "world", frame_context: str | Sequence[str] | None = None,
                  frame_ramp: Sequence[float] = (0.0, 0.4)):
         super().__init__()
         for name, value, low in (("n_components", n_components, 1), ("num_basis", num_basis, 1),
@@ -334,13 +335,23 @@ class TacProMPMixture(nn.Module):
                                      f"{list(self.context_spec.sizes)}: name the one holding "
                                      f"the object pose(s) with frame_context=")
                 frame_context = next(iter(self.context_spec.sizes))
-            size = self.context_spec.sizes.get(frame_context)
-            if size is None:
-                raise ValueError(f"frame_context {frame_context!r} is not a context group; the "
-                                 f"context has {list(self.context_spec.sizes)}")
-            if size % 3:
-                raise ValueError(f"frame_context {frame_context!r} has {size} values; it must "
-                                 f"hold planar poses (x, y, yaw), 3 values per object")
+            names = [frame_context] if isinstance(frame_context, str) else frame_context
+            if not isinstance(names, (list, tuple)) or not names or \
+                    not all(isinstance(g, str) for g in names) or len(set(names)) != len(names):
+                raise ValueError(f"frame_context must be a context group name or a list of "
+                                 f"distinct ones, got {frame_context!r}")
+            self._frame_idx = []
+            for g in names:
+                size = self.context_spec.sizes.get(g)
+                if size is None:
+                    raise ValueError(f"frame_context {g!r} is not a context group; the "
+                                     f"context has {list(self.context_spec.sizes)}")
+                if size % 3:
+                    raise ValueError(f"frame_context {g!r} has {size} values; it must hold "
+                                     f"planar poses (x, y, yaw), 3 values per object")
+                self._frame_idx += self.context_spec.indices(g)
+            self.n_frame_objects = len(self._frame_idx) // 3
+            frame_context = frame_context if isinstance(frame_context, str) else list(names)
             if self.orientation is None or len(self.layout.channels(self.orientation)) != 7:
                 raise ValueError("arm_frame='object' needs an orientation group of 7 channels "
                                  "(position then quaternion wxyz), e.g. 'arm'")
@@ -448,7 +459,7 @@ class TacProMPMixture(nn.Module):
             raise ValueError(f"{where}: 'ctx_scale' must be positive")
         if self.arm_frame == "object":
             fo = state["frame_object"]
-            m = self.context_spec.sizes[self.frame_context] // 3
+            m = self.n_frame_objects
             if not bool(((fo == fo.round()) & (fo >= 0) & (fo < m)).all()):
                 raise ValueError(f"{where}: 'frame_object' must hold object indices 0 .. {m - 1}")
         _, info = torch.linalg.cholesky_ex(state["core"].to(torch.float64))
@@ -516,8 +527,7 @@ class TacProMPMixture(nn.Module):
     def _demo_frames(self, traj: Tensor, raw_ctx: Tensor) -> tuple[Tensor, Tensor]:
         """Each demo's frame pose (N, 3) and frame object (N,) long: of the frame context's
         objects, the one nearest (x, y) to the demo's final arm position."""
-        poses = raw_ctx[:, self.context_spec.slices[self.frame_context]]
-        poses = poses.reshape(poses.shape[0], -1, 3)                          # (N, M, 3)
+        poses = raw_ctx[:, self._frame_idx].reshape(raw_ctx.shape[0], -1, 3)  # (N, M, 3)
         final = traj[:, -1, self.layout.channels(self.orientation)[:3]]
         index = frames.nearest_object(final, poses)
         return poses[torch.arange(poses.shape[0], device=poses.device), index], index
@@ -632,7 +642,7 @@ class TacProMPMixture(nn.Module):
             # each component's frame object: the one most of its demos (by responsibility) took
             logp = component_log_prob(span.z[None], gmm.means, gmm.covs)[0] + self.log_weights
             resp = torch.softmax(logp, -1)                                       # (N, C)
-            m = self.context_spec.sizes[self.frame_context] // 3
+            m = self.n_frame_objects
             votes = resp.T @ torch.nn.functional.one_hot(data.frame_index, m).to(resp)
             self.frame_object = votes.argmax(-1).to(resp)
         self.history_ = (gmm.history[:, 0] + span.const).tolist()
@@ -725,8 +735,7 @@ class TacProMPMixture(nn.Module):
     def _frame_pose(self, raw_ctx: Tensor, comp: Tensor) -> Tensor:
         """The planar frame pose (..., 3) of component(s) ``comp`` (...) given raw context
         (..., c): the pose of the component's frame object."""
-        poses = raw_ctx[..., self.context_spec.slices[self.frame_context]]
-        poses = poses.reshape(*poses.shape[:-1], -1, 3)                      # (..., M, 3)
+        poses = raw_ctx[..., self._frame_idx].reshape(*raw_ctx.shape[:-1], -1, 3)  # (..., M, 3)
         j = self.frame_object[comp].long()
         return poses.gather(-2, j[..., None, None].expand(*j.shape, 1, 3))[..., 0, :]
 
@@ -913,35 +922,33 @@ class TacProMPMixture(nn.Module):
             batch = tuple(torch.broadcast_shapes(*batches))
         except RuntimeError:
             raise ValueError(f"observations disagree in batch shape: {batches}") from None
-        frame_ctx = None
-        if self.arm_frame == "object":
-            frame_ctx = next((v for g, _, v in ctx if g == self.frame_context), None)
+        seen = None                  # the observed context: (indices (n_x,), raw values (*b, n_x))
+        if ctx:
+            cidx = torch.tensor([i for _, ii, _ in ctx for i in ii], device=opts["device"],
+                                dtype=torch.long)
+            seen = (cidx, torch.cat([v.expand(*batch, v.shape[-1]) for _, _, v in ctx], -1))
         blocks, values = [], []
         for group, chans, idx, v in parsed:
             if self._quat and group == self.orientation:
-                v = self._observed_arm(v, idx, frame_ctx)
+                v = self._observed_arm(v, idx, seen)
             ch = torch.tensor(chans, device=opts["device"], dtype=torch.long)
             y = (v - self.offset[ch]) / self.scale[ch]
             values.append(y.expand(*batch, *y.shape[-2:]).reshape(*batch, -1))
             blocks.append((self.basis.to(**opts)[idx], ch, self.noise_var.to(**opts)[ch]))
         cidx, cnoise = None, None
-        if ctx:
-            cidx = torch.tensor([i for _, ii, _ in ctx for i in ii], device=opts["device"],
-                                dtype=torch.long)
-            raw = torch.cat([v.expand(*batch, v.shape[-1]) for _, _, v in ctx], -1)
+        if seen is not None:
+            cidx, raw = seen
             values.append(self.standardise_context_at(raw, cidx))
             cnoise = self.context_spec.noise_vector(**opts)[cidx] / self.ctx_scale[cidx] ** 2
         obs = cond.StackedObservation(blocks, self.num_channels, self.num_basis, cidx, cnoise,
                                       self.context_size)
-        if frame_ctx is not None:
-            frame_ctx = frame_ctx.expand(*batch, frame_ctx.shape[-1])
-        return obs, torch.cat(values, -1), batch, frame_ctx
+        return obs, torch.cat(values, -1), batch, seen
 
     def standardise_context_at(self, raw: Tensor, index: Tensor) -> Tensor:
         """Standardise raw values (..., n) of the context entries ``index`` (n,)."""
         return (raw - self.ctx_offset[index]) / self.ctx_scale[index]
 
-    def _observed_arm(self, v: Tensor, idx: list[int], frame_ctx: Tensor | None) -> Tensor:
+    def _observed_arm(self, v: Tensor, idx: list[int], seen: tuple | None) -> Tensor:
         """Observed arm poses (*b, n_t, 7) (world) -> the model's coordinates: into the blended
         frame (``arm_frame="object"``), quaternion signs in the hemisphere of the prior mixture
         mean at those steps (q and -q are one rotation; the model's quaternions are
@@ -950,17 +957,20 @@ class TacProMPMixture(nn.Module):
         if self.arm_frame == "object":
             alpha = self.frame_alpha.to(v)[idx]                               # (n_t,)
             if bool((alpha > 0).any()):
-                if frame_ctx is None:
-                    raise ValueError(f"observing {self.orientation!r} at a step past the start "
-                                     f"(frame blend > 0) in an arm_frame='object' model needs "
-                                     f"context={{{self.frame_context!r}: pose}} too")
                 objs = torch.unique(self.frame_object)
                 if objs.numel() > 1:
                     raise ValueError(f"observing {self.orientation!r} at a step past the start "
                                      f"is not supported when components use different frame "
                                      f"objects ({objs.long().tolist()}); observe it at step 0")
                 j = int(objs[0])
-                pose = frame_ctx[..., 3 * j:3 * j + 3]
+                want = self._frame_idx[3 * j:3 * j + 3]
+                have = [] if seen is None else seen[0].tolist()
+                if not all(i in have for i in want):
+                    raise ValueError(f"observing {self.orientation!r} at a step past the start "
+                                     f"(frame blend > 0) in an arm_frame='object' model needs "
+                                     f"the frame object's pose in context "
+                                     f"(frame_context={self.frame_context!r}) too")
+                pose = seen[1][..., [have.index(i) for i in want]]
                 v = frames.to_frame(v, pose[..., None, :], alpha)
         k = self.num_basis
         mean = self.mean[:, :self.num_weights].reshape(self.n_components, self.num_channels, k)
@@ -1043,16 +1053,17 @@ class TacProMPMixture(nn.Module):
         legacy = self._legacy(at, context)
         if not observations and context is None:
             return self._prior_posterior()
-        frame_ctx = None
+        seen = None
         if legacy:
             obs, y, batch = self._observation_legacy(observations, at)
         else:
-            obs, y, batch, frame_ctx = self._observe(observations, at, context)
+            obs, y, batch, seen = self._observe(observations, at, context)
+            if seen is not None:
+                seen = (seen[0], seen[1].reshape(-1, seen[1].shape[-1]))
         cm = cond.MixtureConditioning(self.mean, self.core, self.log_weights, self.factor,
                                       self.sigma2, obs, y.reshape(-1, y.shape[-1]))
         if self.arm_frame == "object":
-            fc = None if frame_ctx is None else frame_ctx.reshape(-1, frame_ctx.shape[-1])
-            w, traj, var = self._condition_object_frame(cm, fc, mixture)
+            w, traj, var = self._condition_object_frame(cm, seen, mixture)
         elif mixture:
             w, traj, var = self._moment_matched(cm)
             traj, var = self.to_raw(traj, var)
@@ -1080,20 +1091,20 @@ class TacProMPMixture(nn.Module):
         return TrajectoryPosterior(shape(traj), shape(var), cm.component.reshape(batch),
                                    shape(cm.probs), shape(cm.log_marginal), shape(w),
                                    partial(self._posterior_weight_covariance, cm, batch),
-                                   partial(self._posterior_sample, cm, batch, frame_ctx),
+                                   partial(self._posterior_sample, cm, batch, seen),
                                    maha2.sqrt().reshape(batch), extrapolating.reshape(batch),
                                    math.sqrt(limit), ctx_mean)
 
-    def _map_pose(self, w: Tensor, comp: Tensor, frame_ctx: Tensor | None) -> Tensor:
-        """Frame pose (n, 3) for mapping a posterior to the world: from the observed frame
-        context (n, 3 M) if given, else from the context part of the weights w (n, P + c)."""
+    def _map_pose(self, w: Tensor, comp: Tensor, seen: tuple | None) -> Tensor:
+        """Frame pose (n, 3) for mapping a posterior to the world: the observed context
+        ``seen`` = (indices, raw values (n, n_x)) where observed, else the posterior mean (the
+        context part of the weights w (n, P + c))."""
         raw = self.raw_context(w)
-        if frame_ctx is not None:
-            raw = raw.clone()
-            raw[..., self.context_spec.slices[self.frame_context]] = frame_ctx
+        if seen is not None:
+            raw = raw.index_copy(-1, seen[0], seen[1].to(raw))
         return self._frame_pose(raw, comp)
 
-    def _condition_object_frame(self, cm: cond.MixtureConditioning, frame_ctx: Tensor | None,
+    def _condition_object_frame(self, cm: cond.MixtureConditioning, seen: tuple | None,
                                 mixture: bool) -> tuple[Tensor, Tensor, Tensor]:
         """Posterior weights (n, P + c), world mean (n, T, D) and variance (n, T, D) of an
         ``arm_frame="object"`` model (on d*, or moment-matched over components)."""
@@ -1101,7 +1112,7 @@ class TacProMPMixture(nn.Module):
         rows = torch.arange(n, device=cm.y.device)
         if not mixture:
             w = cm.weights_mean()
-            pose = self._map_pose(w, cm.component, frame_ctx)
+            pose = self._map_pose(w, cm.component, seen)
             traj = self.mean_trajectory(w)
             var = torch.empty_like(traj)
             cov = torch.empty(*traj.shape[:2], 7, 7, dtype=traj.dtype, device=traj.device)
@@ -1117,7 +1128,7 @@ class TacProMPMixture(nn.Module):
             w_c = cm.posterior_mean(c, rows)
             # the mixture's moments are those of Psi w: quaternions normalised after mixing
             t_c, v_c = self._to_world(self.mean_trajectory(w_c), self._posterior_variance(cm, c),
-                                      self._map_pose(w_c, comp, frame_ctx),
+                                      self._map_pose(w_c, comp, seen),
                                       self._arm_covariance(c, cm.moments(c)), linear=True)
             ws.append(w_c)
             trajs.append(t_c)
@@ -1161,16 +1172,14 @@ class TacProMPMixture(nn.Module):
         return torch.stack(covs).reshape(*batch, *covs[0].shape)
 
     def _posterior_sample(self, cm: cond.MixtureConditioning, batch: tuple,
-                          frame_ctx: Tensor | None, k: int,
+                          seen: tuple | None, k: int,
                           generator: torch.Generator | None = None) -> Tensor:
         """k trajectories (k, *b, T, D) from the posterior of every observation's component d*,
         by Matheron's rule: a prior draw moved by the gain times the innovation of a noisy
         draw of the observation is an exact posterior draw. With ``arm_frame="object"`` every
         draw is mapped to the world with the frame the posterior mean uses."""
         if self.arm_frame == "object":
-            w = cm.weights_mean()
-            fc = None if frame_ctx is None else frame_ctx.reshape(-1, frame_ctx.shape[-1])
-            pose = self._map_pose(w, cm.component, fc)                        # (n, 3)
+            pose = self._map_pose(cm.weights_mean(), cm.component, seen)      # (n, 3)
         out = []
         for i, c in enumerate(cm.component.tolist()):
             mom = cm.moments(c)

@@ -17,6 +17,7 @@ The observation index is t-major: entry j = t * n_c + c.
 """
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -98,7 +99,8 @@ class StackedObservation:
     ``context_noise`` (n_x,) their measurement variance. The weight vector is (P + c,) with
     c = ``context_size``. The observation index runs over the blocks in order (each t-major:
     entry j = t * n_c + c within its block), then the context entries. The same duck type as
-    :class:`ObservationModel`.
+    :class:`ObservationModel`: a trajectory row j is the basis row ``rows_basis[j]`` (K,) on
+    the weights of channel ``rows_channel[j]``, a context row selects one weight entry.
     """
 
     def __init__(self, blocks: list, num_channels: int, num_basis: int,
@@ -107,54 +109,53 @@ class StackedObservation:
         self.blocks = blocks
         self.num_channels, self.num_basis, self.context_size = num_channels, num_basis, context_size
         ref = blocks[0][0] if blocks else context_noise
+        if ref is None:
+            raise ValueError("nothing observed")
+        opts = dict(dtype=ref.dtype, device=ref.device)
         self.context_index = context_index if context_index is not None else \
             torch.zeros(0, dtype=torch.long, device=ref.device)
         self.context_noise = context_noise if context_noise is not None else \
-            torch.zeros(0, dtype=ref.dtype, device=ref.device)
-        self.traj_size = sum(b.shape[0] * ch.shape[0] for b, ch, _ in blocks)
-        self.size = self.traj_size + self.context_index.shape[0]
-        if self.size == 0:
-            raise ValueError("nothing observed")
-
-    def _rows(self) -> tuple[Tensor, Tensor]:
-        """Basis row (m_traj, K) and channel (m_traj,) of every trajectory observation."""
-        rb, rc = [], []
-        for basis_obs, ch, _ in self.blocks:
+            torch.zeros(0, **opts)
+        rb, rc, noise = [], [], []
+        for basis_obs, ch, nz in blocks:
             n_t, n_c = basis_obs.shape[0], ch.shape[0]
             rb.append(basis_obs[:, None, :].expand(n_t, n_c, -1).reshape(n_t * n_c, -1))
             rc.append(ch[None, :].expand(n_t, n_c).reshape(-1))
-        return torch.cat(rb), torch.cat(rc)
+            noise.append(nz.repeat(n_t))
+        self.rows_basis = torch.cat(rb) if rb else torch.zeros(0, num_basis, **opts)
+        self.rows_channel = torch.cat(rc) if rc else torch.zeros(0, dtype=torch.long,
+                                                                  device=ref.device)
+        self._noise = torch.cat(noise + [self.context_noise])
+        self.traj_size = self.rows_channel.shape[0]
+        self.size = self.traj_size + self.context_index.shape[0]
+        if self.size == 0:
+            raise ValueError("nothing observed")
 
     def project_factor(self, U: Tensor) -> Tensor:
         """H U: (..., m, r) for U (..., P + c, r)."""
         k, p = self.num_basis, self.num_channels * self.num_basis
         u = U[..., :p, :].reshape(*U.shape[:-2], self.num_channels, k, U.shape[-1])
-        parts = [torch.einsum("tk,...ckr->...tcr", b, u[..., ch, :, :]).reshape(
-            *U.shape[:-2], b.shape[0] * ch.shape[0], U.shape[-1]) for b, ch, _ in self.blocks]
+        out = (self.rows_basis[:, None, :] @ u[..., self.rows_channel, :, :])[..., 0, :]
         if self.context_index.numel():
-            parts.append(U[..., p + self.context_index, :])
-        return torch.cat(parts, -2)
+            out = torch.cat([out, U[..., p + self.context_index, :]], -2)
+        return out
 
     def project_mean(self, mean: Tensor) -> Tensor:
         """H mu: (..., m) for mu (..., P + c)."""
         k, p = self.num_basis, self.num_channels * self.num_basis
         mu = mean[..., :p].reshape(*mean.shape[:-1], self.num_channels, k)
-        parts = [torch.einsum("tk,...ck->...tc", b, mu[..., ch, :]).reshape(*mean.shape[:-1], -1)
-                 for b, ch, _ in self.blocks]
+        out = (mu[..., self.rows_channel, :] * self.rows_basis).sum(-1)
         if self.context_index.numel():
-            parts.append(mean[..., p + self.context_index])
-        return torch.cat(parts, -1)
+            out = torch.cat([out, mean[..., p + self.context_index]], -1)
+        return out
 
     def gram(self) -> Tensor:
         """H H^T: (m, m). Trajectory rows: basis rows' inner product where the channels agree;
         context rows: the identity (each entry is observed once); no cross terms."""
-        ref = self.blocks[0][0] if self.blocks else self.context_noise
-        g = torch.zeros(self.size, self.size, dtype=ref.dtype, device=ref.device)
-        if self.blocks:
-            rb, rc = self._rows()
-            g[:self.traj_size, :self.traj_size] = (rb @ rb.T) * (rc[:, None] == rc[None, :])
-        n_x = self.context_index.shape[0]
-        if n_x:
+        rb, rc = self.rows_basis, self.rows_channel
+        g = torch.zeros(self.size, self.size, dtype=rb.dtype, device=rb.device)
+        g[:self.traj_size, :self.traj_size] = (rb @ rb.T) * (rc[:, None] == rc[None, :])
+        if self.context_index.numel():
             same = self.context_index[:, None] == self.context_index[None, :]
             g[self.traj_size:, self.traj_size:] = same.to(g.dtype)
         return g
@@ -162,22 +163,18 @@ class StackedObservation:
     def transpose_dense(self) -> Tensor:
         """H^T: (P + c, m), dense but only ((P + c) x m)."""
         k, p = self.num_basis, self.num_channels * self.num_basis
-        ref = self.blocks[0][0] if self.blocks else self.context_noise
-        ht = torch.zeros(p + self.context_size, self.size, dtype=ref.dtype, device=ref.device)
-        if self.blocks:
-            rb, rc = self._rows()
-            cols = torch.arange(self.traj_size, device=ref.device)
-            rows = rc[:, None] * k + torch.arange(k, device=ref.device)[None, :]   # (m_traj, K)
-            ht[rows, cols[:, None]] = rb
+        rb, rc = self.rows_basis, self.rows_channel
+        ht = torch.zeros(p + self.context_size, self.size, dtype=rb.dtype, device=rb.device)
+        cols = torch.arange(self.traj_size, device=rb.device)
+        rows = rc[:, None] * k + torch.arange(k, device=rb.device)[None, :]       # (m_traj, K)
+        ht[rows, cols[:, None]] = rb
         n_x = self.context_index.shape[0]
         if n_x:
-            ht[p + self.context_index, self.traj_size + torch.arange(n_x, device=ref.device)] = 1
+            ht[p + self.context_index, self.traj_size + torch.arange(n_x, device=rb.device)] = 1
         return ht
 
     def noise_diag(self) -> Tensor:
-        parts = [noise.repeat(b.shape[0]) for b, _, noise in self.blocks]
-        parts.append(self.context_noise)
-        return torch.cat(parts)
+        return self._noise
 
     def dense(self) -> Tensor:
         """H (m, P + c), dense: for tests and inspection."""
@@ -226,9 +223,11 @@ def log_marginal(moments: Conditioned, y: Tensor, maha2: Tensor | None = None) -
     return -0.5 * maha2 - logdet - 0.5 * m * math.log(2 * math.pi)
 
 
+@functools.lru_cache(maxsize=256)
 def chi2_quantile(p: float, dof: int) -> float:
     """The p-quantile of the chi-square distribution with ``dof`` degrees of freedom, by
-    bisection on its CDF P(dof / 2, x / 2) (torch.special.gammainc), to 1e-12 relative."""
+    bisection on its CDF P(dof / 2, x / 2) (torch.special.gammainc), to 1e-12 relative
+    (memoised: a pure function of its arguments)."""
     if not 0 < p < 1 or dof < 1:
         raise ValueError(f"chi2_quantile needs 0 < p < 1 and dof >= 1, got {p}, {dof}")
     a = torch.tensor(dof / 2, dtype=torch.float64)
@@ -285,11 +284,21 @@ def trajectory_variance_reduction(basis: Tensor, moments: Conditioned, num_chann
     The cross covariance is whitened first (L^-1 H Sigma, only m x P), then one matrix product
     with the shared basis gives every channel at every step.
     """
-    k = basis.shape[1]
-    white = torch.linalg.solve_triangular(moments.chol, moments.cross.transpose(-1, -2),
-                                          upper=False)                      # (..., m, P)
-    q = white.reshape(*white.shape[:-1], num_channels, k) @ basis.T            # (..., m, D, T)
+    q = whitened_trajectories(basis, moments, num_channels)                  # (..., m, D, T)
     return (q ** 2).sum(-3).transpose(-1, -2)
+
+
+def whitened_trajectories(basis: Tensor, moments: Conditioned, num_channels: int) -> Tensor:
+    """L^-1 H Sigma Psi^T per channel and step, (..., m, D, T): the rows whose inner products
+    are what conditioning removes from the trajectory covariance (any two channels, one step).
+    Only the first D K rows of ``moments.cross`` (the trajectory weights) are used."""
+    k = basis.shape[1]
+    cross = moments.cross
+    if cross.shape[-2] != num_channels * k:
+        cross = cross[..., :num_channels * k, :]
+    white = torch.linalg.solve_triangular(moments.chol, cross.transpose(-1, -2),
+                                          upper=False)                      # (..., m, P)
+    return white.reshape(*white.shape[:-1], num_channels, k) @ basis.T         # (..., m, D, T)
 
 
 class MixtureConditioning:
@@ -333,6 +342,7 @@ class MixtureConditioning:
         # Sigma H^T = U (C - sigma2 I) (H U)^T + sigma2 H^T
         self.inner = c_hut - s2 * hu_c.transpose(-1, -2)                     # (*b, C, r, m)
         self.ht = obs.transpose_dense()                                      # (P, m)
+        self._moments: dict[int, Conditioned] = {}
 
     def _index(self, component: int, rows: Tensor):
         return (rows, component) if self.batched else component
@@ -340,13 +350,18 @@ class MixtureConditioning:
     def moments(self, component: int, rows: Tensor | None = None) -> Conditioned:
         """Sigma H^T, chol(H Sigma H^T + Sigma_y*) and H mu of one component (of the mixtures
         of ``rows`` when batched)."""
+        if not self.batched and component in self._moments:
+            return self._moments[component]
         i = self._index(component, rows)
         if self.own_span:
             cross = self.factor[rows] @ self.inner[i] + \
                 self.sigma2[rows, None, None] * self.ht
         else:
             cross = self.factor @ self.inner[i] + self.sigma2 * self.ht
-        return Conditioned(cross, self.chol[i], self.prior_obs[i])
+        out = Conditioned(cross, self.chol[i], self.prior_obs[i])
+        if not self.batched:       # one mixture: the same for every row, formed once
+            self._moments[component] = out
+        return out
 
     def posterior_mean(self, component: int, rows: Tensor) -> Tensor:
         """mu_new of eq. (7) of ``component`` for the observations ``rows``: (len(rows), P)."""

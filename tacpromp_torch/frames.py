@@ -40,16 +40,14 @@ def frame_jacobian(angle: Tensor) -> Tensor:
     by ``angle`` about z -> (p, q) in the parent frame (translation aside)."""
     c, s = angle.cos(), angle.sin()
     ch, sh = (angle / 2).cos(), (angle / 2).sin()
-    z, o = torch.zeros_like(c), torch.ones_like(c)
-    rows = [[c, -s, z, z, z, z, z],
-            [s, c, z, z, z, z, z],
-            [z, z, o, z, z, z, z],
-            # L(qz) for qz = (ch, 0, 0, sh): qz * q
-            [z, z, z, ch, z, z, -sh],
-            [z, z, z, z, ch, -sh, z],
-            [z, z, z, z, sh, ch, z],
-            [z, z, z, sh, z, z, ch]]
-    return torch.stack([torch.stack(r, -1) for r in rows], -2)
+    jac = torch.zeros(*angle.shape, 7, 7, dtype=angle.dtype, device=angle.device)
+    # Rz(angle) on the position, L(qz) for qz = (ch, 0, 0, sh) on the quaternion: qz * q
+    for (i, j), v in {(0, 0): c, (0, 1): -s, (1, 0): s, (1, 1): c,
+                      (3, 3): ch, (3, 6): -sh, (4, 4): ch, (4, 5): -sh,
+                      (5, 4): sh, (5, 5): ch, (6, 3): sh, (6, 6): ch}.items():
+        jac[..., i, j] = v
+    jac[..., 2, 2] = 1
+    return jac
 
 
 def to_frame(pose7: Tensor, frame: Tensor, alpha: Tensor) -> Tensor:

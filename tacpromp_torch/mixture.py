@@ -724,8 +724,8 @@ class TacProMPMixture(nn.Module):
             return self.to_raw(self.mean_trajectory(self.mean), self.prior_var)
         comps = torch.arange(self.n_components, device=self.mean.device)
         pose = self._frame_pose(self.raw_context(self.mean), comps)
-        cov = torch.stack([self._arm_covariance(c) for c in range(self.n_components)])
-        return self._to_world(self.mean_trajectory(self.mean), self.prior_var, pose, cov)
+        cross = self._arm_prior_cross()
+        return self._to_world(self.mean_trajectory(self.mean), self.prior_var, pose, cross)
 
     # ------------------------------------------------------------------ context and frames
     def raw_context(self, w: Tensor) -> Tensor:
@@ -739,33 +739,60 @@ class TacProMPMixture(nn.Module):
         j = self.frame_object[comp].long()
         return poses.gather(-2, j[..., None, None].expand(*j.shape, 1, 3))[..., 0, :]
 
-    def _arm_covariance(self, c: int, moments: cond.Conditioned | None = None) -> Tensor:
-        """Per-step covariance (T, 7, 7) of the arm channels (orientation group) of component c
-        in the model frame, normalised units; after conditioning with ``moments``."""
-        chans = self.layout.channels(self.orientation)
+    def _arm_pairs(self) -> tuple[list[int], list[int], Tensor]:
+        """The channel pairs (a, b) that a rotation about z mixes: the position's (x, y) by the
+        frame angle, the quaternion's (w, z) and (x, y) by half of it; and those factors."""
+        ch = self.layout.channels(self.orientation)
+        return [ch[0], ch[3], ch[4]], [ch[1], ch[6], ch[5]], \
+            torch.tensor([1.0, 0.5, 0.5], dtype=self.mean.dtype, device=self.mean.device)
+
+    def _cached(self, name: str, make):
+        """``make()``, formed once per fitted state (a fit, a load or a move replaces the
+        buffers, and with them the cache)."""
+        key = tuple((t.data_ptr(), t._version, t.dtype, t.device)
+                    for t in (self.mean, self.factor, self.core, self.offset, self.scale))
+        cache = self.__dict__.get("_state_cache")
+        if cache is None or cache[0] != key:
+            cache = (key, {})
+            self.__dict__["_state_cache"] = cache
+        if name not in cache[1]:
+            cache[1][name] = make()
+        return cache[1][name]
+
+    def _arm_prior_cross(self) -> Tensor:
+        """Per-step prior covariance (C, T, 3) of the channel pairs of :meth:`_arm_pairs` of
+        every component (model frame, normalised units); formed once per fitted state."""
+        return self._cached("arm_prior_cross", self._make_arm_prior_cross)
+
+    def _make_arm_prior_cross(self) -> Tensor:
+        first, second, _ = self._arm_pairs()
         p, k = self.num_weights, self.num_basis
         basis = self.basis.to(self.mean)
-        u = self.factor[:p].reshape(self.num_channels, k, -1)[chans]          # (7, K, r)
-        a = torch.einsum("tk,dkr->tdr", basis, u)                            # (T, 7, r)
+        u = self.factor[:p].reshape(self.num_channels, k, -1)
+        a = torch.einsum("tk,dkr->dtr", basis, u[first])                      # (3, T, r)
+        b = torch.einsum("tk,dkr->dtr", basis, u[second])
         eye = torch.eye(self.core.shape[-1], dtype=a.dtype, device=a.device)
-        cov = a @ (self.core[c] - self.sigma2 * eye) @ a.transpose(-1, -2)
-        cov = cov + self.sigma2 * (basis ** 2).sum(-1)[:, None, None] * \
-            torch.eye(len(chans), dtype=a.dtype, device=a.device)
-        if moments is not None:
-            white = torch.linalg.solve_triangular(moments.chol,
-                                                  moments.cross[..., :p, :].transpose(-1, -2),
-                                                  upper=False)                  # (m, P)
-            q = white.reshape(white.shape[0], self.num_channels, k)[:, chans] @ basis.T
-            cov = cov - torch.einsum("mit,mjt->tij", q, q)                     # (T, 7, 7)
-        return cov
+        inner = self.core - self.sigma2 * eye                                 # (C, r, r)
+        # distinct channels: the isotropic sigma2 I adds nothing to their covariance
+        return torch.stack([((a @ inner[c]) * b).sum(-1).T for c in range(inner.shape[0])])
+
+    def _posterior_moments(self, cm: cond.MixtureConditioning, c: int) -> tuple[Tensor, Tensor]:
+        """Per-step variance (T, D) and covariance (T, 3) of the pairs of :meth:`_arm_pairs`
+        of component c after conditioning, model frame, normalised units."""
+        q = cond.whitened_trajectories(self.basis.to(self.mean), cm.moments(c), self.num_channels)
+        var = (self.prior_var[c] - (q ** 2).sum(-3).transpose(-1, -2)).clamp_min(0)
+        first, second, _ = self._arm_pairs()
+        cross = self._arm_prior_cross()[c] - (q[:, first] * q[:, second]).sum(0).T
+        return var, cross
 
     def _to_world(self, traj: Tensor, var: Tensor | None, pose: Tensor,
-                  cov: Tensor | None = None, linear: bool = False):
+                  cross: Tensor | None = None, linear: bool = False):
         """Normalised model-frame trajectories (n, T, D) (and variances (n | 1, T, D) with the
-        arm's model-frame covariances ``cov`` (n | 1, T, 7, 7)) -> raw world units for frame
-        poses ``pose`` (n, 3): eq. (13) undone, the arm mapped by :func:`frames.from_frame` and
-        its covariance by J cov J^T (the frame taken as known), quaternions normalised (not
-        with ``linear``)."""
+        covariances ``cross`` (n | 1, T, 3) of the pairs of :meth:`_arm_pairs`) -> raw world
+        units for frame poses ``pose`` (n, 3): eq. (13) undone, the arm mapped by
+        :func:`frames.from_frame`, its variance diag(J Sigma J^T) with J
+        :func:`frames.frame_jacobian` (the frame taken as known; J only mixes those pairs),
+        quaternions normalised (not with ``linear``)."""
         chans = self.layout.channels(self.orientation)
         alpha = self.frame_alpha.to(traj)
         lin = traj * self.scale + self.offset
@@ -775,11 +802,16 @@ class TacProMPMixture(nn.Module):
                                              scale=torch.ones_like(self.scale))
         if var is None:
             return out
-        var = (var * self.scale ** 2).expand(*out.shape).clone()
-        s = self.scale[chans]
-        jac = frames.frame_jacobian(alpha * pose[..., None, 2])                 # (n, T, 7, 7)
-        world = jac @ (cov * s[:, None] * s[None, :]) @ jac.transpose(-1, -2)
-        var[..., chans] = world.diagonal(dim1=-2, dim2=-1).clamp_min(0)
+        var = var * self.scale ** 2
+        first, second, factor = self._arm_pairs()
+        cross = cross * self.scale[first] * self.scale[second]                # (n | 1, T, 3)
+        angle = alpha[:, None] * pose[..., None, 2:3] * factor                # (n, T, 3)
+        c, s = angle.cos(), angle.sin()
+        va, vb = var[..., first], var[..., second]
+        mixed = 2 * c * s * cross
+        var = var.expand(*out.shape).clone()
+        var[..., first] = (c * c * va - mixed + s * s * vb).clamp_min(0)
+        var[..., second] = (s * s * va + mixed + c * c * vb).clamp_min(0)
         return out, var
 
     @property
@@ -931,18 +963,34 @@ class TacProMPMixture(nn.Module):
         for group, chans, idx, v in parsed:
             if self._quat and group == self.orientation:
                 v = self._observed_arm(v, idx, seen)
-            ch = torch.tensor(chans, device=opts["device"], dtype=torch.long)
-            y = (v - self.offset[ch]) / self.scale[ch]
+            ch, offset, scale, noise = self._cached(f"group:{group}", lambda g=group: (
+                self._group_tensors(g)))
+            y = (v - offset) / scale
             values.append(y.expand(*batch, *y.shape[-2:]).reshape(*batch, -1))
-            blocks.append((self.basis.to(**opts)[idx], ch, self.noise_var.to(**opts)[ch]))
+            blocks.append((self.basis.to(**opts)[idx], ch, noise))
         cidx, cnoise = None, None
         if seen is not None:
             cidx, raw = seen
             values.append(self.standardise_context_at(raw, cidx))
-            cnoise = self.context_spec.noise_vector(**opts)[cidx] / self.ctx_scale[cidx] ** 2
+            cnoise = self._cached("context_noise", lambda: self.context_spec.noise_vector(
+                **opts) / self.ctx_scale ** 2)[cidx]
         obs = cond.StackedObservation(blocks, self.num_channels, self.num_basis, cidx, cnoise,
                                       self.context_size)
         return obs, torch.cat(values, -1), batch, seen
+
+    def _group_tensors(self, group: str) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        """A group's channel indices, offsets, scales and noise variances."""
+        ch = torch.tensor(self.layout.channels(group), device=self.offset.device,
+                          dtype=torch.long)
+        return ch, self.offset[ch], self.scale[ch], self.noise_var.to(self.offset)[ch]
+
+    def _prior_quaternions(self) -> Tensor:
+        """The prior mixture's mean quaternion (T, 4) at every step, raw units (not unit)."""
+        k = self.num_basis
+        mean = self.mean[:, :self.num_weights].reshape(self.n_components, self.num_channels, k)
+        q = torch.einsum("tk,cqk->ctq", self.basis.to(self.mean), mean[:, self._quat])
+        q = (self.mixture_weights[:, None, None] * q).sum(0)
+        return q * self.scale[self._quat] + self.offset[self._quat]
 
     def standardise_context_at(self, raw: Tensor, index: Tensor) -> Tensor:
         """Standardise raw values (..., n) of the context entries ``index`` (n,)."""
@@ -972,11 +1020,7 @@ class TacProMPMixture(nn.Module):
                                      f"(frame_context={self.frame_context!r}) too")
                 pose = seen[1][..., [have.index(i) for i in want]]
                 v = frames.to_frame(v, pose[..., None, :], alpha)
-        k = self.num_basis
-        mean = self.mean[:, :self.num_weights].reshape(self.n_components, self.num_channels, k)
-        q_mean = torch.einsum("tk,cqk->ctq", self.basis.to(v)[idx], mean[:, self._quat])
-        q_mean = (self.mixture_weights[:, None, None] * q_mean).sum(0)          # (n_t, 4)
-        q_mean = q_mean * self.scale[self._quat] + self.offset[self._quat]
+        q_mean = self._cached("prior_quaternions", self._prior_quaternions)[idx]  # (n_t, 4)
         q_pos = [chans.index(c) for c in self._quat]
         q = v[..., q_pos]
         sign = torch.where((q * q_mean).sum(-1, keepdim=True) < 0, -1.0, 1.0).to(v)
@@ -1115,21 +1159,20 @@ class TacProMPMixture(nn.Module):
             pose = self._map_pose(w, cm.component, seen)
             traj = self.mean_trajectory(w)
             var = torch.empty_like(traj)
-            cov = torch.empty(*traj.shape[:2], 7, 7, dtype=traj.dtype, device=traj.device)
+            cross = torch.empty(*traj.shape[:2], 3, dtype=traj.dtype, device=traj.device)
             for c in torch.unique(cm.component).tolist():
                 sel = cm.component == c
-                var[sel] = self._posterior_variance(cm, c)
-                cov[sel] = self._arm_covariance(c, cm.moments(c))
-            traj, var = self._to_world(traj, var, pose, cov)
+                var[sel], cross[sel] = self._posterior_moments(cm, c)
+            traj, var = self._to_world(traj, var, pose, cross)
             return w, traj, var
         ws, trajs, varis = [], [], []
         for c in range(self.n_components):
             comp = torch.full((n,), c, device=cm.y.device, dtype=torch.long)
             w_c = cm.posterior_mean(c, rows)
             # the mixture's moments are those of Psi w: quaternions normalised after mixing
-            t_c, v_c = self._to_world(self.mean_trajectory(w_c), self._posterior_variance(cm, c),
-                                      self._map_pose(w_c, comp, seen),
-                                      self._arm_covariance(c, cm.moments(c)), linear=True)
+            v_c, a_c = self._posterior_moments(cm, c)
+            t_c, v_c = self._to_world(self.mean_trajectory(w_c), v_c,
+                                      self._map_pose(w_c, comp, seen), a_c, linear=True)
             ws.append(w_c)
             trajs.append(t_c)
             varis.append(v_c)

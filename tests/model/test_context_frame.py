@@ -200,3 +200,25 @@ def test_observing_the_arm_after_the_start_needs_the_frame(trained):
     # with the pose, conditioning on the final arm pose reproduces it
     post = model.condition({"arm": test[0, -1, 5:]}, at={"arm": -1}, context={"object": poses[0]})
     np.testing.assert_allclose(post.mean[-1, 5:8].numpy(), test[0, -1, 5:8].numpy(), atol=2e-3)
+
+
+def test_object_frame_variance_is_the_rotated_dense_covariance(trained, block_basis):
+    """World variance of the arm = diag(J Sigma_t J^T), Sigma_t the dense model-frame covariance
+    of step t's arm pose from the posterior weight covariance, J the frame's Jacobian."""
+    model = trained["object"]
+    poses = placements(2, 0.01, 0.04, seed=17)
+    test = rigid_demos(poses, seed=18)
+    post = model.condition({"tactile": test[:, -1, :3], "arm": test[:, 0, 5:]},
+                           at={"tactile": -1, "arm": 0}, context={"object": poses})
+    psi = torch.as_tensor(block_basis(model))                      # (T*D, P)
+    d, p = model.num_channels, model.num_weights
+    arm = list(range(5, 12))
+    alpha = model.frame_alpha
+    for i in range(2):
+        cov = post.weight_covariance()[i][:p, :p]
+        for t in (0, 10, 20, 35, T - 1):
+            rows = psi[[t * d + c for c in arm]]
+            sigma = rows @ cov @ rows.T                                 # model frame (7, 7)
+            jac = frames.frame_jacobian(alpha[t] * poses[i, 2])
+            ref = (jac @ sigma @ jac.T).diagonal()
+            torch.testing.assert_close(post.variance[i, t, 5:], ref, atol=1e-12, rtol=1e-9)

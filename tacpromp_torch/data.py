@@ -18,6 +18,11 @@ Each record holds arrays whose first axis is time (lengths may differ between re
     arm_joints  (T, 7)   Panda joint angles [rad] (optional if arm_pose is given)
     time        (T,)     seconds (optional)
 
+Static per-demonstration context (e.g. an object's measured planar pose x [m], y [m], yaw [rad])
+is stored as a (T, c) array holding the same row at every step, named in ``meta.json`` by
+``info.context.groups`` ({group: array name}); :meth:`DemoDataset.context` reads it as the
+``context=`` of ``TacProMPMixture.fit``.
+
 and optional integer scalars ``label`` (interaction index >= 0, -1 for none; for evaluation only,
 never for training) and ``seed``. Any other real-valued array of shape (T, c) may be added and
 selected through ``sources``; a user recording on a real robot writes the same files (see
@@ -83,6 +88,45 @@ class DemoDataset:
     @property
     def labels(self) -> torch.Tensor:
         return torch.tensor([d.label for d in self.demos], dtype=torch.long)
+
+    def context(self, groups: Mapping[str, str] | None = None,
+                dtype: torch.dtype = torch.float64) -> dict[str, torch.Tensor]:
+        """Static context {group: (N, c)} of every demo, for ``model.fit(..., context=...)``.
+
+        ``groups`` maps context groups to array names; default ``info.context.groups`` of
+        ``meta.json``. Each array is (T, c) with the same row at every step (or (T,): c = 1);
+        one that changes over time is refused (context is static).
+        """
+        if groups is None:
+            info = self.meta.get("info", {}) if isinstance(self.meta, dict) else {}
+            ctx = info.get("context", {}) if isinstance(info, dict) else {}
+            groups = ctx.get("groups") if isinstance(ctx, dict) else None
+            if not groups:
+                raise ValueError("the dataset declares no context (meta.json info.context."
+                                 "groups); pass groups={group: array name}")
+        if not isinstance(groups, Mapping) or not all(isinstance(k, str) and isinstance(v, str)
+                                                      for k, v in groups.items()):
+            raise ValueError(f"context groups must map group names to array names, got "
+                             f"{groups!r}")
+        out = {}
+        for group, name in groups.items():
+            rows = []
+            for i, demo in enumerate(self.demos):
+                if name not in demo.arrays:
+                    raise ValueError(f"demo {i} has no context array {name!r} for group "
+                                     f"{group!r}; it has {sorted(demo.arrays)}")
+                a = np.asarray(demo.arrays[name], dtype=np.float64)
+                a = a[:, None] if a.ndim == 1 else a
+                if not np.array_equal(a, np.broadcast_to(a[:1], a.shape)):
+                    raise ValueError(f"demo {i}: context array {name!r} changes over time; "
+                                     f"context must be static (the same row at every step)")
+                rows.append(a[0])
+            sizes = {r.shape[0] for r in rows}
+            if len(sizes) != 1:
+                raise ValueError(f"context array {name!r} has different sizes {sorted(sizes)} "
+                                 f"across demos")
+            out[group] = torch.as_tensor(np.stack(rows), dtype=dtype)
+        return out
 
     def trajectories(self, layout: Mapping[str, int],
                      sources: Mapping[str, str] | None = None,

@@ -1041,12 +1041,65 @@ class TacProMPMixture(nn.Module):
                                  f"(valid: {-t} .. {t - 1})")
         return [s % t for s in steps]
 
-    def _prior_posterior(self) -> TrajectoryPosterior:
+    def _prior_posterior(self, mixture: bool = False,
+                         extrapolation_level: float = 1 - 1e-6) -> TrajectoryPosterior:
         mean, var = self.trajectory_distribution()
         comp = self.log_weights.argmax()
         probs = self.mixture_weights
-        return TrajectoryPosterior(mean[comp], var[comp], comp, probs, torch.zeros_like(probs),
+        post = TrajectoryPosterior(mean[comp], var[comp], comp, probs, torch.zeros_like(probs),
                                    self.mean[comp])
+        post._recondition = partial(self._recondition, ({}, {}, None), mixture,
+                                    extrapolation_level)
+        return post
+
+    def _step_lists(self, observations: Mapping, at) -> tuple[dict, dict]:
+        """Observations with every group at a list of steps: ({group: (*b, n_t, c)},
+        {group: [steps]})."""
+        values, steps = {}, {}
+        for group, value in observations.items():
+            a = at[group] if isinstance(at, Mapping) and group in at else at
+            if isinstance(at, Mapping) and group not in at:
+                raise ValueError(f"at gives no step for observed group(s) [{group!r}]")
+            v = torch.as_tensor(value)
+            if _is_int(a):
+                values[group], steps[group] = v.unsqueeze(-2), [int(a)]
+            else:
+                if not isinstance(a, (list, tuple, range)):
+                    raise TypeError(f"at for group {group!r} must be an int or a list of ints, "
+                                    f"got {a!r}")
+                values[group], steps[group] = v, list(a)
+        return values, steps
+
+    def _recondition(self, record: tuple, mixture: bool, extrapolation_level: float,
+                     observations: Mapping, at=-1, context=None) -> TrajectoryPosterior:
+        """``post.condition(...)``: the observations of ``record`` (observations, at, context)
+        and the new ones, conditioned on at once (the recursive form, exact by construction)."""
+        if not isinstance(observations, Mapping):
+            raise TypeError("observations must be a mapping {group: values}")
+        old_v, old_s = self._step_lists(record[0], record[1])
+        new_v, new_s = self._step_lists(observations, at)
+        values, steps = dict(old_v), dict(old_s)
+        for group, v in new_v.items():
+            if group in values:
+                a, b = values[group], v.to(values[group])
+                batch = torch.broadcast_shapes(a.shape[:-2], b.shape[:-2])
+                values[group] = torch.cat([a.expand(*batch, *a.shape[-2:]),
+                                           b.expand(*batch, *b.shape[-2:])], -2)
+                steps[group] = steps[group] + new_s[group]
+            else:
+                values[group], steps[group] = v, new_s[group]
+        ctx = record[2]
+        if context is not None:
+            if self.context_spec is None:
+                raise ValueError("context given to a model without context")
+            old = {} if ctx is None else {g: v for g, _, v in self.context_spec.observed(ctx)}
+            new = {g: v for g, _, v in self.context_spec.observed(context)}
+            again = sorted(set(old) & set(new))
+            if again:
+                raise ValueError(f"context group(s) {again} already observed in this posterior")
+            ctx = {**old, **new}
+        return self.condition(values, at=steps, mixture=mixture,
+                              extrapolation_level=extrapolation_level, context=ctx)
 
     def condition(self, observations: Mapping[str, Tensor], at=-1, mixture: bool = False,
                   extrapolation_level: float = 1 - 1e-6, *, context=None) -> TrajectoryPosterior:
@@ -1096,7 +1149,7 @@ class TacProMPMixture(nn.Module):
             raise TypeError("observations must be a mapping {group: values}")
         legacy = self._legacy(at, context)
         if not observations and context is None:
-            return self._prior_posterior()
+            return self._prior_posterior(mixture, extrapolation_level)
         seen = None
         if legacy:
             obs, y, batch = self._observation_legacy(observations, at)
@@ -1137,7 +1190,9 @@ class TacProMPMixture(nn.Module):
                                    partial(self._posterior_weight_covariance, cm, batch),
                                    partial(self._posterior_sample, cm, batch, seen),
                                    maha2.sqrt().reshape(batch), extrapolating.reshape(batch),
-                                   math.sqrt(limit), ctx_mean)
+                                   math.sqrt(limit), ctx_mean,
+                                   partial(self._recondition, (observations, at, context),
+                                           mixture, extrapolation_level))
 
     def _map_pose(self, w: Tensor, comp: Tensor, seen: tuple | None) -> Tensor:
         """Frame pose (n, 3) for mapping a posterior to the world: the observed context

@@ -62,6 +62,7 @@ class TrajectoryPosterior:
     extrapolating: Tensor | None = None
     extrapolation_threshold: float | None = None
     context_mean: Tensor | None = None
+    _recondition: Callable[..., "TrajectoryPosterior"] | None = None
 
     @property
     def stddev(self) -> Tensor:
@@ -72,6 +73,15 @@ class TrajectoryPosterior:
         if self._weight_covariance is None:
             raise NotImplementedError("this posterior does not carry a weight covariance")
         return self._weight_covariance()
+
+    def condition(self, observations, at=-1, *, context=None) -> "TrajectoryPosterior":
+        """Condition this posterior on further observations (the arguments of the model's
+        ``condition``): the posterior given everything observed so far and these, recomputed
+        from the prior at once (so it equals one call with all of them; eq. (10) re-chooses the
+        component on everything). A context group may be observed once."""
+        if self._recondition is None:
+            raise NotImplementedError("this posterior cannot be conditioned further")
+        return self._recondition(observations, at, context)
 
     def sample(self, n: int, generator: torch.Generator | None = None) -> Tensor:
         """Trajectories drawn from the posterior: (n, *b, T, D), raw units."""

@@ -409,3 +409,24 @@ def test_no_context_model_is_bit_identical_to_the_library_before_context(tmp_pat
     assert sorted(results["before"]) == sorted(results["now"])
     for k, v in results["before"].items():
         assert torch.equal(results["now"][k], v), k
+
+
+def test_recursive_conditioning_equals_all_at_once(fitted):
+    model, demos, ctx = fitted
+    raw, _ = model.preprocess(demos[:2])
+    s, a0, h = raw[:, -1, :3], raw[:, 0, 5:], raw[:, [10, 20], 3:5]
+    once = model.condition({"tactile": s, "arm": a0, "hand": h},
+                           at={"tactile": -1, "arm": 0, "hand": [10, 20]},
+                           context={"object": ctx[:2]})
+    step = model.condition({"tactile": s}, at=-1)
+    step = step.condition({"hand": h[:, 0]}, at=10, context={"object": ctx[:2]})
+    step = step.condition({"arm": a0, "hand": h[:, 1:]}, at={"arm": 0, "hand": [20]})
+    torch.testing.assert_close(step.mean, once.mean, atol=1e-12, rtol=1e-12)
+    torch.testing.assert_close(step.variance, once.variance, atol=1e-12, rtol=1e-12)
+    torch.testing.assert_close(step.component_probs, once.component_probs)
+    # from the prior
+    prior = model.condition({})
+    torch.testing.assert_close(prior.condition({}, context={"object": ctx[0]}).mean,
+                               model.condition({}, context={"object": ctx[0]}).mean)
+    with pytest.raises(ValueError, match="already observed"):
+        step.condition({}, context={"object": ctx[:2]})

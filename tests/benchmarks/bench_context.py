@@ -3,11 +3,14 @@ object pose + the robot's start state, at the paper's size.
 
     python tests/benchmarks/bench_context.py                 # N=60, T=200, 27 channels, K=50, 3 components
     python tests/benchmarks/bench_context.py --repeats 5 --json out.json
+    python tests/benchmarks/bench_context.py --dataset /work/data-cache/hardness-train-16508c0f85
 
 Synthetic multimodal demos (``tacpromp_torch.synthetic``, 3 modes x 20, resampled to T=200) with
 a random planar object pose per demo (x, y [m], yaw [rad]) added to the arm's x, y; float64, one
 torch thread. Fit times are the median of ``--repeats`` fits (default EM settings: 5 + 5
-restarts); condition latencies over 200 calls after a warm-up (median and minimum wall time,
+restarts). With ``--dataset`` the fits use recorded demos instead (the first 60, the arm's
+x, y shifted by the random pose's x, y, as if the object had moved), for EM on realistic data;
+condition latencies over 200 calls after a warm-up (median and minimum wall time,
 median CPU time: on a shared machine the minimum is the least disturbed), posterior mean and
 variance of every channel. ``plain_touch`` is the paper's conditioning (final touch only, no
 context) of the model fit without context, for reference.
@@ -21,14 +24,18 @@ import time
 import warnings
 
 
-def run(repeats: int) -> dict:
+def run(repeats: int, dataset: str | None = None) -> dict:
     import torch
     torch.set_num_threads(1)
     from tacpromp_torch import TacProMPMixture
     from tacpromp_torch.basis import resample
     from tacpromp_torch.synthetic import multimodal_demos
 
-    demos, _, _ = multimodal_demos(20, 3, seed=0)
+    if dataset:
+        from tacpromp_torch import load_dataset
+        demos = load_dataset(dataset).trajectories({"tactile": 15, "hand": 5, "arm": 7})[:60]
+    else:
+        demos, _, _ = multimodal_demos(20, 3, seed=0)
     demos = resample(demos, 200)
     g = torch.Generator().manual_seed(0)
     pose = torch.randn(60, 3, generator=g, dtype=torch.float64) * torch.tensor([0.03, 0.03, 0.2])
@@ -46,10 +53,12 @@ def run(repeats: int) -> dict:
             times.append(time.perf_counter() - t0)
         return statistics.median(times), model
 
-    out = {"n": 60, "steps": 200, "channels": 27, "num_basis": 50, "components": 3,
+    out = {"dataset": dataset or "synthetic", "n": 60, "steps": 200, "channels": 27, "num_basis": 50, "components": 3,
            "threads": torch.get_num_threads(), "repeats": repeats}
     out["fit_plain_s"], plain = timed_fit()
+    out["em_iterations_plain"] = plain.n_iter_
     out["fit_context_s"], world = timed_fit(**ctx_kw)
+    out["em_iterations_context"] = world.n_iter_
     out["fit_object_frame_s"], obj = timed_fit(**ctx_kw, arm_frame="object")
     out["fit_ratio_context"] = out["fit_context_s"] / out["fit_plain_s"]
     out["fit_ratio_object_frame"] = out["fit_object_frame_s"] / out["fit_plain_s"]
@@ -84,8 +93,11 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--json", default=None)
+    ap.add_argument("--dataset", default=None, help="a recorded dataset to fit on")
     args = ap.parse_args()
-    out = run(args.repeats)
+    out = run(args.repeats, args.dataset)
+    print(f"{out['dataset']}: EM iterations {out['em_iterations_plain']} plain, "
+          f"{out['em_iterations_context']} context")
     print(f"fit: plain {out['fit_plain_s']:.2f} s, context {out['fit_context_s']:.2f} s "
           f"({out['fit_ratio_context']:.2f}x), object frame {out['fit_object_frame_s']:.2f} s "
           f"({out['fit_ratio_object_frame']:.2f}x)")

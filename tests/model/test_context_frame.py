@@ -2,6 +2,7 @@
 object reproduced at held-out placements, inside and outside the training range."""
 from __future__ import annotations
 
+import copy
 import math
 
 import numpy as np
@@ -222,3 +223,29 @@ def test_object_frame_variance_is_the_rotated_dense_covariance(trained, block_ba
             jac = frames.frame_jacobian(alpha[t] * poses[i, 2])
             ref = (jac @ sigma @ jac.T).diagonal()
             torch.testing.assert_close(post.variance[i, t, 5:], ref, atol=1e-12, rtol=1e-9)
+
+
+def test_object_frame_gradients_reach_the_pose_and_float32_works(trained):
+    model = trained["object"]
+    poses = placements(2, 0.0, 0.04, seed=19)
+    test = rigid_demos(poses, seed=20)
+    s, a0 = test[:, -1, :3].clone().requires_grad_(True), test[:, 0, 5:]
+
+    def f(s, pose):
+        post = model.condition({"tactile": s, "arm": a0}, at={"tactile": -1, "arm": 0},
+                               context={"object": pose})
+        return post.mean[:, ::7, 5:], post.variance[:, ::7, 5:8]
+
+    assert torch.autograd.gradcheck(f, (s, poses.clone().requires_grad_(True)), eps=1e-6,
+                                    atol=1e-6)
+    # moving the observed object moves the grasp with it, exactly (d grasp / d x = 1)
+    pose = poses[:1].clone().requires_grad_(True)
+    grasp = model.condition({"tactile": s[:1].detach(), "arm": a0[:1]},
+                            at={"tactile": -1, "arm": 0}, context={"object": pose}).mean[0, -1, 5]
+    (g,) = torch.autograd.grad(grasp, pose)
+    assert abs(float(g[0, 0]) - 1) < 0.02
+    m32 = copy.deepcopy(model).float()
+    p32 = m32.condition({"tactile": s[:1].detach().float(), "arm": a0[:1].float()},
+                        at={"tactile": -1, "arm": 0}, context={"object": poses[:1].float()})
+    assert p32.mean.dtype == torch.float32
+    assert float((p32.mean[0, -1, 5:8].double() - test[0, -1, 5:8]).norm()) < 3e-3

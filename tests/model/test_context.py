@@ -2,6 +2,7 @@
 the full joint covariance of weights and context (explicit H, explicit noise, numpy/scipy)."""
 from __future__ import annotations
 
+import copy
 import subprocess
 import sys
 import textwrap
@@ -430,3 +431,52 @@ def test_recursive_conditioning_equals_all_at_once(fitted):
                                model.condition({}, context={"object": ctx[0]}).mean)
     with pytest.raises(ValueError, match="already observed"):
         step.condition({}, context={"object": ctx[:2]})
+
+
+def test_moment_matched_mixture_with_context_matches_dense_reference(fitted, block_basis):
+    model, demos, ctx = fitted
+    raw, _ = model.preprocess(demos[:1])
+    items = [("tactile", [39]), ("arm", [0])]
+    values = [raw[0, [39], :3], raw[0, [0], 5:]]
+    post = model.condition({"tactile": values[0][0], "arm": values[1][0]},
+                           at={"tactile": -1, "arm": 0}, context={"object": ctx[0]},
+                           mixture=True)
+    h, noise = _explicit_h(model, items, [0, 1, 2])
+    ref = _dense_posterior(model, h, noise, _normalised_targets(model, items, values, [0, 1, 2],
+                                                                ctx[0]))
+    logits = np.array([r[0] for r in ref]) + model.log_weights.numpy()
+    probs = np.exp(logits - scipy.special.logsumexp(logits))
+    psi = block_basis(model)
+    p = model.num_weights
+    means = np.stack([(psi @ r[1][:p]) for r in ref])                      # (C, T*D)
+    mean_ref = (probs[:, None] * means).sum(0).reshape(model.num_steps, -1)
+    sc, off = model.scale.numpy(), model.offset.numpy()
+    mean = (post.mean.numpy() - off) / sc
+    np.testing.assert_allclose(mean[:, :8], mean_ref[:, :8], atol=1e-8)
+
+
+@pytest.mark.parametrize("frame", ["world", "object"])
+def test_one_component_mixture_flag_changes_nothing(frame):
+    demos, ctx = _context_demos()
+    model = _model(TacProMP, arm_frame=frame).fit(demos, context={"object": ctx})
+    raw, _ = model.preprocess(demos[:2], context={"object": ctx[:2]})
+    obs, at = {"tactile": raw[:, -1, :3], "arm": raw[:, 0, 5:]}, {"tactile": -1, "arm": 0}
+    a = model.condition(obs, at=at, context={"object": ctx[:2]})
+    b = model.condition(obs, at=at, context={"object": ctx[:2]}, mixture=True)
+    torch.testing.assert_close(a.mean, b.mean, atol=1e-10, rtol=1e-10)
+    torch.testing.assert_close(a.variance, b.variance, atol=1e-10, rtol=1e-10)
+
+
+@pytest.mark.gpu
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+def test_context_conditioning_on_cuda_equals_cpu(fitted):
+    model, demos, ctx = fitted
+    raw, _ = model.preprocess(demos[:2])
+    obs, at = {"tactile": raw[:, -1, :3], "arm": raw[:, 0, 5:]}, {"tactile": -1, "arm": 0}
+    cpu = model.condition(obs, at=at, context={"object": ctx[:2]})
+    gpu_model = copy.deepcopy(model).cuda()
+    gpu = gpu_model.condition({k: v.cuda() for k, v in obs.items()}, at=at,
+                              context={"object": ctx[:2].cuda()})
+    assert gpu.mean.is_cuda
+    torch.testing.assert_close(gpu.mean.cpu(), cpu.mean, atol=1e-9, rtol=1e-9)
+    torch.testing.assert_close(gpu.variance.cpu(), cpu.variance, atol=1e-9, rtol=1e-9)

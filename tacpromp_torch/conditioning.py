@@ -119,6 +119,11 @@ class StackedObservation:
         rb, rc, noise = [], [], []
         for basis_obs, ch, nz in blocks:
             n_t, n_c = basis_obs.shape[0], ch.shape[0]
+            if n_t == 1:
+                rb.append(basis_obs.expand(n_c, -1))
+                rc.append(ch)
+                noise.append(nz)
+                continue
             rb.append(basis_obs[:, None, :].expand(n_t, n_c, -1).reshape(n_t * n_c, -1))
             rc.append(ch[None, :].expand(n_t, n_c).reshape(-1))
             noise.append(nz.repeat(n_t))
@@ -370,8 +375,12 @@ class MixtureConditioning:
 
     def weights_mean(self) -> Tensor:
         """Posterior weight mean (n, P) of every observation on its component d*."""
+        comps = sorted(set(self.component.tolist()))
+        if len(comps) == 1:
+            return self.posterior_mean(comps[0], torch.arange(self.y.shape[0],
+                                                              device=self.y.device))
         out = self.means.new_empty(self.y.shape[0], self.means.shape[-1])
-        for c in torch.unique(self.component).tolist():
+        for c in comps:
             rows = (self.component == c).nonzero()[:, 0]
             out[rows] = self.posterior_mean(c, rows)
         return out

@@ -749,11 +749,11 @@ class TacProMPMixture(nn.Module):
     def _cached(self, name: str, make):
         """``make()``, formed once per fitted state (a fit, a load or a move replaces the
         buffers, and with them the cache)."""
-        key = tuple((t.data_ptr(), t._version, t.dtype, t.device)
-                    for t in (self.mean, self.factor, self.core, self.offset, self.scale))
+        state = (self.mean, self.factor, self.core, self.offset, self.scale)
+        versions = tuple(t._version for t in state)
         cache = self.__dict__.get("_state_cache")
-        if cache is None or cache[0] != key:
-            cache = (key, {})
+        if cache is None or cache[2] != versions or any(a is not b for a, b in zip(cache[0], state)):
+            cache = (state, {}, versions)
             self.__dict__["_state_cache"] = cache
         if name not in cache[1]:
             cache[1][name] = make()
@@ -928,7 +928,7 @@ class TacProMPMixture(nn.Module):
             steps_of = dict(at)
         else:
             steps_of = {g: at for g in observations}
-        parsed, batches = [], []
+        parsed, batches, ok = [], [], None
         for group, value in observations.items():
             chans = self.layout.channels(group)  # raises on an unknown group
             a = steps_of[group]
@@ -942,18 +942,20 @@ class TacProMPMixture(nn.Module):
             if tuple(v.shape[-len(want):]) != want or v.ndim > len(want) + 1:
                 raise ValueError(f"observation of {group!r} has shape {tuple(v.shape)}; expected "
                                  f"{want} or (B, {', '.join(map(str, want))})")
-            if not bool(torch.isfinite(v).all()):
-                raise ValueError(f"observation of {group!r} holds NaN or inf")
+            finite = torch.isfinite(v).all()
+            ok = finite if ok is None else ok & finite
             if scalar:
                 v = v.unsqueeze(-2)
             batches.append(tuple(v.shape[:-2]))
             parsed.append((group, chans, idx, v))
+        if ok is not None and not bool(ok):             # one check; then name the group
+            bad = next(g for g, _, _, v in parsed if not bool(torch.isfinite(v).all()))
+            raise ValueError(f"observation of {bad!r} holds NaN or inf")
         ctx = [] if context is None else self.context_spec.observed(context, **opts)
         batches += [tuple(v.shape[:-1]) for _, _, v in ctx]
-        try:
-            batch = tuple(torch.broadcast_shapes(*batches))
-        except RuntimeError:
-            raise ValueError(f"observations disagree in batch shape: {batches}") from None
+        batch = max(batches, key=len)
+        if any(b and b != batch for b in batches):      # each is () or (B,)
+            raise ValueError(f"observations disagree in batch shape: {batches}")
         seen = None                  # the observed context: (indices (n_x,), raw values (*b, n_x))
         if ctx:
             cidx = torch.tensor([i for _, ii, _ in ctx for i in ii], device=opts["device"],
@@ -1022,11 +1024,10 @@ class TacProMPMixture(nn.Module):
                 v = frames.to_frame(v, pose[..., None, :], alpha)
         q_mean = self._cached("prior_quaternions", self._prior_quaternions)[idx]  # (n_t, 4)
         q_pos = [chans.index(c) for c in self._quat]
-        q = v[..., q_pos]
-        sign = torch.where((q * q_mean).sum(-1, keepdim=True) < 0, -1.0, 1.0).to(v)
-        out = v.clone()
-        out[..., q_pos] = q * sign
-        return out
+        is_q = self._cached("quaternion_mask", lambda: torch.tensor(
+            [float(i in q_pos) for i in range(len(chans))], dtype=v.dtype, device=v.device))
+        flip = (v[..., q_pos] * q_mean).sum(-1, keepdim=True) < 0              # (*b, n_t, 1)
+        return v * (1 - 2 * (flip * is_q))
 
     def _steps(self, steps: list) -> list[int]:
         """Time steps (ints in -T .. T-1) as indices 0 .. T-1."""
@@ -1167,8 +1168,12 @@ class TacProMPMixture(nn.Module):
         else:
             w = cm.weights_mean()
             traj = self.mean_trajectory(w)
-            comps, which = torch.unique(cm.component, return_inverse=True)
-            var = torch.stack([self._posterior_variance(cm, c) for c in comps.tolist()])[which]
+            comps = sorted(set(cm.component.tolist()))
+            if len(comps) == 1:
+                var = self._posterior_variance(cm, comps[0]).expand(len(cm.y), -1, -1)
+            else:
+                which = torch.searchsorted(torch.tensor(comps, device=cm.y.device), cm.component)
+                var = torch.stack([self._posterior_variance(cm, c) for c in comps])[which]
             traj, var = self.to_raw(traj, var)
         shape = lambda x: x.reshape(*batch, *x.shape[1:])  # noqa: E731
         rows = torch.arange(cm.y.shape[0], device=cm.y.device)

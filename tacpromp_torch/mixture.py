@@ -203,7 +203,8 @@ class TacProMPMixture(nn.Module):
             a frame that blends from the world frame at the start to the frame of the object
             given by ``frame_context`` at the grasp (``frames.py``); the posterior is mapped back
             to the world with the observed (else the inferred) context.
-        frame_context: the context group holding the frame's planar pose(s) (x, y, yaw [rad]),
+        frame_context: the context group holding the frame's planar pose(s) (x, y, yaw [rad];
+            yaw continuous over the demos, i.e. not wrapping at +-pi within the data),
             3 values per object, or a list of such groups (their objects in that order); with
             several objects (3 M values) each demo takes the object nearest (in x, y) to its
             final arm position, and each component the object most of its demos took
@@ -743,8 +744,8 @@ class TacProMPMixture(nn.Module):
         """The channel pairs (a, b) that a rotation about z mixes: the position's (x, y) by the
         frame angle, the quaternion's (w, z) and (x, y) by half of it; and those factors."""
         ch = self.layout.channels(self.orientation)
-        return [ch[0], ch[3], ch[4]], [ch[1], ch[6], ch[5]], \
-            torch.tensor([1.0, 0.5, 0.5], dtype=self.mean.dtype, device=self.mean.device)
+        return [ch[0], ch[3], ch[4]], [ch[1], ch[6], ch[5]], self._cached("pair_factor", lambda: (
+            torch.tensor([1.0, 0.5, 0.5], dtype=self.mean.dtype, device=self.mean.device)))
 
     def _cached(self, name: str, make):
         """``make()``, formed once per fitted state (a fit, a load or a move replaces the
@@ -1218,11 +1219,16 @@ class TacProMPMixture(nn.Module):
             w = cm.weights_mean()
             pose = self._map_pose(w, cm.component, seen)
             traj = self.mean_trajectory(w)
-            var = torch.empty_like(traj)
-            cross = torch.empty(*traj.shape[:2], 3, dtype=traj.dtype, device=traj.device)
-            for c in torch.unique(cm.component).tolist():
-                sel = cm.component == c
-                var[sel], cross[sel] = self._posterior_moments(cm, c)
+            comps = sorted(set(cm.component.tolist()))
+            if len(comps) == 1:
+                var, cross = self._posterior_moments(cm, comps[0])
+                var, cross = var[None], cross[None]
+            else:
+                var = torch.empty_like(traj)
+                cross = torch.empty(*traj.shape[:2], 3, dtype=traj.dtype, device=traj.device)
+                for c in comps:
+                    sel = cm.component == c
+                    var[sel], cross[sel] = self._posterior_moments(cm, c)
             traj, var = self._to_world(traj, var, pose, cross)
             return w, traj, var
         ws, trajs, varis = [], [], []

@@ -249,3 +249,17 @@ def test_object_frame_gradients_reach_the_pose_and_float32_works(trained):
                         at={"tactile": -1, "arm": 0}, context={"object": poses[:1].float()})
     assert p32.mean.dtype == torch.float32
     assert float((p32.mean[0, -1, 5:8].double() - test[0, -1, 5:8]).norm()) < 3e-3
+
+
+def test_object_frame_prior_places_the_grasp_at_the_mean_pose(trained):
+    model = trained["object"]
+    mean, var = model.trajectory_distribution()
+    pose = model.ctx_offset                      # the demos' mean pose
+    grasp = torch.cat([pose[:2], torch.zeros(1, dtype=torch.float64)]) + _rz(float(pose[2]), GRASP)
+    assert float((mean[0, -1, 5:8] - grasp).norm()) < 2e-3
+    assert bool((var >= 0).all())
+    # prior draws, each mapped with its own drawn pose: their grasps scatter about that grasp
+    # (by the placements' spread, ~3 cm: 400 draws give a standard error ~1.5 mm)
+    draws = model.sample(400, generator=torch.Generator().manual_seed(1))
+    assert draws.shape == (400, T, 12)
+    assert float((draws[:, -1, 5:8].mean(0) - grasp).norm()) < 6e-3

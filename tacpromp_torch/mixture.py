@@ -875,12 +875,12 @@ class TacProMPMixture(nn.Module):
             return self._observation_legacy(observations, at)
         return self._observe(observations, at, context)[:3]
 
-    def _legacy(self, at, context) -> bool:
+    def _legacy(self, at, context, noise=None) -> bool:
         """One set of steps for every group, no context: the original observation model."""
         if context is not None and self.context_spec is None:
             raise ValueError("context given to a model without context: construct it with "
                              "context={group: size}")
-        return self.context_spec is None and not isinstance(at, Mapping)
+        return self.context_spec is None and not isinstance(at, Mapping) and noise is None
 
     def _observation_legacy(self, observations: Mapping, at: int | Sequence[int] = -1
                             ) -> tuple[cond.ObservationModel, Tensor, tuple]:
@@ -913,11 +913,22 @@ class TacProMPMixture(nn.Module):
                                     self.noise_var.to(**opts)[ch], self.num_channels)
         return obs, y.reshape(*batch, -1), batch
 
-    def _observe(self, observations: Mapping, at, context):
+    def _observe(self, observations: Mapping, at, context, noise: Mapping | None = None):
         """The general observation model (:class:`conditioning.StackedObservation`): every group
         at its own steps, and context. Returns (H, y (*b, m), *b, observed raw frame context
         (*b, 3 M) or None)."""
         opts = dict(device=self.offset.device, dtype=self.offset.dtype)
+        if noise is not None:
+            if not isinstance(noise, Mapping):
+                raise ValueError(f"noise must be a mapping {{group: variance}}, got {noise!r}")
+            unknown = sorted(set(noise) - set(observations))
+            if unknown:
+                raise ValueError(f"noise names group(s) {unknown} that are not observed; "
+                                 f"observed: {list(observations)}")
+            for g, v in noise.items():
+                if not (_is_real(v) and v > 0):
+                    raise ValueError(f"noise for group {g!r} must be a finite number > 0, got "
+                                     f"{v!r}")
         if isinstance(at, Mapping):
             unknown = sorted(set(at) - set(observations))
             if unknown:
@@ -966,11 +977,13 @@ class TacProMPMixture(nn.Module):
         for group, chans, idx, v in parsed:
             if self._quat and group == self.orientation:
                 v = self._observed_arm(v, idx, seen)
-            ch, offset, scale, noise = self._cached(f"group:{group}", lambda g=group: (
+            ch, offset, scale, var = self._cached(f"group:{group}", lambda g=group: (
                 self._group_tensors(g)))
+            if noise is not None and group in noise:
+                var = torch.full_like(var, float(noise[group]))
             y = (v - offset) / scale
             values.append(y.expand(*batch, *y.shape[-2:]).reshape(*batch, -1))
-            blocks.append((self.basis.to(**opts)[idx], ch, noise))
+            blocks.append((self.basis.to(**opts)[idx], ch, var))
         cidx, cnoise = None, None
         if seen is not None:
             cidx, raw = seen
@@ -1050,7 +1063,7 @@ class TacProMPMixture(nn.Module):
         probs = self.mixture_weights
         post = TrajectoryPosterior(mean[comp], var[comp], comp, probs, torch.zeros_like(probs),
                                    self.mean[comp])
-        post._recondition = partial(self._recondition, ({}, {}, None), mixture,
+        post._recondition = partial(self._recondition, ({}, {}, None, None), mixture,
                                     extrapolation_level)
         return post
 
@@ -1073,9 +1086,11 @@ class TacProMPMixture(nn.Module):
         return values, steps
 
     def _recondition(self, record: tuple, mixture: bool, extrapolation_level: float,
-                     observations: Mapping, at=-1, context=None) -> TrajectoryPosterior:
-        """``post.condition(...)``: the observations of ``record`` (observations, at, context)
-        and the new ones, conditioned on at once (the recursive form, exact by construction)."""
+                     observations: Mapping, at=-1, context=None, noise=None
+                     ) -> TrajectoryPosterior:
+        """``post.condition(...)``: the observations of ``record`` (observations, at, context,
+        noise) and the new ones, conditioned on at once (the recursive form, exact by
+        construction). A group keeps one noise: given again, it must be the same."""
         if not isinstance(observations, Mapping):
             raise TypeError("observations must be a mapping {group: values}")
         old_v, old_s = self._step_lists(record[0], record[1])
@@ -1100,11 +1115,26 @@ class TacProMPMixture(nn.Module):
             if again:
                 raise ValueError(f"context group(s) {again} already observed in this posterior")
             ctx = {**old, **new}
+        old_n, new_n = dict(record[3] or {}), dict(noise or {})
+        if not isinstance(noise, (Mapping, type(None))):
+            raise ValueError(f"noise must be a mapping {{group: variance}}, got {noise!r}")
+        stray = sorted(set(new_n) - set(new_v))
+        if stray:
+            raise ValueError(f"noise names group(s) {stray} that are not observed in this call")
+        for g in set(old_v) & set(new_v):
+            if old_n.get(g) != new_n.get(g):
+                raise ValueError(f"group {g!r} observed before with noise "
+                                 f"{old_n.get(g, 'of the model')!r} and now with "
+                                 f"{new_n.get(g, 'of the model')!r}: one posterior keeps one "
+                                 f"noise per group")
+        merged = {**old_n, **new_n}
         return self.condition(values, at=steps, mixture=mixture,
-                              extrapolation_level=extrapolation_level, context=ctx)
+                              extrapolation_level=extrapolation_level, context=ctx,
+                              noise=merged or None)
 
     def condition(self, observations: Mapping[str, Tensor], at=-1, mixture: bool = False,
-                  extrapolation_level: float = 1 - 1e-6, *, context=None) -> TrajectoryPosterior:
+                  extrapolation_level: float = 1 - 1e-6, *, context=None,
+                  noise: Mapping[str, float] | None = None) -> TrajectoryPosterior:
         """Condition on desired observations, e.g. ``{"tactile": s_star}`` at the last step.
 
         ``observations`` maps group names to raw-unit values of shape (c,) or (B, c) for an int
@@ -1112,7 +1142,10 @@ class TacProMPMixture(nn.Module):
         group, or a mapping {group: int | list} giving each observed group its own steps.
         ``context`` (models with context): {group: (size,) or (B, size)} for any subset of the
         context groups (or a (c,) / (B, c) tensor of all), raw units, observed with the model's
-        ``context_noise``. Unbatched values broadcast against batched ones.
+        ``context_noise``. Unbatched values broadcast against batched ones. ``noise``
+        {group: variance} replaces the model's measurement noise of observed groups for this
+        call (normalised units, as the constructor's ``noise``), e.g. ``{"arm": 1e-6}`` for a
+        robot state measured to 1 mm rather than the demonstrations' noise.
 
         Conditioning happens on the most probable component d* (eq. 10), chosen by the marginal
         likelihood of everything observed, context included; with ``mixture=True`` every
@@ -1149,14 +1182,16 @@ class TacProMPMixture(nn.Module):
         self._require_fitted()
         if not isinstance(observations, Mapping):
             raise TypeError("observations must be a mapping {group: values}")
-        legacy = self._legacy(at, context)
+        legacy = self._legacy(at, context, noise)
         if not observations and context is None:
+            if noise:
+                raise ValueError(f"noise names group(s) {sorted(noise)} that are not observed")
             return self._prior_posterior(mixture, extrapolation_level)
         seen = None
         if legacy:
             obs, y, batch = self._observation_legacy(observations, at)
         else:
-            obs, y, batch, seen = self._observe(observations, at, context)
+            obs, y, batch, seen = self._observe(observations, at, context, noise)
             if seen is not None:
                 seen = (seen[0], seen[1].reshape(-1, seen[1].shape[-1]))
         cm = cond.MixtureConditioning(self.mean, self.core, self.log_weights, self.factor,
@@ -1197,7 +1232,7 @@ class TacProMPMixture(nn.Module):
                                    partial(self._posterior_sample, cm, batch, seen),
                                    maha2.sqrt().reshape(batch), extrapolating.reshape(batch),
                                    math.sqrt(limit), ctx_mean,
-                                   partial(self._recondition, (observations, at, context),
+                                   partial(self._recondition, (observations, at, context, noise),
                                            mixture, extrapolation_level))
 
     def _map_pose(self, w: Tensor, comp: Tensor, seen: tuple | None) -> Tensor:

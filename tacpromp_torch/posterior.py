@@ -74,14 +74,15 @@ class TrajectoryPosterior:
             raise NotImplementedError("this posterior does not carry a weight covariance")
         return self._weight_covariance()
 
-    def condition(self, observations, at=-1, *, context=None) -> "TrajectoryPosterior":
+    def condition(self, observations, at=-1, *, context=None, noise=None
+                  ) -> "TrajectoryPosterior":
         """Condition this posterior on further observations (the arguments of the model's
         ``condition``): the posterior given everything observed so far and these, recomputed
         from the prior at once (so it equals one call with all of them; eq. (10) re-chooses the
         component on everything). A context group may be observed once."""
         if self._recondition is None:
             raise NotImplementedError("this posterior cannot be conditioned further")
-        return self._recondition(observations, at, context)
+        return self._recondition(observations, at, context, noise)
 
     def sample(self, n: int, generator: torch.Generator | None = None) -> Tensor:
         """Trajectories drawn from the posterior: (n, *b, T, D), raw units."""

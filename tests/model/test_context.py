@@ -480,3 +480,45 @@ def test_context_conditioning_on_cuda_equals_cpu(fitted):
     assert gpu.mean.is_cuda
     torch.testing.assert_close(gpu.mean.cpu(), cpu.mean, atol=1e-9, rtol=1e-9)
     torch.testing.assert_close(gpu.variance.cpu(), cpu.variance, atol=1e-9, rtol=1e-9)
+
+
+def test_per_call_noise_matches_dense_reference(fitted):
+    model, demos, ctx = fitted
+    raw, _ = model.preprocess(demos[:1])
+    items = [("tactile", [39]), ("arm", [0])]
+    values = [raw[0, [39], :3], raw[0, [0], 5:]]
+    post = model.condition({"tactile": values[0][0], "arm": values[1][0]},
+                           at={"tactile": -1, "arm": 0}, context={"object": ctx[0]},
+                           noise={"arm": 1e-7})
+    h, noise = _explicit_h(model, items, [0, 1, 2])
+    noise[3:10] = 1e-7
+    ref = _dense_posterior(model, h, noise, _normalised_targets(model, items, values, [0, 1, 2],
+                                                                ctx[0]))
+    d = int(post.component)
+    np.testing.assert_allclose(post.weights_mean.numpy(), ref[d][1], atol=1e-8)
+    np.testing.assert_allclose(post.log_marginal.numpy(), [r[0] for r in ref], atol=1e-7)
+    with pytest.raises(ValueError, match="not observed"):
+        model.condition({"tactile": values[0][0]}, noise={"arm": 1e-6})
+    with pytest.raises(ValueError, match="finite number"):
+        model.condition({"tactile": values[0][0]}, noise={"tactile": 0.0})
+    # a model without context: per-call noise takes the general path, same maths
+    again = post.condition({"hand": raw[0, 5, 3:5]}, at=5)
+    once = model.condition({"tactile": values[0][0], "arm": values[1][0], "hand": raw[0, 5, 3:5]},
+                           at={"tactile": -1, "arm": 0, "hand": 5}, context={"object": ctx[0]},
+                           noise={"arm": 1e-7})
+    torch.testing.assert_close(again.mean, once.mean, atol=1e-12, rtol=1e-12)
+
+
+# a demo's raw arm pose differs from its basis fit by more than a 1e-6 noise: flagged, expected
+@pytest.mark.filterwarnings("ignore::tacpromp_torch.ExtrapolationWarning")
+def test_recursion_keeps_one_noise_per_group(fitted):
+    model, demos, ctx = fitted
+    raw, _ = model.preprocess(demos[:1])
+    post = model.condition({"arm": raw[0, 0, 5:]}, at={"arm": 0}, noise={"arm": 1e-6})
+    with pytest.raises(ValueError, match="one noise per group"):
+        post.condition({"arm": raw[0, 3, 5:]}, at={"arm": 3})
+    with pytest.raises(ValueError, match="not observed in this call"):
+        post.condition({"tactile": raw[0, -1, :3]}, noise={"arm": 1e-6})
+    same = post.condition({"arm": raw[0, 3, 5:]}, at={"arm": 3}, noise={"arm": 1e-6})
+    once = model.condition({"arm": raw[0, [0, 3], 5:]}, at={"arm": [0, 3]}, noise={"arm": 1e-6})
+    torch.testing.assert_close(same.mean, once.mean, atol=1e-12, rtol=1e-12)

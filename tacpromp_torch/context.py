@@ -94,8 +94,9 @@ class ContextSpec:
         ``context``: a mapping {group: (n, size)} naming every group, or an (n, c) tensor/array.
         """
         if context is None:
-            raise ValueError(f"this model has context {self.sizes}: pass fit(demos, context=...) "
-                             f"(a mapping {{group: (N, size)}} or an (N, {self.size}) tensor)")
+            raise ValueError(f"this model has context {self.sizes}: pass the demos' context= "
+                             f"(a mapping {{group: (N, size)}} or an (N, {self.size}) tensor), "
+                             f"to fit, responsibilities and (arm_frame='object') preprocess")
         if isinstance(context, Mapping):
             unknown = sorted(set(context) - set(self.sizes))
             if unknown:

@@ -305,7 +305,7 @@ def test_bad_step_types_raise_type_errors(fitted):
 
 def test_bad_fit_context_and_options_raise(fitted_small):
     demos, ctx = _context_demos(n=6)
-    with pytest.raises(ValueError, match="pass fit"):
+    with pytest.raises(ValueError, match="pass the demos' context"):
         _model().fit(demos)
     with pytest.raises(ValueError, match="missing"):
         _model(context={"object": 3, "table": 2}).fit(demos, context={"object": ctx})

@@ -160,7 +160,7 @@ def test_object_frame_variance_and_samples_agree(trained):
     torch.testing.assert_close(draws[..., 5:8].mean(0), post.mean[..., 5:8], atol=3e-3, rtol=0)
 
 
-def test_two_objects_each_component_takes_its_frame():
+def test_two_objects_each_component_takes_its_frame(tmp_path):
     """Two objects on the table, the demos grasp either: each component's frame is its
     object's, and the grasp follows that object (the other object's pose is ignored)."""
     g = torch.Generator().manual_seed(3)
@@ -188,6 +188,14 @@ def test_two_objects_each_component_takes_its_frame():
         assert bool((post.component == comp_of[j]).all())
         err = (post.mean[:, -1, 5:8] - truth[:, -1, 5:8]).norm(dim=-1)
         assert float(err.max()) < 3e-3
+    from tacpromp_torch.checkpoint import load_model, save_model
+    path = save_model(model, tmp_path / "two.ckpt")
+    loaded = load_model(path)
+    assert loaded.frame_context == ["a", "b"] and torch.equal(loaded.frame_object,
+                                                               model.frame_object)
+    again = loaded.condition({"tactile": s, "arm": truth[:, 0, 5:]},
+                             at={"tactile": -1, "arm": 0}, context={"a": ta, "b": tb})
+    assert torch.equal(again.mean, post.mean)
     with pytest.raises(ValueError, match="different frame objects"):
         model.condition({"arm": truth[0, -1, 5:]}, at={"arm": -1}, context={"a": ta[0], "b": tb[0]})
 

@@ -1064,7 +1064,7 @@ class TacProMPMixture(nn.Module):
         post = TrajectoryPosterior(mean[comp], var[comp], comp, probs, torch.zeros_like(probs),
                                    self.mean[comp])
         post._recondition = partial(self._recondition, ({}, {}, None, None), mixture,
-                                    extrapolation_level)
+                                    extrapolation_level, None)
         return post
 
     def _step_lists(self, observations: Mapping, at) -> tuple[dict, dict]:
@@ -1086,7 +1086,7 @@ class TacProMPMixture(nn.Module):
         return values, steps
 
     def _recondition(self, record: tuple, mixture: bool, extrapolation_level: float,
-                     observations: Mapping, at=-1, context=None, noise=None
+                     select, observations: Mapping, at=-1, context=None, noise=None
                      ) -> TrajectoryPosterior:
         """``post.condition(...)``: the observations of ``record`` (observations, at, context,
         noise) and the new ones, conditioned on at once (the recursive form, exact by
@@ -1130,11 +1130,12 @@ class TacProMPMixture(nn.Module):
         merged = {**old_n, **new_n}
         return self.condition(values, at=steps, mixture=mixture,
                               extrapolation_level=extrapolation_level, context=ctx,
-                              noise=merged or None)
+                              noise=merged or None, select=select)
 
     def condition(self, observations: Mapping[str, Tensor], at=-1, mixture: bool = False,
                   extrapolation_level: float = 1 - 1e-6, *, context=None,
-                  noise: Mapping[str, float] | None = None) -> TrajectoryPosterior:
+                  noise: Mapping[str, float] | None = None,
+                  select: Sequence[str] | None = None) -> TrajectoryPosterior:
         """Condition on desired observations, e.g. ``{"tactile": s_star}`` at the last step.
 
         ``observations`` maps group names to raw-unit values of shape (c,) or (B, c) for an int
@@ -1146,6 +1147,13 @@ class TacProMPMixture(nn.Module):
         {group: variance} replaces the model's measurement noise of observed groups for this
         call (normalised units, as the constructor's ``noise``), e.g. ``{"arm": 1e-6}`` for a
         robot state measured to 1 mm rather than the demonstrations' noise.
+
+        ``select``: the observed groups (channel or context groups) whose marginal likelihood
+        picks the component (eq. 10); default None: everything observed. E.g.
+        ``select=["tactile", "object"]`` lets the touch and the object's pose choose the
+        interaction while the start state, whose distribution no interaction owns, only shapes
+        the posterior. ``component_probs`` are then p(d | selected observations);
+        ``log_marginal`` stays that of everything observed.
 
         Conditioning happens on the most probable component d* (eq. 10), chosen by the marginal
         likelihood of everything observed, context included; with ``mixture=True`` every
@@ -1196,6 +1204,8 @@ class TacProMPMixture(nn.Module):
                 seen = (seen[0], seen[1].reshape(-1, seen[1].shape[-1]))
         cm = cond.MixtureConditioning(self.mean, self.core, self.log_weights, self.factor,
                                       self.sigma2, obs, y.reshape(-1, y.shape[-1]))
+        if select is not None:
+            self._select_component(cm, select, observations, at, context, noise)
         if self.arm_frame == "object":
             w, traj, var = self._condition_object_frame(cm, seen, mixture)
         elif mixture:
@@ -1233,7 +1243,37 @@ class TacProMPMixture(nn.Module):
                                    maha2.sqrt().reshape(batch), extrapolating.reshape(batch),
                                    math.sqrt(limit), ctx_mean,
                                    partial(self._recondition, (observations, at, context, noise),
-                                           mixture, extrapolation_level))
+                                           mixture, extrapolation_level, select))
+
+    def _select_component(self, cm: cond.MixtureConditioning, select, observations, at,
+                          context, noise) -> None:
+        """Set ``cm``'s component probabilities and d* from the observed groups ``select``."""
+        if isinstance(select, str) or not isinstance(select, (list, tuple)) or not select:
+            raise ValueError(f"select must be a non-empty list of observed group names, got "
+                             f"{select!r}")
+        ctx_groups = set() if context is None else (
+            set(context) if isinstance(context, Mapping) else set(self.context_spec.sizes))
+        unknown = sorted(set(select) - set(observations) - ctx_groups)
+        if unknown:
+            raise ValueError(f"select names group(s) {unknown} that are not observed; observed: "
+                             f"{list(observations) + sorted(ctx_groups)}")
+        sub_obs = {g: v for g, v in observations.items() if g in select}
+        sub_at = {g: (at[g] if isinstance(at, Mapping) else at) for g in sub_obs}
+        sub_ctx = None
+        if context is not None and ctx_groups & set(select):
+            full = context if isinstance(context, Mapping) else {
+                g: torch.as_tensor(context)[..., sl] for g, sl in self.context_spec.slices.items()}
+            sub_ctx = {g: v for g, v in full.items() if g in select}
+        sub_noise = None if noise is None else {g: v for g, v in noise.items() if g in sub_obs}
+        if self.context_spec is None and not sub_noise:
+            obs, y, _ = self._observation_legacy(sub_obs, sub_at) if not isinstance(at, Mapping) \
+                else self._observe(sub_obs, sub_at, None)[:3]
+        else:
+            obs, y, _, _ = self._observe(sub_obs, sub_at, sub_ctx, sub_noise or None)
+        y = y.reshape(-1, y.shape[-1]).expand(cm.y.shape[0], -1)
+        sel = cond.MixtureConditioning(self.mean, self.core, self.log_weights, self.factor,
+                                       self.sigma2, obs, y)
+        cm.probs, cm.component = sel.probs, sel.component
 
     def _map_pose(self, w: Tensor, comp: Tensor, seen: tuple | None) -> Tensor:
         """Frame pose (n, 3) for mapping a posterior to the world: the observed context

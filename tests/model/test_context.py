@@ -522,3 +522,30 @@ def test_recursion_keeps_one_noise_per_group(fitted):
     same = post.condition({"arm": raw[0, 3, 5:]}, at={"arm": 3}, noise={"arm": 1e-6})
     once = model.condition({"arm": raw[0, [0, 3], 5:]}, at={"arm": [0, 3]}, noise={"arm": 1e-6})
     torch.testing.assert_close(same.mean, once.mean, atol=1e-12, rtol=1e-12)
+
+
+def test_select_picks_the_component_on_a_subset(fitted):
+    model, demos, ctx = fitted
+    raw, _ = model.preprocess(demos[:3])
+    s, a0 = raw[:, -1, :3], raw[:, 0, 5:]
+    at = {"tactile": -1, "arm": 0}
+    post = model.condition({"tactile": s, "arm": a0}, at=at, context={"object": ctx[:3]},
+                           select=["tactile", "object"])
+    sub = model.condition({"tactile": s}, at={"tactile": -1}, context={"object": ctx[:3]})
+    torch.testing.assert_close(post.component_probs, sub.component_probs)
+    assert torch.equal(post.component, sub.component)
+    full = model.condition({"tactile": s, "arm": a0}, at=at, context={"object": ctx[:3]})
+    torch.testing.assert_close(post.log_marginal, full.log_marginal)
+    # the posterior itself is everything conditioned on d*: the dense reference of that component
+    items = [("tactile", [39]), ("arm", [0])]
+    h, noise = _explicit_h(model, items, [0, 1, 2])
+    for i in range(3):
+        y = _normalised_targets(model, items, [s[i:i + 1], a0[i:i + 1]], [0, 1, 2], ctx[i])
+        ref = _dense_posterior(model, h, noise, y)[int(post.component[i])]
+        np.testing.assert_allclose(post.weights_mean[i].numpy(), ref[1], atol=1e-8)
+    legacy = model.condition({"tactile": s}, select=["tactile"])
+    assert torch.equal(legacy.component, model.condition({"tactile": s}).component)
+    with pytest.raises(ValueError, match="not observed"):
+        model.condition({"tactile": s}, select=["hand"])
+    with pytest.raises(ValueError, match="list of observed"):
+        model.condition({"tactile": s}, select="tactile")

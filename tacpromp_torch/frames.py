@@ -11,6 +11,10 @@ with qz(a) = (cos a/2, 0, 0, sin a/2) and * the Hamilton product. The inverse is
 p = Rz(alpha yaw) p_rel + alpha [x, y, 0], q = qz(alpha yaw) * q_rel, exact for any pose. Both are
 linear in (p, q) for a fixed pose, with the Jacobian blockdiag(Rz(alpha yaw), L(qz(alpha yaw)))
 (L(a) the 4 x 4 orthogonal matrix of a * .), which maps covariances between the frames.
+
+A frame given with 6 values (x, y, yaw, sx, sy, sz) also anchors the start: its origin blends
+from the point s = (sx, sy, sz) (e.g. the robot's start position) instead of the world origin,
+alpha [x, y, 0] + (1 - alpha) s, so that at alpha = 0 the relative position is p - s.
 """
 from __future__ import annotations
 
@@ -50,12 +54,21 @@ def frame_jacobian(angle: Tensor) -> Tensor:
     return jac
 
 
+def _origin(frame: Tensor, alpha: Tensor) -> Tensor:
+    """The frame's origin (..., 3) at blend ``alpha``: alpha [x, y, 0] (+ (1 - alpha) s)."""
+    shift = torch.stack([frame[..., 0], frame[..., 1], torch.zeros_like(frame[..., 0])], -1)
+    origin = alpha[..., None] * shift
+    if frame.shape[-1] == 6:
+        origin = origin + (1 - alpha[..., None]) * frame[..., 3:6]
+    return origin
+
+
 def to_frame(pose7: Tensor, frame: Tensor, alpha: Tensor) -> Tensor:
     """World arm poses (..., 7) (p, q wxyz) -> relative to F(alpha) of the planar pose ``frame``
-    (..., 3) = (x, y, yaw [rad]); ``alpha`` broadcasts with (...)."""
+    (..., 3) = (x, y, yaw [rad]) (or (..., 6): a start point too, see above); ``alpha``
+    broadcasts with (...)."""
     angle = -alpha * frame[..., 2]
-    shift = torch.stack([frame[..., 0], frame[..., 1], torch.zeros_like(frame[..., 0])], -1)
-    p = pose7[..., :3] - alpha[..., None] * shift
+    p = pose7[..., :3] - _origin(frame, alpha)
     c, s = angle.cos(), angle.sin()
     p = torch.stack([c * p[..., 0] - s * p[..., 1], s * p[..., 0] + c * p[..., 1], p[..., 2]], -1)
     qz = torch.stack([(angle / 2).cos(), torch.zeros_like(angle), torch.zeros_like(angle),
@@ -66,11 +79,10 @@ def to_frame(pose7: Tensor, frame: Tensor, alpha: Tensor) -> Tensor:
 def from_frame(pose7: Tensor, frame: Tensor, alpha: Tensor) -> Tensor:
     """The inverse of :func:`to_frame`: relative arm poses (..., 7) -> world."""
     angle = alpha * frame[..., 2]
-    shift = torch.stack([frame[..., 0], frame[..., 1], torch.zeros_like(frame[..., 0])], -1)
     c, s = angle.cos(), angle.sin()
     p = pose7[..., :3]
     p = torch.stack([c * p[..., 0] - s * p[..., 1], s * p[..., 0] + c * p[..., 1], p[..., 2]], -1)
-    p = p + alpha[..., None] * shift
+    p = p + _origin(frame, alpha)
     qz = torch.stack([(angle / 2).cos(), torch.zeros_like(angle), torch.zeros_like(angle),
                       (angle / 2).sin()], -1)
     return torch.cat([p, quat_multiply(qz, pose7[..., 3:7])], -1)

@@ -31,7 +31,7 @@ _FITTED = ("offset", "scale", "quat_ref", "mean", "factor", "core", "sigma2", "l
            "prior_var")
 _CONTEXT_FITTED = ("ctx_offset", "ctx_scale")
 INITS = ("both", "weights")
-ARM_FRAMES = ("world", "object")
+ARM_FRAMES = ("world", "object", "start_object")
 
 
 class ExtrapolationWarning(UserWarning):
@@ -202,7 +202,10 @@ class TacProMPMixture(nn.Module):
             (position + quaternion, the orientation group of 7 channels) is modelled relative to
             a frame that blends from the world frame at the start to the frame of the object
             given by ``frame_context`` at the grasp (``frames.py``); the posterior is mapped back
-            to the world with the observed (else the inferred) context.
+            to the world with the observed (else the inferred) context. ``"start_object"``: the
+            same, but the frame's origin blends from the robot's start position instead of the
+            world origin: the start position is a frame (taken from the arm observed at step 0,
+            else the demos' mean start ``start_mean``), not evidence the weights regress on.
         frame_context: the context group holding the frame's planar pose(s) (x, y, yaw [rad];
             yaw continuous over the demos, i.e. not wrapping at +-pi within the data),
             3 values per object, or a list of such groups (their objects in that order); with
@@ -296,7 +299,7 @@ class TacProMPMixture(nn.Module):
         self.register_buffer("basis", gaussian_basis(phase(num_steps), num_basis, basis_width),
                              persistent=False)
         self.register_buffer("noise_var", self.layout.noise_vector(), persistent=False)
-        if self.arm_frame == "object":
+        if self._framed:
             self.register_buffer("frame_alpha", frames.ramp(phase(num_steps), *self.frame_ramp),
                                  persistent=False)
         for name in self._fitted:
@@ -316,6 +319,7 @@ class TacProMPMixture(nn.Module):
         if arm_frame not in ARM_FRAMES:
             raise ValueError(f"arm_frame must be one of {ARM_FRAMES}, got {arm_frame!r}")
         self.arm_frame = arm_frame
+        self._framed = arm_frame != "world"
         if isinstance(frame_ramp, str) or not isinstance(frame_ramp, (list, tuple)) or \
                 len(frame_ramp) != 2 or not all(_is_real(v) for v in frame_ramp) or \
                 not 0 <= frame_ramp[0] < frame_ramp[1] <= 1:
@@ -360,8 +364,10 @@ class TacProMPMixture(nn.Module):
         fitted = _FITTED
         if self.context_spec is not None:
             fitted = fitted + _CONTEXT_FITTED
-        if self.arm_frame == "object":
+        if self._framed:
             fitted = fitted + ("frame_object",)
+        if self.arm_frame == "start_object":
+            fitted = fitted + ("start_mean",)
         self._fitted = fitted
 
     # ------------------------------------------------------------------ bookkeeping
@@ -439,8 +445,10 @@ class TacProMPMixture(nn.Module):
                 "core": (c, r, r), "sigma2": (), "log_weights": (c,), "prior_var": (c, t, d)}
         if self.context_spec is not None:
             want.update(ctx_offset=(self.context_size,), ctx_scale=(self.context_size,))
-        if self.arm_frame == "object":
+        if self._framed:
             want["frame_object"] = (c,)
+        if self.arm_frame == "start_object":
+            want["start_mean"] = (3,)
         for k, shape in want.items():
             if tuple(state[k].shape) != shape or c < 1 or r < 1:
                 raise ValueError(f"{where}: {k!r} has shape {tuple(state[k].shape)}, expected "
@@ -458,7 +466,7 @@ class TacProMPMixture(nn.Module):
             raise ValueError(f"{where}: 'scale' and 'sigma2' must be positive")
         if self.context_spec is not None and not bool((state["ctx_scale"] > 0).all()):
             raise ValueError(f"{where}: 'ctx_scale' must be positive")
-        if self.arm_frame == "object":
+        if self._framed:
             fo = state["frame_object"]
             m = self.n_frame_objects
             if not bool(((fo == fo.round()) & (fo >= 0) & (fo < m)).all()):
@@ -492,10 +500,12 @@ class TacProMPMixture(nn.Module):
         """
         demos = as_demo_list(demos, self.num_channels)
         traj = resample([d.to(torch.float64) for d in demos], self.num_steps)
-        if self.arm_frame == "object":
+        if self._framed:
             raw_ctx = self.context_spec.stack(context, traj.shape[0], device=traj.device)
             poses, _ = self._demo_frames(traj, raw_ctx)
             chans = self.layout.channels(self.orientation)
+            if self.arm_frame == "start_object":      # each demo's frame starts at its start
+                poses = torch.cat([poses, traj[:, 0, chans[:3]]], -1)
             traj = traj.clone()
             alpha = self.frame_alpha.to(traj)
             traj[..., chans] = frames.to_frame(traj[..., chans], poses[:, None, :], alpha)
@@ -518,7 +528,7 @@ class TacProMPMixture(nn.Module):
             self.offset, self.scale = fit_minmax(traj, chans, value_range=self.scale_range)
         offset, scale = self.offset.to(traj), self.scale.to(traj)
         normalised = (traj - offset) / scale
-        if self.arm_frame == "object":
+        if self._framed:
             chans = self.layout.channels(self.orientation)
             traj = traj.clone()
             traj[..., chans] = frames.from_frame(traj[..., chans], poses[:, None, :],
@@ -606,7 +616,7 @@ class TacProMPMixture(nn.Module):
         self.ctx_offset, self.ctx_scale = standardiser(raw_ctx)
         raw, normalised = self.preprocess(demos, fit=True, context=raw_ctx)
         span = self.span_with_context(self.weights(normalised), self.standardise_context(raw_ctx))
-        index = self._demo_frames(raw, raw_ctx)[1] if self.arm_frame == "object" else None
+        index = self._demo_frames(raw, raw_ctx)[1] if self._framed else None
         return FitData(raw, span, self.init_features(normalised), device, dtype, index)
 
     def em_settings(self, n_components: int | None = None) -> EMSettings:
@@ -639,7 +649,9 @@ class TacProMPMixture(nn.Module):
         self.prior_var = cond.trajectory_prior_variance(
             self.basis.to(factor), factor[:self.num_weights] if self.context_spec else factor,
             self.core, self.sigma2, self.num_channels)
-        if self.arm_frame == "object":
+        if self.arm_frame == "start_object":
+            self.start_mean = data.raw[:, 0, self.layout.channels(self.orientation)[:3]].mean(0)
+        if self._framed:
             # each component's frame object: the one most of its demos (by responsibility) took
             logp = component_log_prob(span.z[None], gmm.means, gmm.covs)[0] + self.log_weights
             resp = torch.softmax(logp, -1)                                       # (N, C)
@@ -721,10 +733,10 @@ class TacProMPMixture(nn.Module):
         With ``arm_frame="object"`` the arm is mapped to the world with each component's mean
         context (see :meth:`condition` for the variance)."""
         self._require_fitted()
-        if self.arm_frame != "object":
+        if not self._framed:
             return self.to_raw(self.mean_trajectory(self.mean), self.prior_var)
         comps = torch.arange(self.n_components, device=self.mean.device)
-        pose = self._frame_pose(self.raw_context(self.mean), comps)
+        pose = self._with_start(self._frame_pose(self.raw_context(self.mean), comps))
         cross = self._arm_prior_cross()
         return self._to_world(self.mean_trajectory(self.mean), self.prior_var, pose, cross)
 
@@ -732,6 +744,15 @@ class TacProMPMixture(nn.Module):
     def raw_context(self, w: Tensor) -> Tensor:
         """The context part of extended weight vectors (..., P + c) in raw units (..., c)."""
         return w[..., self.num_weights:] * self.ctx_scale + self.ctx_offset
+
+    def _with_start(self, pose: Tensor, start: Tensor | None = None) -> Tensor:
+        """``arm_frame="start_object"``: the planar frame pose(s) (..., 3) with the start point
+        (..., 3) appended (default: the demos' mean start); otherwise ``pose``."""
+        if self.arm_frame != "start_object":
+            return pose
+        if start is None:
+            start = self.start_mean.expand(*pose.shape[:-1], 3)
+        return torch.cat([pose, start.to(pose).expand(*pose.shape[:-1], 3)], -1)
 
     def _frame_pose(self, raw_ctx: Tensor, comp: Tensor) -> Tensor:
         """The planar frame pose (..., 3) of component(s) ``comp`` (...) given raw context
@@ -837,9 +858,9 @@ class TacProMPMixture(nn.Module):
         self._require_fitted()
         comp = torch.multinomial(self.mixture_weights, n, replacement=True, generator=generator)
         w = self._sample_weights(comp, generator)
-        if self.arm_frame == "object":      # each draw mapped with its own context
+        if self._framed:      # each draw mapped with its own context (and the mean start)
             return self._to_world(self.mean_trajectory(w), None,
-                                  self._frame_pose(self.raw_context(w), comp))
+                                  self._with_start(self._frame_pose(self.raw_context(w), comp)))
         return self.to_raw(self.mean_trajectory(w))
 
     def log_prob_weights(self, w: Tensor) -> Tensor:
@@ -968,11 +989,20 @@ class TacProMPMixture(nn.Module):
         batch = max(batches, key=len)
         if any(b and b != batch for b in batches):      # each is () or (B,)
             raise ValueError(f"observations disagree in batch shape: {batches}")
-        seen = None                  # the observed context: (indices (n_x,), raw values (*b, n_x))
+        # what frames need: observed context (indices (n_x,), raw values (*b, n_x)) and the
+        # observed start position (*b, 3) (arm_frame="start_object")
+        seen = None
         if ctx:
             cidx = torch.tensor([i for _, ii, _ in ctx for i in ii], device=opts["device"],
                                 dtype=torch.long)
-            seen = (cidx, torch.cat([v.expand(*batch, v.shape[-1]) for _, _, v in ctx], -1))
+            seen = (cidx, torch.cat([v.expand(*batch, v.shape[-1]) for _, _, v in ctx], -1),
+                    None)
+        if self.arm_frame == "start_object":
+            start = next((v[..., idx.index(0), :3] for g, _, idx, v in parsed
+                          if g == self.orientation and 0 in idx), None)
+            if start is not None:
+                start = start.expand(*batch, 3)
+                seen = (None, None, start) if seen is None else (seen[0], seen[1], start)
         blocks, values = [], []
         for group, chans, idx, v in parsed:
             if self._quat and group == self.orientation:
@@ -985,8 +1015,8 @@ class TacProMPMixture(nn.Module):
             values.append(y.expand(*batch, *y.shape[-2:]).reshape(*batch, -1))
             blocks.append((self.basis.to(**opts)[idx], ch, var))
         cidx, cnoise = None, None
-        if seen is not None:
-            cidx, raw = seen
+        if seen is not None and seen[0] is not None:
+            cidx, raw = seen[:2]
             values.append(self.standardise_context_at(raw, cidx))
             cnoise = self._cached("context_noise", lambda: self.context_spec.noise_vector(
                 **opts) / self.ctx_scale ** 2)[cidx]
@@ -999,6 +1029,24 @@ class TacProMPMixture(nn.Module):
         ch = torch.tensor(self.layout.channels(group), device=self.offset.device,
                           dtype=torch.long)
         return ch, self.offset[ch], self.scale[ch], self.noise_var.to(self.offset)[ch]
+
+    def _frame_pose_observed(self, seen: tuple | None) -> Tensor:
+        """The observed planar pose (*b, 3) of the (single) frame object, for mapping arm
+        observations past the start into the model frame."""
+        objs = torch.unique(self.frame_object)
+        if objs.numel() > 1:
+            raise ValueError(f"observing {self.orientation!r} at a step past the start "
+                             f"is not supported when components use different frame "
+                             f"objects ({objs.long().tolist()}); observe it at step 0")
+        j = int(objs[0])
+        want = self._frame_idx[3 * j:3 * j + 3]
+        have = [] if seen is None or seen[0] is None else seen[0].tolist()
+        if not all(i in have for i in want):
+            raise ValueError(f"observing {self.orientation!r} at a step past the start "
+                             f"(frame blend > 0) in an arm_frame={self.arm_frame!r} model needs "
+                             f"the frame object's pose in context "
+                             f"(frame_context={self.frame_context!r}) too")
+        return seen[1][..., [have.index(i) for i in want]]
 
     def _prior_quaternions(self) -> Tensor:
         """The prior mixture's mean quaternion (T, 4) at every step, raw units (not unit)."""
@@ -1018,24 +1066,16 @@ class TacProMPMixture(nn.Module):
         mean at those steps (q and -q are one rotation; the model's quaternions are
         sign-consistent)."""
         chans = self.layout.channels(self.orientation)
-        if self.arm_frame == "object":
+        if self.arm_frame == "start_object":        # relative to the start from step 0 on
+            alpha = self.frame_alpha.to(v)[idx]
+            start = None if seen is None else seen[2]
+            pose = self._frame_pose_observed(seen) if bool((alpha > 0).any()) else \
+                torch.zeros(*v.shape[:-2], 3, dtype=v.dtype, device=v.device)
+            v = frames.to_frame(v, self._with_start(pose, start)[..., None, :], alpha)
+        elif self.arm_frame == "object":
             alpha = self.frame_alpha.to(v)[idx]                               # (n_t,)
             if bool((alpha > 0).any()):
-                objs = torch.unique(self.frame_object)
-                if objs.numel() > 1:
-                    raise ValueError(f"observing {self.orientation!r} at a step past the start "
-                                     f"is not supported when components use different frame "
-                                     f"objects ({objs.long().tolist()}); observe it at step 0")
-                j = int(objs[0])
-                want = self._frame_idx[3 * j:3 * j + 3]
-                have = [] if seen is None else seen[0].tolist()
-                if not all(i in have for i in want):
-                    raise ValueError(f"observing {self.orientation!r} at a step past the start "
-                                     f"(frame blend > 0) in an arm_frame='object' model needs "
-                                     f"the frame object's pose in context "
-                                     f"(frame_context={self.frame_context!r}) too")
-                pose = seen[1][..., [have.index(i) for i in want]]
-                v = frames.to_frame(v, pose[..., None, :], alpha)
+                v = frames.to_frame(v, self._frame_pose_observed(seen)[..., None, :], alpha)
         q_mean = self._cached("prior_quaternions", self._prior_quaternions)[idx]  # (n_t, 4)
         q_pos = [chans.index(c) for c in self._quat]
         is_q = self._cached("quaternion_mask", lambda: torch.tensor(
@@ -1201,12 +1241,13 @@ class TacProMPMixture(nn.Module):
         else:
             obs, y, batch, seen = self._observe(observations, at, context, noise)
             if seen is not None:
-                seen = (seen[0], seen[1].reshape(-1, seen[1].shape[-1]))
+                flat = lambda x: None if x is None else x.reshape(-1, x.shape[-1])  # noqa: E731
+                seen = (seen[0], flat(seen[1]), flat(seen[2]))
         cm = cond.MixtureConditioning(self.mean, self.core, self.log_weights, self.factor,
                                       self.sigma2, obs, y.reshape(-1, y.shape[-1]))
         if select is not None:
             self._select_component(cm, select, observations, at, context, noise)
-        if self.arm_frame == "object":
+        if self._framed:
             w, traj, var = self._condition_object_frame(cm, seen, mixture)
         elif mixture:
             w, traj, var = self._moment_matched(cm)
@@ -1280,9 +1321,9 @@ class TacProMPMixture(nn.Module):
         ``seen`` = (indices, raw values (n, n_x)) where observed, else the posterior mean (the
         context part of the weights w (n, P + c))."""
         raw = self.raw_context(w)
-        if seen is not None:
+        if seen is not None and seen[0] is not None:
             raw = raw.index_copy(-1, seen[0], seen[1].to(raw))
-        return self._frame_pose(raw, comp)
+        return self._with_start(self._frame_pose(raw, comp), None if seen is None else seen[2])
 
     def _condition_object_frame(self, cm: cond.MixtureConditioning, seen: tuple | None,
                                 mixture: bool) -> tuple[Tensor, Tensor, Tensor]:
@@ -1362,8 +1403,8 @@ class TacProMPMixture(nn.Module):
         by Matheron's rule: a prior draw moved by the gain times the innovation of a noisy
         draw of the observation is an exact posterior draw. With ``arm_frame="object"`` every
         draw is mapped to the world with the frame the posterior mean uses."""
-        if self.arm_frame == "object":
-            pose = self._map_pose(cm.weights_mean(), cm.component, seen)      # (n, 3)
+        if self._framed:
+            pose = self._map_pose(cm.weights_mean(), cm.component, seen)      # (n, 3 | 6)
         out = []
         for i, c in enumerate(cm.component.tolist()):
             mom = cm.moments(c)
@@ -1372,11 +1413,11 @@ class TacProMPMixture(nn.Module):
                               dtype=w0.dtype) * cm.obs.noise_diag().sqrt()
             shifted = cond.Conditioned(mom.cross, mom.chol, cm.obs.project_mean(w0) + eps)
             draw = self.mean_trajectory(cond.posterior_mean(w0, shifted, cm.y[i]))
-            if self.arm_frame == "object":
-                draw = self._to_world(draw, None, pose[i].expand(k, 3))
+            if self._framed:
+                draw = self._to_world(draw, None, pose[i].expand(k, pose.shape[-1]))
             out.append(draw)
         draws = torch.stack(out, 1)                                            # (k, n, T, D)
-        if self.arm_frame == "object":
+        if self._framed:
             return draws.reshape(k, *batch, *draws.shape[-2:])
         return self.to_raw(draws).reshape(k, *batch, *draws.shape[-2:])
 

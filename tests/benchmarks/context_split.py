@@ -47,10 +47,10 @@ def main() -> None:
         a, b = perm[:args.fit], perm[args.fit:]
         ca = {k: v[a] for k, v in ctx.items()}
         cb = {k: v[b] for k, v in ctx.items()}
-        for frame in ("world", "object"):
+        for frame in ("world", "object", "start_object"):
             model = TacProMPMixture(args.components, layout, seed=0, context={k: 3 for k in ctx},
                                     context_noise=noise, arm_frame=frame,
-                                    frame_context=list(ctx) if frame == "object" else None)
+                                    frame_context=list(ctx) if frame != "world" else None)
             model.fit([demos[i] for i in a], context=ca)
             comp_a = model.responsibilities([demos[i] for i in a], context=ca).argmax(-1)
             to_label = {c: int(torch.mode(labels[a][comp_a == c]).values)

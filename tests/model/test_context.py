@@ -343,7 +343,7 @@ def test_bad_fit_context_and_options_raise(fitted_small):
         _model(arm_frame="object", frame_ramp=(0.5, 0.2))
 
 
-@pytest.mark.parametrize("frame", ["world", "object"])
+@pytest.mark.parametrize("frame", ["world", "object", "start_object"])
 def test_checkpoint_round_trip_of_a_context_model(tmp_path, frame):
     demos, ctx = _context_demos()
     model = _model(arm_frame=frame).fit(demos, context={"object": ctx})
@@ -455,7 +455,7 @@ def test_moment_matched_mixture_with_context_matches_dense_reference(fitted, blo
     np.testing.assert_allclose(mean[:, :8], mean_ref[:, :8], atol=1e-8)
 
 
-@pytest.mark.parametrize("frame", ["world", "object"])
+@pytest.mark.parametrize("frame", ["world", "object", "start_object"])
 def test_one_component_mixture_flag_changes_nothing(frame):
     demos, ctx = _context_demos()
     model = _model(TacProMP, arm_frame=frame).fit(demos, context={"object": ctx})

@@ -85,6 +85,15 @@ def test_frame_transform_round_trip_and_jacobian():
     alpha = torch.rand(5, generator=g, dtype=torch.float64)
     rel = frames.to_frame(pose7, frame, alpha)
     torch.testing.assert_close(frames.from_frame(rel, frame, alpha), pose7, atol=1e-15, rtol=0)
+    # anchored at a start point: exact too, and at alpha = 0 the position is p - start
+    start = torch.randn(5, 3, generator=g, dtype=torch.float64)
+    f6 = torch.cat([frame, start], -1)
+    rel6 = frames.to_frame(pose7, f6, alpha)
+    torch.testing.assert_close(frames.from_frame(rel6, f6, alpha), pose7, atol=1e-15, rtol=0)
+    zero = torch.zeros(5, dtype=torch.float64)
+    torch.testing.assert_close(frames.to_frame(pose7, f6, zero)[:, :3], pose7[:, :3] - start)
+    torch.testing.assert_close(frames.to_frame(pose7, f6, torch.ones(5, dtype=torch.float64)),
+                               frames.to_frame(pose7, frame, torch.ones(5, dtype=torch.float64)))
     # alpha = 1: the object frame, checked with rotation matrices
     rel1 = frames.to_frame(pose7, frame, torch.ones(5, dtype=torch.float64))
     for i in range(5):
@@ -113,11 +122,30 @@ def _fit(frame, poses, demos, **kw):
     return model.fit(demos, context={"object": poses})
 
 
+def test_start_object_frame_starts_where_observed_without_a_start_regression(trained):
+    """arm_frame="start_object": the start position is a frame, not evidence: observing it
+    moves the start exactly there and leaves the grasp (fixed in the object frame) alone."""
+    model = trained["start_object"]
+    poses = placements(3, 0.0, 0.04, seed=21)
+    test = rigid_demos(poses, seed=22)
+    far = test[:, 0, 5:].clone()
+    far[:, :3] += torch.tensor([0.2, -0.15, 0.1], dtype=torch.float64)   # far from every demo
+    post = model.condition({"tactile": test[:, -1, :3], "arm": far},
+                           at={"tactile": -1, "arm": 0}, context={"object": poses})
+    # exactly there but for the basis fit of a path that starts at 0 (< 1 mm)
+    torch.testing.assert_close(post.mean[:, 0, 5:8], far[:, :3], atol=1e-3, rtol=0)
+    assert float((post.mean[:, -1, 5:8] - test[:, -1, 5:8]).norm(dim=-1).max()) < 2e-3
+    # without the start, the demos' mean start
+    mean_start = model.condition({"tactile": test[:, -1, :3]}, context={"object": poses})
+    torch.testing.assert_close(mean_start.mean[:, 0, 5:8],
+                               model.start_mean.expand(3, 3), atol=2e-3, rtol=0)
+
+
 @pytest.fixture(scope="module")
 def trained():
     poses = placements(30, 0.0, 0.05, seed=1)
     demos = rigid_demos(poses, seed=2)
-    return {f: _fit(f, poses, demos) for f in ("world", "object")}
+    return {f: _fit(f, poses, demos) for f in ("world", "object", "start_object")}
 
 
 def _grasp_errors(model, n, lo, hi, seed):
@@ -135,11 +163,14 @@ def test_object_frame_reproduces_moved_grasps_and_extrapolates(trained):
     outside = {f: _grasp_errors(m, 10, 0.06, 0.10, seed=8) for f, m in trained.items()}
     # the grasp moves rigidly with the object: the object frame reproduces it to < 2 mm at
     # held-out placements, in the training range and 6-10 cm off nominal (twice the range)
-    assert float(inside["object"][0].max()) < 2e-3
-    assert float(outside["object"][0].max()) < 2e-3
-    # far better than the world-frame model with the same context, most of all outside
-    assert float(inside["object"][0].mean()) < 0.5 * float(inside["world"][0].mean())
-    assert float(outside["object"][0].mean()) < 0.2 * float(outside["world"][0].mean())
+    for f in ("object", "start_object"):
+        assert float(inside[f][0].max()) < 2e-3
+        assert float(outside[f][0].max()) < 2e-3
+        # far better than the world-frame model with the same context, most of all outside
+        assert float(inside[f][0].mean()) < 0.5 * float(inside["world"][0].mean())
+        assert float(outside[f][0].mean()) < 0.2 * float(outside["world"][0].mean())
+    # anchored at the observed start, the start is exact up to the basis fit (< 1 mm)
+    assert float(inside["start_object"][1].max()) < 1e-3
     # both start where the robot is (measured with 1 mm noise)
     for f in trained:
         assert float(inside[f][1].max()) < 5e-3

@@ -328,15 +328,16 @@ class TacProMPMixture(nn.Module):
         self.frame_ramp = (float(frame_ramp[0]), float(frame_ramp[1]))
         if arm_frame == "world":
             if frame_context is not None:
-                raise ValueError("frame_context is used only with arm_frame='object'")
+                raise ValueError("frame_context is used only with arm_frame='object' or "
+                                 "'start_object'")
             self.frame_context = None
         else:
             if self.context_spec is None:
-                raise ValueError("arm_frame='object' needs a context holding the object pose: "
-                                 "pass context={'object': 3} (x, y, yaw)")
+                raise ValueError(f"arm_frame={arm_frame!r} needs a context holding the object "
+                                 f"pose: pass context={{'object': 3}} (x, y, yaw)")
             if frame_context is None:
                 if len(self.context_spec.sizes) != 1:
-                    raise ValueError(f"arm_frame='object' with several context groups "
+                    raise ValueError(f"arm_frame={arm_frame!r} with several context groups "
                                      f"{list(self.context_spec.sizes)}: name the one holding "
                                      f"the object pose(s) with frame_context=")
                 frame_context = next(iter(self.context_spec.sizes))
@@ -358,8 +359,8 @@ class TacProMPMixture(nn.Module):
             self.n_frame_objects = len(self._frame_idx) // 3
             frame_context = frame_context if isinstance(frame_context, str) else list(names)
             if self.orientation is None or len(self.layout.channels(self.orientation)) != 7:
-                raise ValueError("arm_frame='object' needs an orientation group of 7 channels "
-                                 "(position then quaternion wxyz), e.g. 'arm'")
+                raise ValueError(f"arm_frame={arm_frame!r} needs an orientation group of 7 "
+                                 f"channels (position then quaternion wxyz), e.g. 'arm'")
             self.frame_context = frame_context
         fitted = _FITTED
         if self.context_spec is not None:
@@ -495,7 +496,8 @@ class TacProMPMixture(nn.Module):
         ``raw`` is resampled to T phase steps with sign-consistent quaternions (the ground truth
         that predictions are scored against); ``normalised`` has eq. (13) applied. With
         ``fit=True`` the quaternion reference and the min-max scaler are fit on these demos.
-        With ``arm_frame="object"`` the demos' ``context`` (raw, see :meth:`fit`) is needed:
+        With ``arm_frame="object"`` / ``"start_object"`` the demos' ``context`` (raw, see
+        :meth:`fit`) is needed:
         ``normalised`` then holds the arm relative to the blended frame, ``raw`` stays in the world.
         """
         demos = as_demo_list(demos, self.num_channels)

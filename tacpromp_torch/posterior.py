@@ -18,7 +18,11 @@ class TrajectoryPosterior:
       component         (*b,)        the most probable component d* of eq. (10)
       component_probs   (*b, n_components)  p(d | y*)
       log_marginal      (*b, n_components)  log p(y* | d), eq. (10)
-      weights_mean      (*b, P)      posterior mean of the (normalised) weight vector
+      weights_mean      (*b, P)      posterior mean of the (normalised) weight vector; (*b, P + c)
+                                     for a model with context: the standardised context follows
+      context_mean      (*b, c)      posterior mean of the context in raw units (None: the model
+                                     has no context); equal to an observed context up to its
+                                     measurement noise
       mahalanobis       (*b,)        Mahalanobis distance of the observation under component d*'s
                                      predictive N(H mu, H Sigma H^T + Sigma_y*) (None: prior)
       extrapolating     (*b,)        bool: mahalanobis^2 above the chi-square quantile
@@ -37,6 +41,13 @@ class TrajectoryPosterior:
     and scales the rest by 1 / |q|^2; near a unit-norm mean (|q| ~ 1, the usual case) the
     tangential variances are those reported. Read it as an uncertainty scale, not as a
     distribution on rotations.
+
+    A model with ``arm_frame="object"`` computes the posterior relative to the blended object
+    frame and maps it to the world with the observed context: ``mean`` exactly; ``variance`` of
+    the arm as diag(J Sigma J^T) with J the frame's (rotation, quaternion-product) Jacobian,
+    i.e. the weight uncertainty with the frame held at the observed pose (the context's own
+    measurement noise is not propagated into it); ``weight_covariance()`` and
+    ``weights_mean`` stay in the model frame.
     """
 
     mean: Tensor
@@ -50,6 +61,8 @@ class TrajectoryPosterior:
     mahalanobis: Tensor | None = None
     extrapolating: Tensor | None = None
     extrapolation_threshold: float | None = None
+    context_mean: Tensor | None = None
+    _recondition: Callable[..., "TrajectoryPosterior"] | None = None
 
     @property
     def stddev(self) -> Tensor:
@@ -60,6 +73,16 @@ class TrajectoryPosterior:
         if self._weight_covariance is None:
             raise NotImplementedError("this posterior does not carry a weight covariance")
         return self._weight_covariance()
+
+    def condition(self, observations, at=-1, *, context=None, noise=None
+                  ) -> "TrajectoryPosterior":
+        """Condition this posterior on further observations (the arguments of the model's
+        ``condition``): the posterior given everything observed so far and these, recomputed
+        from the prior at once (so it equals one call with all of them; eq. (10) re-chooses the
+        component on everything). A context group may be observed once."""
+        if self._recondition is None:
+            raise NotImplementedError("this posterior cannot be conditioned further")
+        return self._recondition(observations, at, context, noise)
 
     def sample(self, n: int, generator: torch.Generator | None = None) -> Tensor:
         """Trajectories drawn from the posterior: (n, *b, T, D), raw units."""

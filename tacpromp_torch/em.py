@@ -126,25 +126,56 @@ def is_hard(resp: Tensor) -> bool:
     return bool(((resp == 0) | (resp == 1)).all()) and bool((resp.sum(-1) <= 1).all())
 
 
-def hard_statistics(z: Tensor, resp: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-    """n_d (B, D), sum_i r_id z_i (B, D, r) and the scatter n_d S_d (B, D, r, r) of hard
-    responsibilities: the demos of each component are gathered into a padded (B, D, n_max, r)
-    block, centred and multiplied by themselves, n_max r^2 instead of N r^2 per component."""
-    b, n, r = z.shape
+def hard_m_step(z: Tensor, resp: Tensor, n: Tensor, settings: "EMSettings") -> GMM:
+    """:func:`m_step` of hard responsibilities (B, N, D) (k-means starts), without padding.
+
+    Each demo is centred on its component's mean once, (B, N, r); the pooled scatter is one
+    product of those over all demos, and the components' scatters n_d S_d are products of their
+    own members only: the (fit, component) pairs with the same count c form one batch, whose
+    (r, c) x (c, r) products are added straight onto the rest of the covariance (the shrinkage
+    term and ``reg * I``), one pass per pair instead of one per term. Equal to :func:`m_step` of
+    :func:`sufficient_stats` up to rounding (the sums run in another order)."""
+    if settings.cov_model not in COV_MODELS:
+        raise ValueError(f"unknown covariance model {settings.cov_model!r}; choose from "
+                         f"{COV_MODELS}")
+    b, npts, r = z.shape
     d = resp.shape[-1]
     nk = resp.sum(1)
     sz = torch.einsum("bnd,bnr->bdr", resp, z)
+    safe = nk.clamp_min(1e-6)
+    means = sz / safe[..., None]
     member = resp.sum(-1) > 0                                             # (B, N)
     label = resp.argmax(-1)
-    slot = (resp.cumsum(1) * resp).sum(-1).long() - 1                     # rank within component
-    n_max = max(1, int(nk.max()))
-    fit = torch.arange(b, device=z.device)[:, None].expand(b, n)
-    block = z.new_zeros(b, d, n_max, r)
-    block[fit[member], label[member], slot[member]] = z[member]
-    valid = z.new_zeros(b, d, n_max)
-    valid[fit[member], label[member], slot[member]] = 1.0
-    centred = block - valid[..., None] * (sz / nk.clamp_min(1)[..., None])[:, :, None, :]
-    return nk, sz, centred.transpose(-1, -2) @ centred
+    fit = torch.arange(b, device=z.device)
+    centred = torch.where(member[..., None], z - means[fit[:, None], label], 0.0)
+    pooled = centred.transpose(-1, -2) @ centred / n[:, None, None]      # (B, r, r)
+    eye = torch.eye(r, dtype=z.dtype, device=z.device)
+    if settings.cov_model == "tied":
+        covs = (pooled + settings.reg * eye)[:, None].repeat(1, d, 1, 1)
+    else:
+        count = nk.round().long()                                         # (B, D) exact integers
+        # members of each component contiguous: demos sorted by label (non-members last)
+        order = torch.where(member, label, d).argsort(dim=-1, stable=True)  # (B, N)
+        first = count.cumsum(-1) - count                                  # (B, D)
+        covs = z.new_empty(b, d, r, r)
+        for c in count.unique().tolist():
+            fb, fd = (count == c).nonzero(as_tuple=True)                   # pairs with c members
+            if settings.cov_model == "full":      # S_d + reg I
+                base = (settings.reg * eye).expand(len(fb), r, r).clone()
+                alpha = 1.0 / max(c, 1e-6)
+            else:                                 # (n_d S_d + kappa S_pool) / (n_d + kappa) + reg I
+                base = pooled[fb].mul_(settings.kappa / (c + settings.kappa))
+                base.diagonal(dim1=-2, dim2=-1).add_(settings.reg)
+                alpha = 1.0 / (c + settings.kappa)
+            if c > 0:
+                rows = order[fb[:, None], first[fb, fd][:, None] +
+                             torch.arange(c, device=z.device)]               # (P, c) demo indices
+                x = centred[fb[:, None], rows]                                # (P, c, r)
+                base.baddbmm_(x.transpose(-1, -2), x, alpha=alpha)
+            covs[fb, fd] = base
+    log_weights = torch.log(safe / n[:, None])
+    log_weights = log_weights - torch.logsumexp(log_weights, -1, keepdim=True)
+    return GMM(log_weights, means, covs)
 
 
 def diagonal_m_step(nk: Tensor, sz: Tensor, sdiag: Tensor, n: Tensor, settings: "EMSettings",
@@ -229,14 +260,19 @@ def kmeans_plusplus(z: Tensor, mask: Tensor, n_components: int, uniforms: Tensor
     prob = mask.to(z.dtype)
     first = inverse_cdf(prob, uniforms[:, 0])
     centres = [z[rows, first]]
-    d2 = ((z - centres[0][:, None]) ** 2).sum(-1)
+    d2 = sq_norms(z, centres[0])
     for j in range(1, n_components):
         w = d2 * mask
         w = torch.where(w.sum(-1, keepdim=True) > 0, w, prob)   # all remaining points coincide
         nxt = inverse_cdf(w, uniforms[:, j])
         centres.append(z[rows, nxt])
-        d2 = torch.minimum(d2, ((z - centres[-1][:, None]) ** 2).sum(-1))
+        d2 = torch.minimum(d2, sq_norms(z, centres[-1]), out=d2)
     return torch.stack(centres, 1)
+
+
+def sq_norms(z: Tensor, centre: Tensor) -> Tensor:
+    """||z_i - c||^2 (B, N) of points z (B, N, r) to one centre per fit c (B, r)."""
+    return torch.sub(z, centre[:, None]).square_().sum(-1)
 
 
 def kmeans(z: Tensor, mask: Tensor, centres: Tensor, n_iter: int = 10) -> Tensor:
@@ -434,8 +470,7 @@ class EMState(nn.Module):
         self.register_buffer("mask", maskf, persistent=False)
         self.register_buffer("n", maskf.sum(-1), persistent=False)
         if k > 4 and is_hard(resp):
-            nk, sz, scatter = hard_statistics(z, resp)
-            gmm = self.settings.m_step(nk, sz, None, self.n, symmetric=False, scatter=scatter)
+            gmm = hard_m_step(z, resp, self.n, self.settings)
         else:
             gmm = self.settings.m_step(*sufficient_stats(z, resp), self.n, symmetric=False)
         self.register_buffer("log_weights", gmm.log_weights)

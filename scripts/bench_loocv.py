@@ -4,9 +4,11 @@ approximations, and how far the approximations are from it.
 
     python scripts/bench_loocv.py                      # N=60, T=200, K=50, 1..20 components
     python scripts/bench_loocv.py --methods exact,update,warm --seeds 0,1,2 --compare
+    python scripts/bench_loocv.py --workers 2                    # two fold batches at a time
 
 Synthetic multimodal demos (``tacpromp_torch.synthetic.multimodal_demos``, 3 modes), 27 channels,
-1 torch thread by default. Prints the wall and CPU time per method (on a shared machine the CPU
+1 torch thread and 1 worker by default (``--workers``: fold batches run side by side in threads,
+``loocv(workers=...)``, exact method only). Prints the wall and CPU time per method (on a shared machine the CPU
 time is the one to compare) and, with ``--compare``, the mean
 LOOCV RMSE per candidate of every method and its relative difference from ``exact``.
 """
@@ -25,6 +27,7 @@ def main() -> None:
     ap.add_argument("--num-basis", type=int, default=50)
     ap.add_argument("--num-steps", type=int, default=200)
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--workers", type=int, default=1)
     ap.add_argument("--methods", default="exact")
     ap.add_argument("--seeds", default="0")
     ap.add_argument("--covariance", default="shrunk")
@@ -39,10 +42,12 @@ def main() -> None:
         res = {}
         for method in args.methods.split(","):
             t0, c0 = time.perf_counter(), time.process_time()
+            extra = dict(workers=args.workers) if method == "exact" else {}
             res[method] = loocv(demos, ks, num_basis=args.num_basis, num_steps=args.num_steps,
-                                method=method, covariance=args.covariance).summary()
+                                method=method, covariance=args.covariance, **extra).summary()
             print(f"seed {seed} {method:7s} N={len(demos)} K={args.num_basis} "
-                  f"T={args.num_steps} n=1..{ks[-1]}: {time.perf_counter() - t0:.2f} s wall, "
+                  f"T={args.num_steps} n=1..{ks[-1]} workers={extra.get('workers', 1)}: "
+                  f"{time.perf_counter() - t0:.2f} s wall, "
                   f"{time.process_time() - c0:.2f} s CPU",
                   flush=True)
         if args.compare:

@@ -50,6 +50,7 @@ from .conditioning import cholesky
 COV_MODELS = ("full", "tied", "shrunk")
 CHUNK = 16    # fits per E-step chunk
 MAX_ELEMENTS = 1 << 23  # largest E-step intermediate (64 MB in float64)
+GROUP = 32    # component covariances factorised and used together (in cache) in the E-step
 EMPTY = 1e-3  # a component with less responsibility than this is re-seeded
 
 
@@ -72,19 +73,28 @@ class GMM:
 
 
 def component_log_prob(z: Tensor, means: Tensor, covs: Tensor) -> Tensor:
-    """log N(z_i | m_d, C_d): z (B, N, r), means (B, D, r), covs (B, D, r, r) -> (B, N, D)."""
+    """log N(z_i | m_d, C_d): z (B, N, r), means (B, D, r), covs (B, D, r, r) -> (B, N, D).
+
+    The B * D components run in groups of ``GROUP``: each group's Cholesky factors are used for
+    its triangular solves while they are still in cache (a factor is the same whatever group it
+    is computed in; a factorisation that needs jitter gets it within its group)."""
     b, n, r = z.shape
-    chol = cholesky(covs, "component covariance")
-    logdet = 2 * chol.diagonal(dim1=-2, dim2=-1).log().sum(-1)             # (B, D)
-    # demos in chunks: the (B, D, r, chunk) intermediate stays below MAX_ELEMENTS
-    chunk = max(1, MAX_ELEMENTS // max(1, b * means.shape[1] * r))
-    parts = []
-    for i in range(0, n, chunk):
-        diff = (z[:, None, i:i + chunk, :] - means[:, :, None, :]).transpose(-1, -2)
-        white = torch.linalg.solve_triangular(chol, diff, upper=False)     # (B, D, r, n_i)
-        parts.append(white.square_().sum(-2))                               # (B, D, n_i)
-    maha = torch.cat(parts, -1) if len(parts) > 1 else parts[0]
-    return (-0.5 * (maha + logdet[..., None] + r * math.log(2 * math.pi))).transpose(-1, -2)
+    d = means.shape[1]
+    flat_covs, flat_means = covs.reshape(b * d, r, r), means.reshape(b * d, r)
+    out = z.new_empty(b * d, n)
+    const = r * math.log(2 * math.pi)
+    # demos in chunks: the (GROUP, r, chunk) intermediate stays below MAX_ELEMENTS
+    chunk = max(1, MAX_ELEMENTS // (GROUP * r))
+    for lo in range(0, b * d, GROUP):
+        hi = min(b * d, lo + GROUP)
+        chol = cholesky(flat_covs[lo:hi], "component covariance")
+        logdet = 2 * chol.diagonal(dim1=-2, dim2=-1).log().sum(-1)          # (G,)
+        fit = torch.arange(lo, hi, device=z.device) // d
+        for i in range(0, n, chunk):
+            diff = (z[fit, i:i + chunk] - flat_means[lo:hi, None, :]).transpose(-1, -2)
+            white = torch.linalg.solve_triangular(chol, diff, upper=False)  # (G, r, n_i)
+            out[lo:hi, i:i + chunk] = -0.5 * (white.square_().sum(-2) + logdet[:, None] + const)
+    return out.view(b, d, n).transpose(-1, -2)
 
 
 def e_step(z: Tensor, mask: Tensor, gmm: GMM) -> tuple[Tensor, Tensor]:
@@ -149,30 +159,27 @@ def hard_m_step(z: Tensor, resp: Tensor, n: Tensor, settings: "EMSettings") -> G
     fit = torch.arange(b, device=z.device)
     centred = torch.where(member[..., None], z - means[fit[:, None], label], 0.0)
     pooled = centred.transpose(-1, -2) @ centred / n[:, None, None]      # (B, r, r)
-    eye = torch.eye(r, dtype=z.dtype, device=z.device)
     if settings.cov_model == "tied":
-        covs = (pooled + settings.reg * eye)[:, None].repeat(1, d, 1, 1)
-    else:
+        covs = pooled[:, None].repeat(1, d, 1, 1)
+    elif settings.cov_model == "full":
+        covs = z.new_zeros(b, d, r, r)
+    else:  # the shrinkage term kappa S_pool / (n_d + kappa), then each n_d S_d / (n_d + kappa)
+        covs = torch.mul(pooled[:, None], (settings.kappa / (nk + settings.kappa))[..., None, None])
+    covs.diagonal(dim1=-2, dim2=-1).add_(settings.reg)
+    if settings.cov_model != "tied":
         count = nk.round().long()                                         # (B, D) exact integers
         # members of each component contiguous: demos sorted by label (non-members last)
         order = torch.where(member, label, d).argsort(dim=-1, stable=True)  # (B, N)
         first = count.cumsum(-1) - count                                  # (B, D)
-        covs = z.new_empty(b, d, r, r)
+        flat = covs.view(b * d, r, r)
         for c in count.unique().tolist():
+            if c == 0:
+                continue
             fb, fd = (count == c).nonzero(as_tuple=True)                   # pairs with c members
-            if settings.cov_model == "full":      # S_d + reg I
-                base = (settings.reg * eye).expand(len(fb), r, r).clone()
-                alpha = 1.0 / max(c, 1e-6)
-            else:                                 # (n_d S_d + kappa S_pool) / (n_d + kappa) + reg I
-                base = pooled[fb].mul_(settings.kappa / (c + settings.kappa))
-                base.diagonal(dim1=-2, dim2=-1).add_(settings.reg)
-                alpha = 1.0 / (c + settings.kappa)
-            if c > 0:
-                rows = order[fb[:, None], first[fb, fd][:, None] +
-                             torch.arange(c, device=z.device)]               # (P, c) demo indices
-                x = centred[fb[:, None], rows]                                # (P, c, r)
-                base.baddbmm_(x.transpose(-1, -2), x, alpha=alpha)
-            covs[fb, fd] = base
+            rows = order[fb[:, None], first[fb, fd][:, None] + torch.arange(c, device=z.device)]
+            x = centred[fb[:, None], rows]                                    # (P, c, r)
+            alpha = 1.0 / (c if settings.cov_model == "full" else c + settings.kappa)
+            flat.index_add_(0, fb * d + fd, x.transpose(-1, -2) @ x, alpha=alpha)
     log_weights = torch.log(safe / n[:, None])
     log_weights = log_weights - torch.logsumexp(log_weights, -1, keepdim=True)
     return GMM(log_weights, means, covs)

@@ -2,6 +2,7 @@
 (paper section III-A.2, Figs. 5 and 8)."""
 from __future__ import annotations
 
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Iterable, Mapping
 
@@ -35,7 +36,7 @@ BUDGET = 1 << 22   # largest batch of component covariances (fits x D x r x r) p
 def loocv(demos, n_components: Iterable[int], layout: Mapping[str, int] | None = None,
           noise: Mapping[str, float] | None = None, condition_on: str = "tactile",
           at: int = -1, progress: bool = False, method: str = "exact",
-          fold_chunk: int | None = None, **model_kwargs) -> LOOCVResult:
+          fold_chunk: int | None = None, workers: int = 1, **model_kwargs) -> LOOCVResult:
     """Leave each demo out in turn, fit on the rest, condition on the held-out demo's
     ``condition_on`` group at step ``at``, pick the most probable component (eq. 10) and score the
     predicted trajectory of every other group (hand and arm: the robot) against the held-out
@@ -48,7 +49,9 @@ def loocv(demos, n_components: Iterable[int], layout: Mapping[str, int] | None =
     demo influences nothing but its own conditioning target. The folds are independent problems
     and run as one batch of EM fits (``fold_chunk`` folds at a time; default: as many as keep the
     covariances below ``BUDGET`` elements); folds whose spans differ in rank run in separate
-    batches. Equal to separate fits to rounding (tested at 1e-8).
+    batches. Equal to separate fits to rounding (tested at 1e-8). ``workers > 1`` runs that many
+    batches at once in threads (torch releases the GIL in its kernels; each batch is the same
+    computation as with one worker, so the result is the same bit for bit).
 
     Two faster approximations reuse the full-data fit, so the held-out demo shapes its own
     fold's model (its scaler, span, quaternion reference and, through the starting point or the
@@ -70,6 +73,8 @@ def loocv(demos, n_components: Iterable[int], layout: Mapping[str, int] | None =
     """
     if method not in METHODS:
         raise ValueError(f"method must be one of {METHODS}, got {method!r}")
+    if not isinstance(workers, int) or isinstance(workers, bool) or workers < 1:
+        raise ValueError(f"workers must be a positive int, got {workers!r}")
     if method != "exact":
         return _approximate_loocv(demos, n_components, layout, noise, condition_on, at,
                                   progress, method, fold_chunk or 32, **model_kwargs)
@@ -102,33 +107,51 @@ def loocv(demos, n_components: Iterable[int], layout: Mapping[str, int] | None =
         from tqdm.auto import tqdm
         it = tqdm(candidates, desc="LOOCV", unit="candidate")
     n_restarts = 1 if template.init == "weights" else 2
-    errors, preds, comps = {}, {}, {}
-    for k in it:
-        traj_k = truth.new_empty(truth.shape)
-        comp_k = torch.empty(n, dtype=torch.long, device=truth.device)
+
+    def batches(k: int) -> list[list[int]]:
+        """The folds of candidate k in batches: one rank group at a time, ``chunk`` folds."""
+        out = []
         for r, members in groups.items():
             per_fold = max(1, (1 if k == 1 else n_restarts * template.n_init) * k * r * r)
             chunk = fold_chunk or max(1, BUDGET // per_fold)
-            for lo in range(0, len(members), chunk):
-                idx = members[lo:lo + chunk]
-                sel = torch.tensor(idx, device=truth.device)
-                spans = [folds[i].data.span for i in idx]
-                feats = [folds[i].data.features for i in idx]
-                z = torch.stack([sp.z for sp in spans])
-                gmm = EMState(template.em_settings(k)).start(
-                    z, None, n_init=template.n_init, seed=template.seed,
-                    features=None if feats[0] is None else torch.stack(feats)).run().result()
-                factor = torch.stack([sp.factor for sp in spans])            # (F, P, r)
-                means = torch.stack([sp.mu0 for sp in spans])[:, None] + \
-                    gmm.means @ factor.transpose(-1, -2)                     # (F, k, P)
-                cm = MixtureConditioning(means, gmm.covs, gmm.log_weights, factor,
-                                         torch.stack([sp.sigma2 for sp in spans]), obs, y[sel])
-                w = cm.weights_mean()
-                traj_k[sel] = template.to_raw(template.mean_trajectory(w),
-                                              offset=offset[sel, None], scale=scale[sel, None])
-                comp_k[sel] = cm.component
-        errors[k] = ((traj_k[..., robot] - truth[..., robot]) ** 2).sum(-1).mean(-1).sqrt()
-        preds[k], comps[k] = traj_k, comp_k
+            out += [members[lo:lo + chunk] for lo in range(0, len(members), chunk)]
+        return out
+
+    def predict(k: int, idx: list[int]) -> tuple[Tensor, Tensor]:
+        """Fit the folds ``idx`` with k components in one batch and predict their held-out
+        demos: trajectories (F, T, D) in raw units and the chosen components (F,)."""
+        sel = torch.tensor(idx, device=truth.device)
+        spans = [folds[i].data.span for i in idx]
+        feats = [folds[i].data.features for i in idx]
+        z = torch.stack([sp.z for sp in spans])
+        gmm = EMState(template.em_settings(k)).start(
+            z, None, n_init=template.n_init, seed=template.seed,
+            features=None if feats[0] is None else torch.stack(feats)).run().result()
+        factor = torch.stack([sp.factor for sp in spans])                # (F, P, r)
+        means = torch.stack([sp.mu0 for sp in spans])[:, None] + \
+            gmm.means @ factor.transpose(-1, -2)                         # (F, k, P)
+        cm = MixtureConditioning(means, gmm.covs, gmm.log_weights, factor,
+                                 torch.stack([sp.sigma2 for sp in spans]), obs, y[sel])
+        w = cm.weights_mean()
+        return (template.to_raw(template.mean_trajectory(w), offset=offset[sel, None],
+                                scale=scale[sel, None]), cm.component)
+
+    pool = ThreadPoolExecutor(workers) if workers > 1 else None
+    try:
+        errors, preds, comps = {}, {}, {}
+        for k in it:
+            jobs = batches(k)
+            run = pool.map(lambda idx: predict(k, idx), jobs) if pool else \
+                (predict(k, idx) for idx in jobs)
+            traj_k = truth.new_empty(truth.shape)
+            comp_k = torch.empty(n, dtype=torch.long, device=truth.device)
+            for idx, (traj, comp) in zip(jobs, run):
+                traj_k[idx], comp_k[idx] = traj, comp
+            errors[k] = ((traj_k[..., robot] - truth[..., robot]) ** 2).sum(-1).mean(-1).sqrt()
+            preds[k], comps[k] = traj_k, comp_k
+    finally:
+        if pool is not None:
+            pool.shutdown()
     return LOOCVResult(errors, preds, comps, truth)
 
 

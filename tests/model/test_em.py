@@ -165,3 +165,39 @@ def test_a_masked_fit_equals_the_fit_of_the_unmasked_demos():
     assert torch.allclose(a.covs, b.covs, atol=1e-10)
     assert float(a.log_likelihood[0]) == pytest.approx(float(b.log_likelihood[0]), abs=1e-10)
     assert torch.allclose(a.history, b.history, atol=1e-10, equal_nan=True)
+
+
+@pytest.mark.parametrize("cov", ["shrunk", "full", "tied"])
+def test_hard_start_m_step_matches_the_textbook_formulas(cov):
+    """The M-step of hard (k-means) responsibilities, including an empty component and demos
+    left out by the mask, against per-component sample covariances computed with numpy:
+    S_d = the biased covariance of d's members, S_pool = sum_d n_d S_d / n."""
+    from tacpromp_torch.em import EMSettings, hard_m_step
+    g = torch.Generator().manual_seed(3)
+    b, n, r, d, kappa, reg = 3, 25, 6, 5, 4.0, 1e-3
+    z = torch.randn(b, n, r, generator=g, dtype=torch.float64)
+    mask = torch.rand(b, n, generator=g) > 0.2
+    labels = torch.randint(0, d - 1, (b, n), generator=g)      # component d - 1 stays empty
+    labels[:, :4] = torch.tensor([0, 1, 2, 3])
+    mask[:, :4] = True
+    resp = torch.nn.functional.one_hot(labels, d).to(torch.float64) * mask[..., None]
+    got = hard_m_step(z, resp, mask.sum(-1).to(torch.float64), EMSettings(d, cov, reg, kappa))
+    for f in range(b):
+        x, lab, m = z[f].numpy(), labels[f].numpy(), mask[f].numpy()
+        members = [x[m & (lab == c)] for c in range(d)]
+        counts = np.array([len(p) for p in members], dtype=float)
+        means = np.stack([p.mean(0) if len(p) else np.zeros(r) for p in members])
+        scatter = np.stack([(p - p.mean(0)).T @ (p - p.mean(0)) if len(p) else np.zeros((r, r))
+                            for p in members])                       # n_d S_d
+        pooled = scatter.sum(0) / m.sum()
+        if cov == "full":
+            want = np.stack([s / max(c, 1e-6) for s, c in zip(scatter, counts)])
+        elif cov == "tied":
+            want = np.broadcast_to(pooled, scatter.shape)
+        else:
+            want = np.stack([(s + kappa * pooled) / (c + kappa) for s, c in zip(scatter, counts)])
+        want = want + reg * np.eye(r)
+        weights = np.maximum(counts, 1e-6) / np.maximum(counts, 1e-6).sum()
+        np.testing.assert_allclose(got.covs[f].numpy(), want, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(got.means[f].numpy(), means, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(got.log_weights[f].exp().numpy(), weights, rtol=1e-12)

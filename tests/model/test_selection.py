@@ -24,7 +24,7 @@ def test_loocv_rmse_drops_with_components(multimodal):
     assert scores[3][0] < scores[1][0]
 
 
-@pytest.mark.parametrize("k", [1, 2, 3, 4])
+@pytest.mark.parametrize("k", [1, 2, 3, 4, 6])
 def test_exact_loocv_equals_independent_fits_on_the_other_demos(demos, k):
     """Every fold is a fresh fit (own scaler, quaternion reference, span, restarts) of the N - 1
     other demos with the same seed, conditioned on the held-out demo's final tactile state."""
@@ -77,6 +77,8 @@ def test_every_method_runs_and_update_is_exact_for_one_component(demos, method):
     (dict(method="refit"), "method must be one of"),
     (dict(n_components=[15]), "components cannot be fit"),
     (dict(n_components=[0]), "components cannot be fit"),
+    (dict(workers=0), "workers must be a positive int"),
+    (dict(workers=1.5), "workers must be a positive int"),
 ])
 def test_bad_loocv_arguments_are_refused(demos, bad, match):
     args = dict(n_components=[1], **KW)
@@ -98,3 +100,14 @@ def test_folds_whose_spans_differ_in_rank_are_exact_too(demos):
         post = model.condition({"tactile": dup[i][-1, :15]})
         assert torch.allclose(res.predictions[2][i], post.mean, rtol=0, atol=1e-8)
     assert len(ranks) == 2
+
+
+def test_parallel_batches_give_the_same_loocv_bit_for_bit(demos):
+    """``workers`` only runs the fold batches side by side: every number is the one computed by a
+    single worker."""
+    args = dict(n_components=[2, 6], fold_chunk=4, **KW)
+    one, two = loocv(demos, **args), loocv(demos, workers=2, **args)
+    for k in (2, 6):
+        assert torch.equal(one.predictions[k], two.predictions[k])
+        assert torch.equal(one.components[k], two.components[k])
+        assert torch.equal(one.errors[k], two.errors[k])

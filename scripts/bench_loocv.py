@@ -8,9 +8,10 @@ approximations, and how far the approximations are from it.
 
 Synthetic multimodal demos (``tacpromp_torch.synthetic.multimodal_demos``, 3 modes), 27 channels,
 1 torch thread and 1 worker by default (``--workers``: fold batches run side by side in threads,
-``loocv(workers=...)``, exact method only). Prints the wall and CPU time per method (on a shared machine the CPU
-time is the one to compare) and, with ``--compare``, the mean
-LOOCV RMSE per candidate of every method and its relative difference from ``exact``.
+``loocv(workers=...)``, exact method only). Prints the wall and CPU time per method (on a shared
+machine the CPU time is the one to compare; with several workers, the wall time) and, with
+``--compare``, the mean LOOCV RMSE per candidate of every method and its relative difference
+from ``exact``.
 """
 from __future__ import annotations
 

@@ -68,8 +68,8 @@ def loocv(demos, n_components: Iterable[int], layout: Mapping[str, int] | None =
     sits at its fixed point). Equal to exact at n = 1 and n = 3; 21-28 % *below* exact at n = 2
     (the held-out demo helps place its own mode); between -5 % and +6 % for n = 4..20. The
     2 %-rule (smallest n within 2 % of the best) picks n = 2 with either approximation and n = 3
-    with ``"exact"`` on all three seeds. Time (1 thread, CPU seconds): exact 14.6-16.7 s,
-    warm 2.5-3.6 s, update 1.3-1.4 s.
+    with ``"exact"`` on all three seeds. Time (1 thread, CPU seconds, under other jobs): exact
+    11-13 s (``docs/benchmarks.md``), warm 2.5-3.6 s, update 1.3-1.4 s.
     """
     if method not in METHODS:
         raise ValueError(f"method must be one of {METHODS}, got {method!r}")

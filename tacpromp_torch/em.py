@@ -205,16 +205,14 @@ def diagonal_m_step(nk: Tensor, sz: Tensor, sdiag: Tensor, n: Tensor, settings: 
     return log_weights, means, var + settings.reg
 
 
-def m_step(nk: Tensor, sz: Tensor, szz: Tensor | None, n: Tensor, *, cov_model: str,
-           reg: float, kappa: float, min_count: float = 1e-6, symmetric: bool = True,
-           scatter: Tensor | None = None) -> GMM:
+def m_step(nk: Tensor, sz: Tensor, szz: Tensor, n: Tensor, *, cov_model: str,
+           reg: float, kappa: float, min_count: float = 1e-6, symmetric: bool = True) -> GMM:
     """Eq. (9) from sufficient statistics, with the chosen covariance model.
 
     A component with (almost) no responsibility keeps a well-posed state: mean at the origin of
     the weight span, pooled covariance, and a tiny weight; ``EMState.update`` re-seeds it.
     Every pass over the (B, D, r, r) covariances is one fused operation (this is the cost of a
-    fit); ``scatter`` (n_d S_d, overwritten) may be given instead of ``szz``. With
-    ``symmetric=False`` the covariances are symmetric only up to rounding (the
+    fit). With ``symmetric=False`` the covariances are symmetric only up to rounding (the
     Cholesky factorisations of the E-step read the lower triangle only); :meth:`EMState.result`
     symmetrises what it returns.
     """
@@ -222,9 +220,9 @@ def m_step(nk: Tensor, sz: Tensor, szz: Tensor | None, n: Tensor, *, cov_model: 
         raise ValueError(f"unknown covariance model {cov_model!r}; choose from {COV_MODELS}")
     safe = nk.clamp_min(min_count)
     means = sz / safe[..., None]
-    if scatter is None:  # n_d S_d = sum_i r_id z_i z_i^T - n_d m_d m_d^T
-        scatter = torch.addcmul(szz, (nk[..., None] * means)[..., :, None],
-                                means[..., None, :], value=-1.0)
+    # n_d S_d = sum_i r_id z_i z_i^T - n_d m_d m_d^T
+    scatter = torch.addcmul(szz, (nk[..., None] * means)[..., :, None], means[..., None, :],
+                            value=-1.0)
     pooled = scatter.sum(1) / n[:, None, None]                                      # (B, r, r)
     if cov_model == "full":
         covs = scatter.div_(safe[..., None, None])
@@ -389,11 +387,11 @@ class EMSettings:
             raise ValueError(f"unknown covariance model {self.cov_model!r}; choose from "
                              f"{COV_MODELS}")
 
-    def m_step(self, nk: Tensor, sz: Tensor, szz: Tensor | None, n: Tensor,
-               symmetric: bool = True, scatter: Tensor | None = None) -> GMM:
+    def m_step(self, nk: Tensor, sz: Tensor, szz: Tensor, n: Tensor,
+               symmetric: bool = True) -> GMM:
         """Eq. (9) with these settings (see :func:`m_step`)."""
         return m_step(nk, sz, szz, n, cov_model=self.cov_model, reg=self.reg, kappa=self.kappa,
-                      symmetric=symmetric, scatter=scatter)
+                      symmetric=symmetric)
 
 
 @dataclass

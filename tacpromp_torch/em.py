@@ -50,6 +50,7 @@ from .conditioning import cholesky
 COV_MODELS = ("full", "tied", "shrunk")
 CHUNK = 16    # fits per E-step chunk
 MAX_ELEMENTS = 1 << 23  # largest E-step intermediate (64 MB in float64)
+GROUP = 32    # component covariances factorised and used together (in cache) in the E-step
 EMPTY = 1e-3  # a component with less responsibility than this is re-seeded
 
 
@@ -72,19 +73,28 @@ class GMM:
 
 
 def component_log_prob(z: Tensor, means: Tensor, covs: Tensor) -> Tensor:
-    """log N(z_i | m_d, C_d): z (B, N, r), means (B, D, r), covs (B, D, r, r) -> (B, N, D)."""
+    """log N(z_i | m_d, C_d): z (B, N, r), means (B, D, r), covs (B, D, r, r) -> (B, N, D).
+
+    The B * D components run in groups of ``GROUP``: each group's Cholesky factors are used for
+    its triangular solves while they are still in cache (a factor is the same whatever group it
+    is computed in; a factorisation that needs jitter gets it within its group)."""
     b, n, r = z.shape
-    chol = cholesky(covs, "component covariance")
-    logdet = 2 * chol.diagonal(dim1=-2, dim2=-1).log().sum(-1)             # (B, D)
-    # demos in chunks: the (B, D, r, chunk) intermediate stays below MAX_ELEMENTS
-    chunk = max(1, MAX_ELEMENTS // max(1, b * means.shape[1] * r))
-    parts = []
-    for i in range(0, n, chunk):
-        diff = (z[:, None, i:i + chunk, :] - means[:, :, None, :]).transpose(-1, -2)
-        white = torch.linalg.solve_triangular(chol, diff, upper=False)     # (B, D, r, n_i)
-        parts.append(white.square_().sum(-2))                               # (B, D, n_i)
-    maha = torch.cat(parts, -1) if len(parts) > 1 else parts[0]
-    return (-0.5 * (maha + logdet[..., None] + r * math.log(2 * math.pi))).transpose(-1, -2)
+    d = means.shape[1]
+    flat_covs, flat_means = covs.reshape(b * d, r, r), means.reshape(b * d, r)
+    out = z.new_empty(b * d, n)
+    const = r * math.log(2 * math.pi)
+    # demos in chunks: the (GROUP, r, chunk) intermediate stays below MAX_ELEMENTS
+    chunk = max(1, MAX_ELEMENTS // (GROUP * r))
+    for lo in range(0, b * d, GROUP):
+        hi = min(b * d, lo + GROUP)
+        chol = cholesky(flat_covs[lo:hi], "component covariance")
+        logdet = 2 * chol.diagonal(dim1=-2, dim2=-1).log().sum(-1)          # (G,)
+        fit = torch.arange(lo, hi, device=z.device) // d
+        for i in range(0, n, chunk):
+            diff = (z[fit, i:i + chunk] - flat_means[lo:hi, None, :]).transpose(-1, -2)
+            white = torch.linalg.solve_triangular(chol, diff, upper=False)  # (G, r, n_i)
+            out[lo:hi, i:i + chunk] = -0.5 * (white.square_().sum(-2) + logdet[:, None] + const)
+    return out.view(b, d, n).transpose(-1, -2)
 
 
 def e_step(z: Tensor, mask: Tensor, gmm: GMM) -> tuple[Tensor, Tensor]:
@@ -126,25 +136,53 @@ def is_hard(resp: Tensor) -> bool:
     return bool(((resp == 0) | (resp == 1)).all()) and bool((resp.sum(-1) <= 1).all())
 
 
-def hard_statistics(z: Tensor, resp: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-    """n_d (B, D), sum_i r_id z_i (B, D, r) and the scatter n_d S_d (B, D, r, r) of hard
-    responsibilities: the demos of each component are gathered into a padded (B, D, n_max, r)
-    block, centred and multiplied by themselves, n_max r^2 instead of N r^2 per component."""
-    b, n, r = z.shape
+def hard_m_step(z: Tensor, resp: Tensor, n: Tensor, settings: "EMSettings") -> GMM:
+    """:func:`m_step` of hard responsibilities (B, N, D) (k-means starts), without padding.
+
+    Each demo is centred on its component's mean once, (B, N, r); the pooled scatter is one
+    product of those over all demos, and the components' scatters n_d S_d are products of their
+    own members only: the (fit, component) pairs with the same count c form one batch, whose
+    (r, c) x (c, r) products are added straight onto the rest of the covariance (the shrinkage
+    term and ``reg * I``), one pass per pair instead of one per term. Equal to :func:`m_step` of
+    :func:`sufficient_stats` up to rounding (the sums run in another order)."""
+    if settings.cov_model not in COV_MODELS:
+        raise ValueError(f"unknown covariance model {settings.cov_model!r}; choose from "
+                         f"{COV_MODELS}")
+    b, npts, r = z.shape
     d = resp.shape[-1]
     nk = resp.sum(1)
     sz = torch.einsum("bnd,bnr->bdr", resp, z)
+    safe = nk.clamp_min(1e-6)
+    means = sz / safe[..., None]
     member = resp.sum(-1) > 0                                             # (B, N)
     label = resp.argmax(-1)
-    slot = (resp.cumsum(1) * resp).sum(-1).long() - 1                     # rank within component
-    n_max = max(1, int(nk.max()))
-    fit = torch.arange(b, device=z.device)[:, None].expand(b, n)
-    block = z.new_zeros(b, d, n_max, r)
-    block[fit[member], label[member], slot[member]] = z[member]
-    valid = z.new_zeros(b, d, n_max)
-    valid[fit[member], label[member], slot[member]] = 1.0
-    centred = block - valid[..., None] * (sz / nk.clamp_min(1)[..., None])[:, :, None, :]
-    return nk, sz, centred.transpose(-1, -2) @ centred
+    fit = torch.arange(b, device=z.device)
+    centred = torch.where(member[..., None], z - means[fit[:, None], label], 0.0)
+    pooled = centred.transpose(-1, -2) @ centred / n[:, None, None]      # (B, r, r)
+    if settings.cov_model == "tied":
+        covs = pooled[:, None].repeat(1, d, 1, 1)
+    elif settings.cov_model == "full":
+        covs = z.new_zeros(b, d, r, r)
+    else:  # the shrinkage term kappa S_pool / (n_d + kappa), then each n_d S_d / (n_d + kappa)
+        covs = torch.mul(pooled[:, None], (settings.kappa / (nk + settings.kappa))[..., None, None])
+    covs.diagonal(dim1=-2, dim2=-1).add_(settings.reg)
+    if settings.cov_model != "tied":
+        count = nk.round().long()                                         # (B, D) exact integers
+        # members of each component contiguous: demos sorted by label (non-members last)
+        order = torch.where(member, label, d).argsort(dim=-1, stable=True)  # (B, N)
+        first = count.cumsum(-1) - count                                  # (B, D)
+        flat = covs.view(b * d, r, r)
+        for c in count.unique().tolist():
+            if c == 0:
+                continue
+            fb, fd = (count == c).nonzero(as_tuple=True)                   # pairs with c members
+            rows = order[fb[:, None], first[fb, fd][:, None] + torch.arange(c, device=z.device)]
+            x = centred[fb[:, None], rows]                                    # (P, c, r)
+            alpha = 1.0 / (c if settings.cov_model == "full" else c + settings.kappa)
+            flat.index_add_(0, fb * d + fd, x.transpose(-1, -2) @ x, alpha=alpha)
+    log_weights = torch.log(safe / n[:, None])
+    log_weights = log_weights - torch.logsumexp(log_weights, -1, keepdim=True)
+    return GMM(log_weights, means, covs)
 
 
 def diagonal_m_step(nk: Tensor, sz: Tensor, sdiag: Tensor, n: Tensor, settings: "EMSettings",
@@ -167,16 +205,14 @@ def diagonal_m_step(nk: Tensor, sz: Tensor, sdiag: Tensor, n: Tensor, settings: 
     return log_weights, means, var + settings.reg
 
 
-def m_step(nk: Tensor, sz: Tensor, szz: Tensor | None, n: Tensor, *, cov_model: str,
-           reg: float, kappa: float, min_count: float = 1e-6, symmetric: bool = True,
-           scatter: Tensor | None = None) -> GMM:
+def m_step(nk: Tensor, sz: Tensor, szz: Tensor, n: Tensor, *, cov_model: str,
+           reg: float, kappa: float, min_count: float = 1e-6, symmetric: bool = True) -> GMM:
     """Eq. (9) from sufficient statistics, with the chosen covariance model.
 
     A component with (almost) no responsibility keeps a well-posed state: mean at the origin of
     the weight span, pooled covariance, and a tiny weight; ``EMState.update`` re-seeds it.
     Every pass over the (B, D, r, r) covariances is one fused operation (this is the cost of a
-    fit); ``scatter`` (n_d S_d, overwritten) may be given instead of ``szz``. With
-    ``symmetric=False`` the covariances are symmetric only up to rounding (the
+    fit). With ``symmetric=False`` the covariances are symmetric only up to rounding (the
     Cholesky factorisations of the E-step read the lower triangle only); :meth:`EMState.result`
     symmetrises what it returns.
     """
@@ -184,9 +220,9 @@ def m_step(nk: Tensor, sz: Tensor, szz: Tensor | None, n: Tensor, *, cov_model: 
         raise ValueError(f"unknown covariance model {cov_model!r}; choose from {COV_MODELS}")
     safe = nk.clamp_min(min_count)
     means = sz / safe[..., None]
-    if scatter is None:  # n_d S_d = sum_i r_id z_i z_i^T - n_d m_d m_d^T
-        scatter = torch.addcmul(szz, (nk[..., None] * means)[..., :, None],
-                                means[..., None, :], value=-1.0)
+    # n_d S_d = sum_i r_id z_i z_i^T - n_d m_d m_d^T
+    scatter = torch.addcmul(szz, (nk[..., None] * means)[..., :, None], means[..., None, :],
+                            value=-1.0)
     pooled = scatter.sum(1) / n[:, None, None]                                      # (B, r, r)
     if cov_model == "full":
         covs = scatter.div_(safe[..., None, None])
@@ -229,14 +265,19 @@ def kmeans_plusplus(z: Tensor, mask: Tensor, n_components: int, uniforms: Tensor
     prob = mask.to(z.dtype)
     first = inverse_cdf(prob, uniforms[:, 0])
     centres = [z[rows, first]]
-    d2 = ((z - centres[0][:, None]) ** 2).sum(-1)
+    d2 = sq_norms(z, centres[0])
     for j in range(1, n_components):
         w = d2 * mask
         w = torch.where(w.sum(-1, keepdim=True) > 0, w, prob)   # all remaining points coincide
         nxt = inverse_cdf(w, uniforms[:, j])
         centres.append(z[rows, nxt])
-        d2 = torch.minimum(d2, ((z - centres[-1][:, None]) ** 2).sum(-1))
+        d2 = torch.minimum(d2, sq_norms(z, centres[-1]), out=d2)
     return torch.stack(centres, 1)
+
+
+def sq_norms(z: Tensor, centre: Tensor) -> Tensor:
+    """||z_i - c||^2 (B, N) of points z (B, N, r) to one centre per fit c (B, r)."""
+    return torch.sub(z, centre[:, None]).square_().sum(-1)
 
 
 def kmeans(z: Tensor, mask: Tensor, centres: Tensor, n_iter: int = 10) -> Tensor:
@@ -346,11 +387,11 @@ class EMSettings:
             raise ValueError(f"unknown covariance model {self.cov_model!r}; choose from "
                              f"{COV_MODELS}")
 
-    def m_step(self, nk: Tensor, sz: Tensor, szz: Tensor | None, n: Tensor,
-               symmetric: bool = True, scatter: Tensor | None = None) -> GMM:
+    def m_step(self, nk: Tensor, sz: Tensor, szz: Tensor, n: Tensor,
+               symmetric: bool = True) -> GMM:
         """Eq. (9) with these settings (see :func:`m_step`)."""
         return m_step(nk, sz, szz, n, cov_model=self.cov_model, reg=self.reg, kappa=self.kappa,
-                      symmetric=symmetric, scatter=scatter)
+                      symmetric=symmetric)
 
 
 @dataclass
@@ -434,8 +475,7 @@ class EMState(nn.Module):
         self.register_buffer("mask", maskf, persistent=False)
         self.register_buffer("n", maskf.sum(-1), persistent=False)
         if k > 4 and is_hard(resp):
-            nk, sz, scatter = hard_statistics(z, resp)
-            gmm = self.settings.m_step(nk, sz, None, self.n, symmetric=False, scatter=scatter)
+            gmm = hard_m_step(z, resp, self.n, self.settings)
         else:
             gmm = self.settings.m_step(*sufficient_stats(z, resp), self.n, symmetric=False)
         self.register_buffer("log_weights", gmm.log_weights)

@@ -17,6 +17,7 @@ The observation index is t-major: entry j = t * n_c + c.
 """
 from __future__ import annotations
 
+import copy
 import functools
 import math
 from dataclasses import dataclass
@@ -50,6 +51,12 @@ class ObservationModel:
     channels: Tensor    # (n_c,) long, observed channel indices
     noise: Tensor       # (n_c,) measurement noise variance per observed channel
     num_channels: int   # D
+    steps: Tensor | None = None   # (n_t,) long: the observed steps (basis_obs = basis[steps])
+
+    def project_traj_factor(self, traj_factor: Tensor) -> Tensor:
+        """H U (m, r) read off Psi U (:func:`trajectory_factor`, (D, T, r)): needs ``steps``."""
+        a = traj_factor[self.channels[:, None], self.steps[None, :]]        # (n_c, n_t, r)
+        return a.transpose(0, 1).reshape(-1, a.shape[-1])
 
     @property
     def size(self) -> int:
@@ -88,6 +95,37 @@ class ObservationModel:
     def noise_diag(self) -> Tensor:
         return self.noise.repeat(self.basis_obs.shape[0])
 
+    @property
+    def traj_size(self) -> int:
+        return self.size
+
+    @property
+    def rows_basis(self) -> Tensor:
+        """The basis row (m, K) of every observed value (t-major)."""
+        n_c = self.channels.shape[0]
+        return self.basis_obs[:, None, :].expand(-1, n_c, -1).reshape(-1, self.basis_obs.shape[1])
+
+    @property
+    def rows_channel(self) -> Tensor:
+        """The channel (m,) of every observed value (t-major)."""
+        return self.channels.repeat(self.basis_obs.shape[0])
+
+    @property
+    def occurrence(self) -> Tensor:
+        """Of every observed value (m,), how many values of its channel come before it."""
+        return torch.arange(self.basis_obs.shape[0], device=self.channels.device
+                            ).repeat_interleave(self.channels.shape[0])
+
+    def transpose_apply(self, v: Tensor) -> Tensor:
+        """H^T v: (..., P) for v (..., m), without forming H."""
+        n_t, k = self.basis_obs.shape
+        n_c = self.channels.shape[0]
+        part = torch.einsum("tk,...tc->...ck", self.basis_obs,
+                            v.reshape(*v.shape[:-1], n_t, n_c))            # (..., n_c, K)
+        out = v.new_zeros(*v.shape[:-1], self.num_channels, k)
+        out = out.index_add(-2, self.channels, part)
+        return out.reshape(*v.shape[:-1], self.num_channels * k)
+
 
 class StackedObservation:
     """The observation operator H of eq. (5) for observations of several kinds at once: channel
@@ -105,8 +143,9 @@ class StackedObservation:
 
     def __init__(self, blocks: list, num_channels: int, num_basis: int,
                  context_index: Tensor | None = None, context_noise: Tensor | None = None,
-                 context_size: int = 0):
+                 context_size: int = 0, steps: list | None = None):
         self.blocks = blocks
+        self.steps = steps        # [(n_t,) long] per block: basis_obs = basis[steps], or None
         self.num_channels, self.num_basis, self.context_size = num_channels, num_basis, context_size
         ref = blocks[0][0] if blocks else context_noise
         if ref is None:
@@ -145,6 +184,17 @@ class StackedObservation:
             out = torch.cat([out, U[..., p + self.context_index, :]], -2)
         return out
 
+    def project_traj_factor(self, traj_factor: Tensor, factor: Tensor) -> Tensor:
+        """H U (m, r) read off Psi U (:func:`trajectory_factor`, (D, T, r)) and the context
+        rows of U (P + c, r): needs ``steps``."""
+        parts = []
+        for (_, ch, _), st in zip(self.blocks, self.steps):
+            a = traj_factor[ch[:, None], st[None, :]]                        # (n_c, n_t, r)
+            parts.append(a.transpose(0, 1).reshape(-1, a.shape[-1]))
+        if self.context_index.numel():
+            parts.append(factor[self.num_channels * self.num_basis + self.context_index])
+        return torch.cat(parts) if len(parts) > 1 else parts[0]
+
     def project_mean(self, mean: Tensor) -> Tensor:
         """H mu: (..., m) for mu (..., P + c)."""
         k, p = self.num_basis, self.num_channels * self.num_basis
@@ -180,6 +230,28 @@ class StackedObservation:
 
     def noise_diag(self) -> Tensor:
         return self._noise
+
+    @property
+    def occurrence(self) -> Tensor:
+        """Of every trajectory value (m_traj,), how many values of its channel come before it."""
+        ch = self.rows_channel
+        order = torch.argsort(ch, stable=True)
+        ranked = ch[order]
+        first = torch.searchsorted(ranked, ranked)
+        out = torch.empty_like(ch)
+        out[order] = torch.arange(ch.shape[0], device=ch.device) - first
+        return out
+
+    def transpose_apply(self, v: Tensor) -> Tensor:
+        """H^T v: (..., P + c) for v (..., m), without forming H."""
+        k, p = self.num_basis, self.num_channels * self.num_basis
+        part = v[..., :self.traj_size, None] * self.rows_basis                # (..., m_traj, K)
+        out = v.new_zeros(*v.shape[:-1], self.num_channels, k)
+        out = out.index_add(-2, self.rows_channel, part).reshape(*v.shape[:-1], p)
+        ctx = v.new_zeros(*v.shape[:-1], self.context_size)
+        if self.context_index.numel():
+            ctx = ctx.index_add(-1, self.context_index, v[..., self.traj_size:])
+        return torch.cat([out, ctx], -1) if self.context_size else out
 
     def dense(self) -> Tensor:
         """H (m, P + c), dense: for tests and inspection."""
@@ -306,6 +378,13 @@ def whitened_trajectories(basis: Tensor, moments: Conditioned, num_channels: int
     return white.reshape(*white.shape[:-1], num_channels, k) @ basis.T         # (..., m, D, T)
 
 
+def trajectory_factor(basis: Tensor, factor: Tensor, num_channels: int) -> Tensor:
+    """Psi U per channel: (D, T, r) for the basis (T, K) and the span's trajectory rows
+    U (D K, r) (the (T D) x r matrix the per-step variances are quadratic forms of)."""
+    k = basis.shape[1]
+    return torch.einsum("tk,dkr->dtr", basis, factor.reshape(num_channels, k, -1)).contiguous()
+
+
 class MixtureConditioning:
     """Every component of a weight-space mixture conditioned on observations (eqs. 7 and 10).
 
@@ -319,13 +398,17 @@ class MixtureConditioning:
     Computed at once: ``log_marginal`` (n, C), log p(y | d) of eq. (10); ``mahalanobis2``
     (n, C), the squared Mahalanobis distance of y under each component's predictive
     N(H mu_d, H Sigma_d H^T + Sigma_y*); ``probs`` (n, C), p(d | y); and ``component`` (n,), the
-    most probable component d*. The gain of a component,
-    :meth:`moments`, and the posterior weight means, :meth:`posterior_mean` and
-    :meth:`weights_mean`, are formed on demand (each is P x m per component).
+    most probable component d*. Everything else is formed on demand and in the span, where
+    Sigma H^T = U (C - sigma2 I) (H U)^T + sigma2 H^T: the posterior weight means
+    (:meth:`posterior_mean`, :meth:`weights_mean`: mu + U (inner alpha) + sigma2 H^T alpha with
+    alpha = S^-1 (y - H mu), never the P x m gain), the per-step variance reduction
+    (:meth:`variance_reduction`, in the K x K blocks of the channels) and, for inspection and
+    sampling, the dense Sigma H^T (:meth:`moments`, P x m per component).
     """
 
     def __init__(self, means: Tensor, covs: Tensor, log_weights: Tensor, factor: Tensor,
-                 sigma2: Tensor, obs: ObservationModel, y: Tensor):
+                 sigma2: Tensor, obs: ObservationModel, y: Tensor,
+                 traj_factor: Tensor | None = None):
         self.means, self.factor, self.obs, self.y = means, factor, obs, y
         self.batched = means.ndim == 3
         self.own_span = factor.ndim == 3
@@ -334,27 +417,63 @@ class MixtureConditioning:
         sigma2 = torch.as_tensor(sigma2, dtype=means.dtype, device=means.device)
         self.sigma2 = sigma2
         s2 = sigma2.reshape(-1, 1, 1, 1) if self.own_span else sigma2      # broadcasts (n, C, ., .)
-        hu = obs.project_factor(factor)                                      # ([n], m, r)
+        if traj_factor is not None and getattr(obs, "steps", None) is not None \
+                and not self.own_span:      # H U read off Psi U (D, T, r), no product
+            hu = obs.project_traj_factor(traj_factor) if isinstance(obs, ObservationModel) \
+                else obs.project_traj_factor(traj_factor, factor)
+        else:
+            hu = obs.project_factor(factor)                                  # ([n], m, r)
         hu_c = hu[:, None] if self.own_span else hu                          # ([n, 1], m, r)
         c_hut = covs @ hu_c.transpose(-1, -2)                                # (*b, C, r, m)
         self.chol = innovation_cholesky(hu_c, c_hut, s2, obs)                # (*b, C, m, m)
+        self.half_logdet = self.chol.diagonal(dim1=-2, dim2=-1).log().sum(-1)  # (*b, C)
         self.prior_obs = obs.project_mean(means)                             # (*b, C, m)
-        prior = Conditioned(None, self.chol, self.prior_obs)
-        self.mahalanobis2 = mahalanobis2(prior, y[:, None, :])               # (n, C)
-        self.log_marginal = log_marginal(prior, y[:, None, :], self.mahalanobis2)
-        self.probs = torch.softmax(self.log_marginal + log_weights, -1)
-        self.component = self.probs.argmax(-1)
+        self.log_weights = log_weights
         # Sigma H^T = U (C - sigma2 I) (H U)^T + sigma2 H^T
         self.inner = c_hut - s2 * hu_c.transpose(-1, -2)                     # (*b, C, r, m)
-        self.ht = obs.transpose_dense()                                      # (P, m)
+        self._ht = None
         self._moments: dict[int, Conditioned] = {}
+        self._reductions: dict[int, Tensor] = {}
+        if y is not None:
+            self._targets(y)
+
+    def with_targets(self, y: Tensor) -> "MixtureConditioning":
+        """The same prior and observation operator conditioned on other targets y (n, m):
+        everything that does not depend on y (factorisations, H mu, the dense moments once
+        formed) is shared."""
+        new = copy.copy(self)
+        new._targets(y)
+        return new
+
+    def _targets(self, y: Tensor) -> None:
+        self.y = y
+        innov = y[:, None, :] - self.prior_obs                               # (n, C, m)
+        if self.batched:
+            white = torch.linalg.solve_triangular(self.chol, innov[..., None], upper=False)
+            maha2 = (white[..., 0] ** 2).sum(-1)
+        else:   # one solve per component for all n targets
+            white = torch.linalg.solve_triangular(self.chol, innov.permute(1, 2, 0),
+                                                  upper=False)             # (C, m, n)
+            maha2 = (white ** 2).sum(-2).T
+        self.mahalanobis2 = maha2                                            # (n, C)
+        self.log_marginal = -0.5 * maha2 - self.half_logdet - \
+            0.5 * y.shape[-1] * math.log(2 * math.pi)
+        self.probs = torch.softmax(self.log_marginal + self.log_weights, -1)
+        self.component = self.probs.argmax(-1)
+
+    @property
+    def ht(self) -> Tensor:
+        """H^T (P, m), dense: formed on first use (only :meth:`moments` needs it)."""
+        if self._ht is None:
+            self._ht = self.obs.transpose_dense()
+        return self._ht
 
     def _index(self, component: int, rows: Tensor):
         return (rows, component) if self.batched else component
 
     def moments(self, component: int, rows: Tensor | None = None) -> Conditioned:
         """Sigma H^T, chol(H Sigma H^T + Sigma_y*) and H mu of one component (of the mixtures
-        of ``rows`` when batched)."""
+        of ``rows`` when batched). Dense (P x m): for sampling and the dense covariance."""
         if not self.batched and component in self._moments:
             return self._moments[component]
         i = self._index(component, rows)
@@ -369,9 +488,87 @@ class MixtureConditioning:
         return out
 
     def posterior_mean(self, component: int, rows: Tensor) -> Tensor:
-        """mu_new of eq. (7) of ``component`` for the observations ``rows``: (len(rows), P)."""
+        """mu_new of eq. (7) of ``component`` for the observations ``rows``: (len(rows), P),
+        as mu + U (inner alpha) + sigma2 H^T alpha, alpha = S^-1 (y - H mu)."""
         i = self._index(component, rows)
-        return posterior_mean(self.means[i], self.moments(component, rows), self.y[rows])
+        chol, inner = self.chol[i], self.inner[i]
+        innov = self.y[rows] - self.prior_obs[i]                              # (n, m)
+        if self.batched:
+            alpha = torch.cholesky_solve(innov[..., None], chol)[..., 0]        # (n, m)
+            span = (inner @ alpha[..., None])[..., 0]                         # (n, r)
+            factor = self.factor[rows] if self.own_span else self.factor
+            inside = (factor @ span[..., None])[..., 0] if self.own_span else span @ factor.T
+            s2 = self.sigma2[rows, None] if self.own_span else self.sigma2
+        else:
+            alpha = torch.cholesky_solve(innov.T, chol).T                     # (n, m)
+            inside = (alpha @ inner.T) @ self.factor.T
+            s2 = self.sigma2
+        return self.means[i] + inside + s2 * self.obs.transpose_apply(alpha)
+
+    def variance_reduction(self, component: int, basis: Tensor, traj_factor: Tensor
+                           ) -> Tensor:
+        """diag(Psi_t Sigma H^T S^-1 H Sigma Psi_t^T) of every channel and step (T, D): what
+        conditioning removes from the prior trajectory variance of ``component`` (one mixture;
+        the same for every row of y). ``traj_factor`` (D, T, r): :func:`trajectory_factor` of
+        the span (formed once per fitted model). With A_d = Phi U_d (T, r) and
+        F_j = Phi b_j the basis of observed value j (channel c_j) over the steps,
+        Psi_d Sigma H^T = A_d inner + sigma2 [F_j if c_j = d], so
+
+            reduction_d = diag(A_d Q A_d^T) + 2 sigma2 sum_{c_j = d} (A_d z_j) * F_j
+                          + sigma2^2 sum_{c_j = c_j' = d} (S^-1)_jj' F_j * F_j',
+
+        Q = inner S^-1 inner^T (r x r), z_j the columns of inner S^-1. Nothing of size P x m or
+        P x P is formed; the cost is that of T D r min(r, m)."""
+        if self.batched:
+            raise ValueError("variance_reduction is for one mixture (not a batch of mixtures)")
+        if component not in self._reductions:     # independent of y: shared by with_targets
+            self._reductions[component] = self._variance_reduction(component, basis, traj_factor)
+        return self._reductions[component]
+
+    def _variance_reduction(self, component: int, basis: Tensor, traj_factor: Tensor) -> Tensor:
+        chol, inner = self.chol[component], self.inner[component]
+        white = torch.linalg.solve_triangular(chol, inner.T, upper=False)    # L^-1 inner^T (m, r)
+        d, t, r = traj_factor.shape
+        rows = traj_factor.reshape(d * t, r)
+        low = white.shape[0] < r              # fewer observed values than span directions
+        q = white.T if low else white.T @ white                              # (r, m) | Q (r, r)
+        red = rows.new_empty(d * t)
+        step = max(64, (1 << 16) // max(r, 1))  # rows per block: the products stay in cache
+        prod, sq = rows.new_empty(step, q.shape[1]), rows.new_empty(step, q.shape[1])
+        for lo in range(0, d * t, step):
+            x = rows[lo:lo + step]
+            n = x.shape[0]
+            y = torch.mm(x, q, out=prod[:n])
+            torch.mul(y, y if low else x, out=sq[:n])
+            torch.sum(sq[:n], -1, out=red[lo:lo + n])
+        red = red.reshape(d, t).T                                            # (T, D)
+        obs = self.obs
+        m_traj = obs.traj_size
+        if m_traj:
+            s2 = self.sigma2
+            ch = obs.rows_channel                                            # (m_t,)
+            f = basis @ obs.rows_basis.T                                     # F (T, m_t)
+            z = torch.linalg.solve_triangular(chol.T, white, upper=True)[:m_traj]  # (m_t, r)
+            k = basis.shape[1]
+            u = self.factor[:d * k].reshape(d, k, r)
+            occ = obs.occurrence                          # j's rank among its channel's values
+            n_max = int(occ.max()) + 1
+            if 2 * m_traj < d * n_max:                    # few channels: gather their U_d
+                uz = (u[ch] @ z[:, :, None])[..., 0]                         # U_{c_j} z_j (m_t, K)
+            else:                                         # most channels: one product with U
+                zc = z.new_zeros(d, n_max, r)
+                zc[ch, occ] = z
+                uz = (u @ zc.transpose(1, 2))[ch, :, occ]
+            az = basis @ uz.T                                                # A_{c_j} z_j (T, m_t)
+            # the entries of S^-1 between values of one channel (by the Cholesky factor)
+            s_inv = torch.cholesky_inverse(chol)[:m_traj, :m_traj]
+            if n_max == 1:                                # every channel observed once
+                g = f * s_inv.diagonal()
+            else:
+                g = f @ (s_inv * (ch[:, None] == ch[None, :]))               # (T, m_t)
+            per_value = 2 * s2 * az * f + s2 * s2 * g * f                    # (T, m_t)
+            red = red.index_add(1, ch, per_value)
+        return red
 
     def weights_mean(self) -> Tensor:
         """Posterior weight mean (n, P) of every observation on its component d*."""

@@ -783,6 +783,32 @@ class TacProMPMixture(nn.Module):
             cache[1][name] = make()
         return cache[1][name]
 
+    def _layout(self, key: tuple, make):
+        """``make()`` for an observation layout ``key`` (groups, steps, noise, context entries),
+        kept for the most recent 32 layouts of this fitted state: the observation operator and,
+        once conditioned on, its prepared :class:`MixtureConditioning` (every factorisation that
+        does not depend on the targets)."""
+        from collections import OrderedDict
+        lru = self._cached("layouts", OrderedDict)
+        if key in lru:
+            lru.move_to_end(key)
+            return lru[key]
+        value = lru[key] = make()
+        if len(lru) > 32:
+            lru.popitem(last=False)
+        return value
+
+    def _conditioning(self, obs, y: Tensor) -> cond.MixtureConditioning:
+        """Every component conditioned on the targets y (n, m) through ``obs``; what does not
+        depend on y is prepared once per cached observation layout (:meth:`_layout`)."""
+        prepared = getattr(obs, "_prepared", None)
+        if prepared is None or prepared.means is not self.mean:
+            prepared = cond.MixtureConditioning(self.mean, self.core, self.log_weights,
+                                                self.factor, self.sigma2, obs, None,
+                                                self._traj_factor())
+            obs._prepared = prepared
+        return prepared.with_targets(y)
+
     def _arm_prior_cross(self) -> Tensor:
         """Per-step prior covariance (C, T, 3) of the channel pairs of :meth:`_arm_pairs` of
         every component (model frame, normalised units); formed once per fitted state."""
@@ -930,10 +956,15 @@ class TacProMPMixture(nn.Module):
             channels += chans
             values.append(v)
         y = torch.cat(values, -1) if len(values) > 1 else values[0]
-        ch = torch.tensor(channels, device=opts["device"], dtype=torch.long)
-        y = (y - self.offset[ch]) / self.scale[ch]
-        obs = cond.ObservationModel(self.basis.to(**opts)[idx], ch,
-                                    self.noise_var.to(**opts)[ch], self.num_channels)
+
+        def make():
+            ch = torch.tensor(channels, device=opts["device"], dtype=torch.long)
+            return (cond.ObservationModel(self.basis.to(**opts)[idx], ch,
+                                          self.noise_var.to(**opts)[ch], self.num_channels,
+                                          torch.tensor(idx, device=opts["device"])),
+                    self.offset[ch], self.scale[ch])
+        obs, offset, scale = self._layout(("legacy", tuple(observations), tuple(idx)), make)
+        y = (y - offset) / scale
         return obs, y.reshape(*batch, -1), batch
 
     def _observe(self, observations: Mapping, at, context, noise: Mapping | None = None):
@@ -1005,26 +1036,37 @@ class TacProMPMixture(nn.Module):
             if start is not None:
                 start = start.expand(*batch, 3)
                 seen = (None, None, start) if seen is None else (seen[0], seen[1], start)
-        blocks, values = [], []
+        values = []
         for group, chans, idx, v in parsed:
             if self._quat and group == self.orientation:
                 v = self._observed_arm(v, idx, seen)
-            ch, offset, scale, var = self._cached(f"group:{group}", lambda g=group: (
+            _, offset, scale, _ = self._cached(f"group:{group}", lambda g=group: (
                 self._group_tensors(g)))
-            if noise is not None and group in noise:
-                var = torch.full_like(var, float(noise[group]))
             y = (v - offset) / scale
             values.append(y.expand(*batch, *y.shape[-2:]).reshape(*batch, -1))
-            blocks.append((self.basis.to(**opts)[idx], ch, var))
-        cidx, cnoise = None, None
+        cidx = None
         if seen is not None and seen[0] is not None:
             cidx, raw = seen[:2]
             values.append(self.standardise_context_at(raw, cidx))
-            cnoise = self._cached("context_noise", lambda: self.context_spec.noise_vector(
-                **opts) / self.ctx_scale ** 2)[cidx]
-        obs = cond.StackedObservation(blocks, self.num_channels, self.num_basis, cidx, cnoise,
-                                      self.context_size)
-        return obs, torch.cat(values, -1), batch, seen
+
+        def make():
+            blocks, steps = [], []
+            for group, _, idx, _ in parsed:
+                ch, _, _, var = self._cached(f"group:{group}", lambda g=group: (
+                    self._group_tensors(g)))
+                if noise is not None and group in noise:
+                    var = torch.full_like(var, float(noise[group]))
+                blocks.append((self.basis.to(**opts)[idx], ch, var))
+                steps.append(torch.tensor(idx, device=opts["device"]))
+            cnoise = None if cidx is None else self._cached(
+                "context_noise", lambda: self.context_spec.noise_vector(**opts) /
+                self.ctx_scale ** 2)[cidx]
+            return cond.StackedObservation(blocks, self.num_channels, self.num_basis, cidx,
+                                           cnoise, self.context_size, steps)
+        key = ("stacked", tuple((g, tuple(idx), None if noise is None else noise.get(g))
+                                for g, _, idx, _ in parsed),
+               None if cidx is None else tuple(cidx.tolist()))
+        return self._layout(key, make), torch.cat(values, -1), batch, seen
 
     def _group_tensors(self, group: str) -> tuple[Tensor, Tensor, Tensor, Tensor]:
         """A group's channel indices, offsets, scales and noise variances."""
@@ -1245,25 +1287,20 @@ class TacProMPMixture(nn.Module):
             if seen is not None:
                 flat = lambda x: None if x is None else x.reshape(-1, x.shape[-1])  # noqa: E731
                 seen = (seen[0], flat(seen[1]), flat(seen[2]))
-        cm = cond.MixtureConditioning(self.mean, self.core, self.log_weights, self.factor,
-                                      self.sigma2, obs, y.reshape(-1, y.shape[-1]))
+        cm = self._conditioning(obs, y.reshape(-1, y.shape[-1]))
         if select is not None:
             self._select_component(cm, select, observations, at, context, noise)
+        # the mean now; the variance (var_of: a function) when the posterior's is first read
         if self._framed:
-            w, traj, var = self._condition_object_frame(cm, seen, mixture)
+            w, traj, var_of = self._condition_object_frame(cm, seen, mixture)
         elif mixture:
-            w, traj, var = self._moment_matched(cm)
-            traj, var = self.to_raw(traj, var)
+            w, traj, var_n = self._moment_matched(cm)
+            traj = self.to_raw(traj)
+            var_of = lambda: var_n() * self.scale ** 2  # noqa: E731
         else:
             w = cm.weights_mean()
-            traj = self.mean_trajectory(w)
-            comps = sorted(set(cm.component.tolist()))
-            if len(comps) == 1:
-                var = self._posterior_variance(cm, comps[0]).expand(len(cm.y), -1, -1)
-            else:
-                which = torch.searchsorted(torch.tensor(comps, device=cm.y.device), cm.component)
-                var = torch.stack([self._posterior_variance(cm, c) for c in comps])[which]
-            traj, var = self.to_raw(traj, var)
+            traj = self.to_raw(self.mean_trajectory(w))
+            var_of = partial(self._variance_on_component, cm)
         shape = lambda x: x.reshape(*batch, *x.shape[1:])  # noqa: E731
         rows = torch.arange(cm.y.shape[0], device=cm.y.device)
         maha2 = cm.mahalanobis2[rows, cm.component]
@@ -1279,7 +1316,8 @@ class TacProMPMixture(nn.Module):
                 f"values); the posterior is an extrapolation (see posterior.extrapolating)",
                 ExtrapolationWarning, stacklevel=2)
         ctx_mean = None if self.context_spec is None else shape(self.raw_context(w))
-        return TrajectoryPosterior(shape(traj), shape(var), cm.component.reshape(batch),
+        return TrajectoryPosterior(shape(traj), lambda: shape(var_of()),
+                                   cm.component.reshape(batch),
                                    shape(cm.probs), shape(cm.log_marginal), shape(w),
                                    partial(self._posterior_weight_covariance, cm, batch),
                                    partial(self._posterior_sample, cm, batch, seen),
@@ -1314,8 +1352,7 @@ class TacProMPMixture(nn.Module):
         else:
             obs, y, _, _ = self._observe(sub_obs, sub_at, sub_ctx, sub_noise or None)
         y = y.reshape(-1, y.shape[-1]).expand(cm.y.shape[0], -1)
-        sel = cond.MixtureConditioning(self.mean, self.core, self.log_weights, self.factor,
-                                       self.sigma2, obs, y)
+        sel = self._conditioning(obs, y)
         cm.probs, cm.component = sel.probs, sel.component
 
     def _map_pose(self, w: Tensor, comp: Tensor, seen: tuple | None) -> Tensor:
@@ -1337,59 +1374,82 @@ class TacProMPMixture(nn.Module):
             w = cm.weights_mean()
             pose = self._map_pose(w, cm.component, seen)
             traj = self.mean_trajectory(w)
-            comps = sorted(set(cm.component.tolist()))
-            if len(comps) == 1:
-                var, cross = self._posterior_moments(cm, comps[0])
-                var, cross = var[None], cross[None]
-            else:
-                var = torch.empty_like(traj)
-                cross = torch.empty(*traj.shape[:2], 3, dtype=traj.dtype, device=traj.device)
-                for c in comps:
-                    sel = cm.component == c
-                    var[sel], cross[sel] = self._posterior_moments(cm, c)
-            traj, var = self._to_world(traj, var, pose, cross)
-            return w, traj, var
-        ws, trajs, varis = [], [], []
+
+            def variance() -> Tensor:
+                comps = sorted(set(cm.component.tolist()))
+                if len(comps) == 1:
+                    var, cross = self._posterior_moments(cm, comps[0])
+                    var, cross = var[None], cross[None]
+                else:
+                    var = torch.empty_like(traj)
+                    cross = torch.empty(*traj.shape[:2], 3, dtype=traj.dtype,
+                                        device=traj.device)
+                    for c in comps:
+                        sel = cm.component == c
+                        var[sel], cross[sel] = self._posterior_moments(cm, c)
+                return self._to_world(traj, var, pose, cross)[1]
+            return w, self._to_world(traj, None, pose), variance
+        ws, trajs, poses = [], [], []
         for c in range(self.n_components):
             comp = torch.full((n,), c, device=cm.y.device, dtype=torch.long)
             w_c = cm.posterior_mean(c, rows)
             # the mixture's moments are those of Psi w: quaternions normalised after mixing
-            v_c, a_c = self._posterior_moments(cm, c)
-            t_c, v_c = self._to_world(self.mean_trajectory(w_c), v_c,
-                                      self._map_pose(w_c, comp, seen), a_c, linear=True)
+            poses.append(self._map_pose(w_c, comp, seen))
+            trajs.append(self._to_world(self.mean_trajectory(w_c), None, poses[-1], linear=True))
             ws.append(w_c)
-            trajs.append(t_c)
-            varis.append(v_c)
         pw = cm.probs[..., None, None]
-        traj_all, var_all = torch.stack(trajs, 1), torch.stack(varis, 1)
-        traj = (pw * traj_all).sum(1)
-        var = ((pw * (var_all + traj_all ** 2)).sum(1) - traj ** 2).clamp_min(0)
-        traj = traj.clone()
+        traj_all = torch.stack(trajs, 1)
+        traj_lin = (pw * traj_all).sum(1)
+        traj = traj_lin.clone()
         traj[..., self._quat] = normalize(traj[..., self._quat])
-        return (cm.probs[..., None] * torch.stack(ws, 1)).sum(1), traj, var
+
+        def variance() -> Tensor:
+            varis = []
+            for c in range(self.n_components):
+                v_c, a_c = self._posterior_moments(cm, c)
+                varis.append(self._to_world(self.mean_trajectory(ws[c]), v_c, poses[c], a_c,
+                                            linear=True)[1])
+            var_all = torch.stack(varis, 1)
+            return ((pw * (var_all + traj_all ** 2)).sum(1) - traj_lin ** 2).clamp_min(0)
+        return (cm.probs[..., None] * torch.stack(ws, 1)).sum(1), traj, variance
 
     def _posterior_variance(self, cm: cond.MixtureConditioning, c: int) -> Tensor:
-        """Per-step variance (T, D) of component c after conditioning: eq. (7) through eq. (3)."""
-        mom = cm.moments(c)
-        if self.context_spec is not None:      # the trajectory weights' rows of Sigma H^T
-            mom = cond.Conditioned(mom.cross[..., :self.num_weights, :], mom.chol,
-                                   mom.prior_obs_mean)
-        red = cond.trajectory_variance_reduction(self.basis, mom, self.num_channels)
+        """Per-step variance (T, D) of component c after conditioning: eq. (7) through eq. (3),
+        in the span (:meth:`MixtureConditioning.variance_reduction`)."""
+        red = cm.variance_reduction(c, self.basis.to(self.mean), self._traj_factor())
         return (self.prior_var[c] - red).clamp_min(0)
 
-    def _moment_matched(self, cm: cond.MixtureConditioning) -> tuple[Tensor, Tensor, Tensor]:
-        """Mean weights (n, P), mean (n, T, D) and variance (n, T, D) of the posterior mixture,
-        every component weighted by p(d | y)."""
+    def _traj_factor(self) -> Tensor:
+        """Psi U (D, T, r): the span's directions as trajectories, formed once per fitted
+        state (what H U and the per-step variances are read from)."""
+        return self._cached("traj_factor", lambda: cond.trajectory_factor(
+            self.basis.to(self.mean), self.factor[:self.num_weights], self.num_channels))
+
+    def _variance_on_component(self, cm: cond.MixtureConditioning) -> Tensor:
+        """Raw-unit per-step variance (n, T, D) of every observation's component d*."""
+        comps = sorted(set(cm.component.tolist()))
+        if len(comps) == 1:
+            var = self._posterior_variance(cm, comps[0]).expand(len(cm.y), -1, -1)
+        else:
+            which = torch.searchsorted(torch.tensor(comps, device=cm.y.device), cm.component)
+            var = torch.stack([self._posterior_variance(cm, c) for c in comps])[which]
+        return var * self.scale ** 2
+
+    def _moment_matched(self, cm: cond.MixtureConditioning):
+        """Mean weights (n, P), mean (n, T, D) and a function giving the variance (n, T, D) of
+        the posterior mixture, every component weighted by p(d | y)."""
         rows = torch.arange(cm.y.shape[0], device=cm.y.device)
         ws = [cm.posterior_mean(c, rows) for c in range(self.n_components)]
         w_all = torch.stack(ws, 1)                                             # (n, C, P)
         traj_all = torch.stack([self.mean_trajectory(w) for w in ws], 1)       # (n, C, T, D)
-        var_all = torch.stack([self._posterior_variance(cm, c)
-                               for c in range(self.n_components)])             # (C, T, D)
         pw = cm.probs[..., None, None]
         traj = (pw * traj_all).sum(1)
-        var = ((pw * (var_all + traj_all ** 2)).sum(1) - traj ** 2).clamp_min(0)
-        return (cm.probs[..., None] * w_all).sum(1), traj, var
+
+        def variance() -> Tensor:
+            var_all = torch.stack([self._posterior_variance(cm, c)
+                                   for c in range(self.n_components)])         # (C, T, D)
+            return ((pw * (var_all + traj_all ** 2)).sum(1) - traj ** 2).clamp_min(0)
+        return (cm.probs[..., None] * w_all).sum(1), traj, variance
 
     def _posterior_weight_covariance(self, cm: cond.MixtureConditioning, batch: tuple
                                      ) -> Tensor:

@@ -31,7 +31,8 @@ class TrajectoryPosterior:
                                      demos produced, and the posterior is an extrapolation of the
                                      linear-Gaussian model, not an inference (a warning is issued)
     ``variance`` is that of the mean trajectory Psi w (the weight uncertainty); add the layout's
-    noise for the predictive variance of eq. (3).
+    noise for the predictive variance of eq. (3). It is computed when first read (the
+    constructor takes the tensor or a function returning it).
 
     The orientation channels: ``mean`` is the model's (linear) mean quaternion Psi w normalised
     to unit length; ``variance`` is the variance of the four quaternion components of Psi w
@@ -51,7 +52,7 @@ class TrajectoryPosterior:
     """
 
     mean: Tensor
-    variance: Tensor
+    _variance: Tensor | Callable[[], Tensor]
     component: Tensor
     component_probs: Tensor
     log_marginal: Tensor
@@ -63,6 +64,14 @@ class TrajectoryPosterior:
     extrapolation_threshold: float | None = None
     context_mean: Tensor | None = None
     _recondition: Callable[..., "TrajectoryPosterior"] | None = None
+
+    @property
+    def variance(self) -> Tensor:
+        """Per-step variance (*b, T, D); computed on first access (a mean-only query never
+        pays for it), then kept."""
+        if callable(self._variance):
+            self._variance = self._variance()
+        return self._variance
 
     @property
     def stddev(self) -> Tensor:

@@ -389,7 +389,8 @@ _REFERENCE_SCRIPT = textwrap.dedent("""
 
 @pytest.mark.slow
 def test_no_context_model_is_bit_identical_to_the_library_before_context(tmp_path):
-    """(slow: two fresh interpreters, ~10 s)"""
+    """The fitted state bit-identical, the posterior to 1e-12 (slow: two fresh interpreters,
+    ~10 s)"""
     root = Path(__file__).resolve().parents[2]
     ref = tmp_path / "ref"
     ref.mkdir()
@@ -408,8 +409,14 @@ def test_no_context_model_is_bit_identical_to_the_library_before_context(tmp_pat
                         str(Path(__file__).parent)], check=True, env=env, cwd=tmp_path)
         results[name] = torch.load(tmp_path / f"{name}.pt")
     assert sorted(results["before"]) == sorted(results["now"])
+    posterior = {"mean", "var", "probs", "mmean", "mvar"}
     for k, v in results["before"].items():
-        assert torch.equal(results["now"][k], v), k
+        if k in posterior:     # the posterior is computed in the span since: equal to 1e-12
+            # of each array's magnitude (posterior variances cancel: prior minus reduction)
+            torch.testing.assert_close(results["now"][k], v, rtol=1e-12,
+                                       atol=1e-12 * float(v.abs().max()), msg=k)
+        else:                  # the fitted state: bit-identical
+            assert torch.equal(results["now"][k], v), k
 
 
 def test_recursive_conditioning_equals_all_at_once(fitted):

@@ -344,12 +344,13 @@ def trajectory_prior_variance(basis: Tensor, U: Tensor, C: Tensor, sigma2: Tenso
 
     basis (T, K), U (P, r), C (..., r, r) -> (..., T, D).
     """
-    k = basis.shape[1]
-    a = torch.einsum("tk,dkr->dtr", basis, U.reshape(num_channels, k, -1))   # (D, T, r)
+    a = trajectory_factor(basis, U, num_channels)                            # (D, T, r)
+    d, t, r = a.shape
+    rows = a.reshape(d * t, r)
     eye = torch.eye(C.shape[-1], device=C.device, dtype=C.dtype)
     core = (C - sigma2 * eye).reshape(-1, *C.shape[-2:])                      # (n, r, r)
-    # one component at a time: the (D, T, r) product is the largest intermediate
-    var = torch.stack([((a @ c) * a).sum(-1).T for c in core])                # (n, T, D)
+    # one component at a time: the (D T, r) product is the largest intermediate
+    var = torch.stack([((rows @ c) * rows).sum(-1).reshape(d, t).T for c in core])  # (n, T, D)
     var = var.reshape(*C.shape[:-2], *var.shape[-2:])
     return var + sigma2 * (basis ** 2).sum(-1)[:, None]
 

@@ -58,6 +58,12 @@ def refuse_half(dtype: torch.dtype, what: str) -> None:
                          f".double()")
 
 
+def _all_finite(x: Tensor) -> bool:
+    """No NaN or inf in x: a finite sum proves it (any NaN or inf makes the sum non-finite);
+    an overflowing sum of finite values falls back to the element-wise check."""
+    return bool(torch.isfinite(x.sum())) or bool(torch.isfinite(x).all())
+
+
 def as_demo_list(demos, num_channels: int) -> list[Tensor]:
     """Validate demonstrations: an (N, T, D) tensor/array or a list of (T_i, D) ones."""
     if isinstance(demos, Tensor) or hasattr(demos, "__array__"):
@@ -72,7 +78,7 @@ def as_demo_list(demos, num_channels: int) -> list[Tensor]:
             raise ValueError("no demonstrations given")
         refuse_half(demos.dtype, "the demonstrations")
         if demos.is_floating_point() and demos.shape[2] == num_channels and \
-                demos.shape[1] >= 2 and bool(torch.isfinite(demos).all()):
+                demos.shape[1] >= 2 and _all_finite(demos):
             return list(demos)        # one check for the whole batch
         demos = list(demos)
     elif isinstance(demos, (list, tuple)):
@@ -94,12 +100,41 @@ def as_demo_list(demos, num_channels: int) -> list[Tensor]:
                              f"{num_channels} channels, so each demo must be (T, {num_channels})")
         if d.shape[0] < 2:
             raise ValueError(f"demo {i} has {d.shape[0]} step(s); at least 2 are needed")
+        out.append(d)
+    same = len({(d.dtype, d.device) for d in out}) == 1
+    if same and _all_finite(torch.cat(out)):                    # one check for all demos
+        return out
+    for i, d in enumerate(out):
         if not bool(torch.isfinite(d).all()):
             bad = (~torch.isfinite(d)).nonzero()[0].tolist()
             raise ValueError(f"demo {i} holds NaN or inf (first at step {bad[0]}, channel "
                              f"{bad[1]})")
-        out.append(d)
     return out
+
+
+def resample_demos(demos: list[Tensor], num_steps: int) -> Tensor:
+    """:func:`basis.resample` of validated demos in float64, batched: one gather for all demos
+    (the same positions, ``torch.linspace`` per distinct length, and the same arithmetic)."""
+    if all(d.shape[0] == num_steps for d in demos):
+        out = torch.stack(demos)
+        return out if out.dtype == torch.float64 else out.to(torch.float64)
+    device = demos[0].device
+    lengths = [d.shape[0] for d in demos]
+    rows = {n: torch.linspace(0.0, n - 1, num_steps, device=device, dtype=torch.float64)
+            for n in sorted(set(lengths))}
+    pos = torch.stack([rows[n] for n in lengths])                            # (N, T)
+    size = torch.tensor(lengths, device=device)
+    lo = torch.minimum(pos.floor().long(), (size - 2)[:, None])
+    frac = (pos - lo)[..., None]
+    start = torch.cumsum(size, 0) - size
+    flat = torch.cat(demos)
+    if flat.dtype != torch.float64:
+        flat = flat.to(torch.float64)
+    at = (lo + start[:, None]).reshape(-1)
+    shape = (len(demos), num_steps, flat.shape[1])
+    below = flat.index_select(0, at).view(shape)
+    above = flat.index_select(0, at + 1).view(shape)
+    return below * (1 - frac) + above * frac
 
 
 def weight_span(centred: Tensor, max_rank: int | None = None) -> tuple[Tensor, Tensor]:
@@ -500,8 +535,12 @@ class TacProMPMixture(nn.Module):
         :meth:`fit`) is needed:
         ``normalised`` then holds the arm relative to the blended frame, ``raw`` stays in the world.
         """
-        demos = as_demo_list(demos, self.num_channels)
-        traj = resample([d.to(torch.float64) for d in demos], self.num_steps)
+        return self._preprocess(as_demo_list(demos, self.num_channels), fit, context)
+
+    def _preprocess(self, demos: list[Tensor], fit: bool = False, context=None
+                    ) -> tuple[Tensor, Tensor]:
+        """:meth:`preprocess` of validated demos (:func:`as_demo_list`)."""
+        traj = resample_demos(demos, self.num_steps)
         if self._framed:
             raw_ctx = self.context_spec.stack(context, traj.shape[0], device=traj.device)
             poses, _ = self._demo_frames(traj, raw_ctx)
@@ -560,7 +599,7 @@ class TacProMPMixture(nn.Module):
             return self.weights(normalised.to(self.mean))
         demos = as_demo_list(demos, self.num_channels)
         raw_ctx = self.context_spec.stack(context, len(demos), device=self.mean.device)
-        _, normalised = self.preprocess(demos, context=raw_ctx)
+        _, normalised = self._preprocess(demos, context=raw_ctx)
         w = self.weights(normalised.to(self.mean))
         return torch.cat([w, self.standardise_context(raw_ctx.to(self.mean))], -1)
 
@@ -610,13 +649,13 @@ class TacProMPMixture(nn.Module):
                 raise ValueError("context given to a model without context: construct it with "
                                  "context={group: size}")
             self.to(device=device, dtype=torch.float64)
-            raw, normalised = self.preprocess(demos, fit=True)
+            raw, normalised = self._preprocess(demos, fit=True)
             span = self.span(self.weights(normalised))
             return FitData(raw, span, self.init_features(normalised), device, dtype)
         raw_ctx = self.context_spec.stack(context, len(demos), device=device)
         self.to(device=device, dtype=torch.float64)
         self.ctx_offset, self.ctx_scale = standardiser(raw_ctx)
-        raw, normalised = self.preprocess(demos, fit=True, context=raw_ctx)
+        raw, normalised = self._preprocess(demos, fit=True, context=raw_ctx)
         span = self.span_with_context(self.weights(normalised), self.standardise_context(raw_ctx))
         index = self._demo_frames(raw, raw_ctx)[1] if self._framed else None
         return FitData(raw, span, self.init_features(normalised), device, dtype, index)

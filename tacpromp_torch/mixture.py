@@ -23,7 +23,7 @@ from .basis import fit_weights, gaussian_basis, phase, resample, trajectories_fr
 from .context import ContextSpec, standardiser
 from .em import COV_MODELS, GMM, EMSettings, EMState, component_log_prob
 from .layout import ChannelLayout
-from .orientation import make_sign_consistent, normalize
+from .orientation import make_continuous, make_sign_consistent, normalize
 from .posterior import TrajectoryPosterior
 from .scaling import fit_minmax
 
@@ -183,7 +183,8 @@ class WeightSpan:
 class FitData:
     """The demonstrations of a fit, prepared once (:meth:`TacProMPMixture.prepare_fit`)."""
 
-    raw: Tensor                 # (N, T, D) resampled, sign-consistent, raw units
+    raw: Tensor | None          # (N, T, D) resampled, sign-consistent, raw units (None:
+                                # a streamed fit, :meth:`TacProMPMixture.fit_stream`)
     span: WeightSpan            # their weights in span coordinates
     features: Tensor | None     # (N, f) what seeds half the EM restarts
     device: torch.device        # of the demonstrations: the fitted model's device and dtype
@@ -660,6 +661,147 @@ class TacProMPMixture(nn.Module):
         index = self._demo_frames(raw, raw_ctx)[1] if self._framed else None
         return FitData(raw, span, self.init_features(normalised), device, dtype, index)
 
+    def fit_stream(self, chunks, callback=None, *, weights_dtype: torch.dtype = torch.float64
+                   ) -> "TacProMPMixture":
+        """Fit on demonstrations streamed in chunks, never holding more than one chunk of
+        trajectories: the same fit as :meth:`fit` on all of them (to rounding).
+
+        ``chunks``: a re-iterable (it is read twice: a list, a :class:`data.DemoChunks` over a
+        dataset on disk, or any object whose ``__iter__`` starts again) of chunks, each the
+        ``demos`` of :meth:`fit` ((n, T, D) or a list of (T_i, D)) or a pair
+        ``(demos, context)`` for a model with context. The first pass fits the quaternion
+        signs (the same sequential rule as :meth:`fit`), the min-max scaling and the context's
+        standardisation; the second computes the basis weights of each chunk into one (N, P)
+        array of ``weights_dtype`` (float64: 8 N P bytes; the demos themselves, 8 N T D bytes,
+        are never held at once). The span (randomised above ``max_rank``) and EM then run as in
+        :meth:`fit`. Not for ``arm_frame`` other than ``"world"``.
+
+        Example::
+
+            chunks = [demos[i:i + 500] for i in range(0, len(demos), 500)]
+            model.fit_stream(chunks)                        # == model.fit(demos)
+            model.fit_stream(DemoChunks("data/train", layout, chunk_size=500))
+        """
+        data = self.prepare_fit_stream(chunks, weights_dtype=weights_dtype)
+        const = data.span.const
+        report = None if callback is None else \
+            (lambda it, ll: callback(it, float(ll.max()) + const))
+        return self.store_fit(data, self.start_em(data).run(report).result())
+
+    def _stream_items(self, chunks):
+        """Validated chunks: (demos list, raw context (n, c) or None) per chunk."""
+        for item in chunks:
+            if isinstance(item, tuple):
+                if len(item) != 2:
+                    raise ValueError(f"a chunk pair must be (demos, context), got {len(item)} "
+                                     f"items")
+                demos, ctx = item
+            else:
+                demos, ctx = item, None
+            demos = as_demo_list(demos, self.num_channels)
+            if self.context_spec is None:
+                if ctx is not None:
+                    raise ValueError("context given to a model without context: construct it "
+                                     "with context={group: size}")
+                yield demos, None
+            else:
+                yield demos, self.context_spec.stack(ctx, len(demos), device=demos[0].device)
+
+    def prepare_fit_stream(self, chunks, weights_dtype: torch.dtype = torch.float64
+                           ) -> FitData:
+        """:meth:`prepare_fit` of demonstrations streamed in chunks (see :meth:`fit_stream`);
+        ``FitData.raw`` is None (the trajectories are not kept)."""
+        if iter(chunks) is chunks:
+            raise ValueError("fit_stream reads the chunks twice: pass a re-iterable (a list, a "
+                             "DemoChunks, an object whose __iter__ starts again), not an "
+                             "iterator or generator")
+        if self._framed:
+            raise ValueError(f"fit_stream does not support arm_frame={self.arm_frame!r} (the "
+                             f"frame needs every demo's trajectory); use fit")
+        refuse_half(weights_dtype, "weights_dtype")
+        chans = [c for g in self.scale_groups for c in self.layout.channels(g)]
+        # pass 1: count, quaternion signs (sequential, as make_sign_consistent), min and max
+        n, lo, hi, aligned, signs, ctxs, quat_err = 0, None, None, [], [], [], 0.0
+        device = dtype = None
+        prev = None              # aligned final quaternions of the demos so far (growing buffer)
+        for demos, raw_ctx in self._stream_items(chunks):
+            if device is None:
+                device, dtype = demos[0].device, demos[0].dtype
+                self.to(device=device, dtype=torch.float64)
+                prev = torch.empty(0, 4, dtype=torch.float64, device=device)
+            traj = resample_demos(demos, self.num_steps)
+            if self._quat:
+                q = make_continuous(traj[..., self._quat])
+                quat_err += float((q.norm(dim=-1) - 1).abs().sum())
+                finals = q[:, -1]
+                sign = torch.ones(q.shape[0], dtype=q.dtype, device=q.device)
+                for i in range(q.shape[0]):
+                    if prev.shape[0] == 0:
+                        sign[i] = -1.0 if float(finals[i, 0]) < 0 else 1.0
+                    else:
+                        d = prev @ finals[i]
+                        sign[i] = -1.0 if float(d[d.abs().argmax()]) < 0 else 1.0
+                    prev = torch.cat([prev, (finals[i] * sign[i])[None]])
+                signs.append(sign)
+                traj = traj.clone()
+                traj[..., self._quat] = q * sign[:, None, None]
+            if chans:
+                flat = traj[..., chans].reshape(-1, len(chans))
+                c_lo, c_hi = flat.min(0).values, flat.max(0).values
+                lo = c_lo if lo is None else torch.minimum(lo, c_lo)
+                hi = c_hi if hi is None else torch.maximum(hi, c_hi)
+            if raw_ctx is not None:
+                ctxs.append(raw_ctx.to(torch.float64))
+            n += len(demos)
+        if device is None:
+            raise ValueError("no demonstrations given")
+        need = max(2, self.n_components)
+        if n < need:
+            raise ValueError(f"{n} demonstrations for {self.n_components} components: need at "
+                             f"least {need}")
+        if self._quat:
+            err = quat_err / (n * self.num_steps)
+            if err > 0.05:
+                raise ValueError(f"channels {self._quat} of group {self.orientation!r} are not "
+                                 f"unit quaternions (mean | |q| - 1 | = {err:.3f}); if that "
+                                 f"group holds joint angles, pass orientation=None")
+            self.quat_ref = prev.clone()
+        d = self.num_channels
+        bounds = torch.zeros(1, 2, d, dtype=torch.float64, device=device)
+        if chans:          # fit_minmax of the two rows (min, max): the scaler of all demos
+            bounds[0, 0, chans], bounds[0, 1, chans] = lo, hi
+        self.offset, self.scale = fit_minmax(bounds, chans, value_range=self.scale_range)
+        raw_ctx = None
+        if self.context_spec is not None:
+            raw_ctx = torch.cat(ctxs)
+            self.ctx_offset, self.ctx_scale = standardiser(raw_ctx)
+        # pass 2: the basis weights (and final states) of every chunk
+        w = torch.empty(n, self.num_weights, dtype=weights_dtype, device=device)
+        final = torch.empty(n, d, dtype=torch.float64, device=device)
+        start = 0
+        for j, (demos, _) in enumerate(self._stream_items(chunks)):
+            rows = slice(start, start + len(demos))
+            if rows.stop > n:
+                raise ValueError("the chunks changed between the two passes (more demos)")
+            traj = resample_demos(demos, self.num_steps)
+            if self._quat:
+                traj = traj.clone()
+                traj[..., self._quat] = make_continuous(traj[..., self._quat]) * \
+                    signs[j][:, None, None]
+            normalised = (traj - self.offset) / self.scale
+            w[rows] = self.weights(normalised)
+            final[rows] = normalised[:, -1, :]
+            start = rows.stop
+        if start != n:
+            raise ValueError("the chunks changed between the two passes (fewer demos)")
+        w = w if w.dtype == torch.float64 else w.to(torch.float64)
+        if raw_ctx is None:
+            span = self.span(w)
+        else:
+            span = self.span_with_context(w, self.standardise_context(raw_ctx))
+        del w
+        return FitData(None, span, self._final_features(final), device, dtype)
+
     def em_settings(self, n_components: int | None = None) -> EMSettings:
         """This model's EM settings, for ``n_components`` (default: the model's)."""
         k = self.n_components if n_components is None else n_components
@@ -740,9 +882,11 @@ class TacProMPMixture(nn.Module):
 
     def init_features(self, normalised: Tensor) -> Tensor | None:
         """Standardised final states (N, D) of normalised demos, seeding half the EM starts."""
+        return self._final_features(normalised[:, -1, :])
+
+    def _final_features(self, final: Tensor) -> Tensor | None:
         if self.init != "both":
             return None
-        final = normalised[:, -1, :]
         return (final - final.mean(0)) / final.std(0).clamp_min(1e-9)
 
     # ------------------------------------------------------------------ the trajectory prior

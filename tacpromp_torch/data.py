@@ -430,31 +430,88 @@ def _same_dataset(meta_file: Path, meta: dict) -> bool:
         return False
 
 
-def _read_records(path: Path, meta: dict) -> list[Demonstration]:
+def _record_files(path: Path, meta: dict) -> list[Path]:
     files = sorted((path / "demos").glob("*.npz"))
     if len(files) != meta.get("count", len(files)):
         raise ValueError(f"corrupt dataset {path}: meta.json says {meta.get('count')} demos, "
                          f"found {len(files)} files in demos/")
-    num_labels = meta.get("num_labels")
-    demos = []
-    for f in files:
-        try:
-            with np.load(f, allow_pickle=False) as z:
-                arrays = {k: z[k] for k in z.files if k not in ("label", "seed")}
-                label = _scalar_int(z, "label", f)
-                seed = _scalar_int(z, "seed", f)
-        except ValueError as e:
-            if str(e).startswith("corrupt dataset record"):
-                raise
-            raise ValueError(f"corrupt dataset record {f}: {e}") from None
-        except FileNotFoundError:
+    return files
+
+
+def _read_record(f: Path, index: int, num_labels) -> Demonstration:
+    try:
+        with np.load(f, allow_pickle=False) as z:
+            arrays = {k: z[k] for k in z.files if k not in ("label", "seed")}
+            label = _scalar_int(z, "label", f)
+            seed = _scalar_int(z, "seed", f)
+    except ValueError as e:
+        if str(e).startswith("corrupt dataset record"):
             raise
-        except Exception as e:  # zipfile errors of a damaged file
-            raise ValueError(f"corrupt dataset record {f}: {e}") from None
-        demo = Demonstration(arrays, label, seed)
-        _check_record(len(demos), demo, where=f"dataset record {f}")
-        if num_labels is not None and label >= num_labels:
-            raise ValueError(f"dataset record {f}: label {label} is out of range for "
-                             f"num_labels={num_labels}")
-        demos.append(demo)
-    return demos
+        raise ValueError(f"corrupt dataset record {f}: {e}") from None
+    except FileNotFoundError:
+        raise
+    except Exception as e:  # zipfile errors of a damaged file
+        raise ValueError(f"corrupt dataset record {f}: {e}") from None
+    demo = Demonstration(arrays, label, seed)
+    _check_record(index, demo, where=f"dataset record {f}")
+    if num_labels is not None and label >= num_labels:
+        raise ValueError(f"dataset record {f}: label {label} is out of range for "
+                         f"num_labels={num_labels}")
+    return demo
+
+
+def _read_records(path: Path, meta: dict) -> list[Demonstration]:
+    files = _record_files(path, meta)
+    num_labels = meta.get("num_labels")
+    return [_read_record(f, i, num_labels) for i, f in enumerate(files)]
+
+
+class DemoChunks:
+    """The demonstrations of a dataset directory (:func:`save_dataset`'s format) read a chunk
+    at a time, for ``model.fit_stream(chunks)`` and ``DemoDataModule(chunks=...)``: at most
+    ``chunk_size`` demos are in memory at once.
+
+    Iterating yields, per chunk, the trajectories of :meth:`DemoDataset.trajectories`
+    (``layout``, ``sources``, ``dtype``) or, with ``context`` (True: the dataset's
+    ``info.context.groups``; or a mapping {group: array name}), the pair (trajectories,
+    :meth:`DemoDataset.context`). Re-iterable: each iteration reads the files again (and
+    refuses a dataset replaced in between: its ``meta.json`` must not change).
+
+    Example::
+
+        chunks = DemoChunks("/data/train", {"tactile": 15, "hand": 5, "arm": 7}, 500)
+        model.fit_stream(chunks)
+    """
+
+    def __init__(self, path: str | os.PathLike, layout: Mapping[str, int], chunk_size: int = 256,
+                 sources: Mapping[str, str] | None = None, context=None,
+                 dtype: torch.dtype = torch.float64):
+        if not isinstance(chunk_size, int) or isinstance(chunk_size, bool) or chunk_size < 1:
+            raise ValueError(f"chunk_size must be an int >= 1, got {chunk_size!r}")
+        self.path = Path(path)
+        meta_file = self.path / "meta.json"
+        if not meta_file.is_file():
+            raise FileNotFoundError(f"{self.path} is not a tacpromp dataset: {meta_file} is "
+                                    f"missing")
+        self.meta = _read_meta(meta_file)
+        self.files = _record_files(self.path, self.meta)
+        self.layout, self.chunk_size, self.sources = dict(layout), chunk_size, sources
+        self.dtype = dtype
+        self.context = context
+
+    def __len__(self) -> int:
+        return len(self.files)
+
+    def __iter__(self):
+        if not _same_dataset(self.path / "meta.json", self.meta):
+            raise RuntimeError(f"{self.path} changed since these chunks were opened")
+        num_labels = self.meta.get("num_labels")
+        for lo in range(0, len(self.files), self.chunk_size):
+            part = DemoDataset([_read_record(f, lo + i, num_labels) for i, f in
+                                enumerate(self.files[lo:lo + self.chunk_size])], self.meta)
+            traj = part.trajectories(self.layout, self.sources, self.dtype)
+            if self.context is None or self.context is False:
+                yield traj
+            else:
+                groups = None if self.context is True else self.context
+                yield traj, part.context(groups, self.dtype)

@@ -37,15 +37,27 @@ class _Indices(Dataset):
 
 class DemoDataModule(L.LightningDataModule):
     """Serves demonstration indices; each process takes every world_size-th demo (no padding,
-    so no demo is counted twice)."""
+    so no demo is counted twice).
 
-    def __init__(self, demos, batch_size: int = 64):
+    ``demos`` (and their ``context``, for a model with context: as ``model.fit``'s), or
+    ``chunks``: demonstrations streamed in chunks, as ``model.fit_stream``'s (e.g. a
+    :class:`tacpromp_torch.data.DemoChunks` over a dataset on disk); the fit then never holds
+    all trajectories. Each process prepares the fit (scaling, weights, span) on all demos; the
+    EM statistics are computed on its shard and summed."""
+
+    def __init__(self, demos=None, batch_size: int = 64, *, context=None, chunks=None):
         super().__init__()
-        self.demos = demos
+        if (demos is None) == (chunks is None):
+            raise ValueError("pass demos or chunks (one of them)")
+        if chunks is not None and context is not None:
+            raise ValueError("with chunks, give the context in the chunks: (demos, context) "
+                             "pairs")
+        self.demos, self.context, self.chunks = demos, context, chunks
         self.batch_size = batch_size
+        self.num_demos = None if demos is None else len(demos)
 
     def train_dataloader(self):
-        n = len(self.demos)
+        n = self.num_demos
         rank, world = 0, 1
         if self.trainer is not None:
             rank, world = self.trainer.global_rank, self.trainer.world_size
@@ -69,7 +81,12 @@ class EMModule(L.LightningModule):
         self.automatic_optimization = False
 
     def setup(self, stage=None):
-        self.data = self.model.prepare_fit(self.trainer.datamodule.demos)
+        dm = self.trainer.datamodule
+        if dm.chunks is not None:
+            self.data = self.model.prepare_fit_stream(dm.chunks)
+            dm.num_demos = self.data.span.z.shape[0]
+        else:
+            self.data = self.model.prepare_fit(dm.demos, context=dm.context)
         self.em = self.model.start_em(self.data)
 
     def configure_optimizers(self):

@@ -92,3 +92,52 @@ def test_stream_input_checks():
                 yield demos[6:9]
     with pytest.raises(ValueError, match="changed between the two passes"):
         model.fit_stream(Growing())
+
+
+@pytest.mark.filterwarnings("ignore")
+def test_lightning_fits_streamed_chunks_and_context_like_the_plain_fit():
+    L = pytest.importorskip("lightning")
+    from tacpromp_torch.lightning import DemoDataModule, EMModule
+    demos = _demos()
+    g = torch.Generator().manual_seed(3)
+    ctx = torch.randn(len(demos), 2, generator=g, dtype=torch.float64)
+    config = dict(n_components=3, num_basis=10, num_steps=50, seed=0, n_init=2)
+
+    def run(model, datamodule):
+        L.Trainer(accelerator="cpu", devices=1, max_epochs=model.max_iter + 1, logger=False,
+                  enable_checkpointing=False, enable_progress_bar=False,
+                  enable_model_summary=False, use_distributed_sampler=False).fit(
+            EMModule(model), datamodule=datamodule)
+        return model
+    streamed = run(TacProMPMixture(**config), DemoDataModule(chunks=_chunks(demos, 5),
+                                                             batch_size=7))
+    _assert_same_fit(streamed, TacProMPMixture(**config).fit(demos))
+    with_ctx = run(TacProMPMixture(**config, context={"object": 2}),
+                   DemoDataModule(demos, 64, context={"object": ctx}))
+    plain = TacProMPMixture(**config, context={"object": 2}).fit(demos, context={"object": ctx})
+    for name, value in plain.state_dict().items():
+        assert torch.equal(with_ctx.state_dict()[name], value), name
+    with pytest.raises(ValueError, match="one of them"):
+        DemoDataModule()
+
+
+def test_fit_stream_of_a_dataset_on_disk_equals_fit_of_the_loaded_dataset(tmp_path):
+    import numpy as np
+    from tacpromp_torch import Demonstration, load_dataset, save_dataset
+    from tacpromp_torch.data import DemoChunks
+    demos = _demos()
+    g = np.random.default_rng(0)
+    records = [Demonstration({"tactile": d[:, :15].numpy(), "hand": d[:, 15:20].numpy(),
+                              "arm_pose": d[:, 20:].numpy(),
+                              "context_toy": np.tile(g.normal(size=3), (len(d), 1))})
+               for d in demos]
+    save_dataset(tmp_path / "d", records, info={"context": {"groups": {"object": "context_toy"}}})
+    layout = {"tactile": 15, "hand": 5, "arm": 7}
+    ds = load_dataset(tmp_path / "d")
+    kw = dict(num_basis=10, num_steps=50, context={"object": 3})
+    whole = TacProMP(**kw).fit(ds.trajectories(layout), context=ds.context())
+    chunks = DemoChunks(tmp_path / "d", layout, chunk_size=4, context=True)
+    assert len(chunks) == len(demos)
+    _assert_same_fit(TacProMP(**kw).fit_stream(chunks), whole)
+    with pytest.raises(ValueError, match="chunk_size"):
+        DemoChunks(tmp_path / "d", layout, chunk_size=0)

@@ -112,6 +112,37 @@ def as_demo_list(demos, num_channels: int) -> list[Tensor]:
     return out
 
 
+class SignChain:
+    """The signs of whole demos of :func:`orientation.make_sign_consistent` without a
+    reference, over demos given in any number of batches: the first demo's final quaternion
+    takes w >= 0, each later one the sign that agrees with the most similar (largest |dot|)
+    aligned final quaternion before it. ``aligned()``: those (N, 4)."""
+
+    def __init__(self):
+        self._aligned = np.empty((64, 4))
+        self.n = 0
+
+    def extend(self, finals: Tensor) -> Tensor:
+        """Signs (n,) of the next demos, from their final quaternions (n, 4)."""
+        f = finals.detach().to("cpu", torch.float64).numpy()
+        out = np.empty(len(f))
+        for i, q in enumerate(f):
+            if self.n == self._aligned.shape[0]:
+                self._aligned = np.concatenate([self._aligned, np.empty_like(self._aligned)])
+            if self.n == 0:
+                sign = -1.0 if q[0] < 0 else 1.0
+            else:
+                d = self._aligned[:self.n] @ q
+                sign = -1.0 if d[np.abs(d).argmax()] < 0 else 1.0
+            out[i] = sign
+            self._aligned[self.n] = q * sign
+            self.n += 1
+        return torch.from_numpy(out).to(finals.device)
+
+    def aligned(self) -> Tensor:
+        return torch.from_numpy(self._aligned[:self.n].copy())
+
+
 def resample_demos(demos: list[Tensor], num_steps: int) -> Tensor:
     """:func:`basis.resample` of validated demos in float64, batched: one gather for all demos
     (the same positions, ``torch.linspace`` per distinct length, and the same arithmetic)."""
@@ -134,7 +165,7 @@ def resample_demos(demos: list[Tensor], num_steps: int) -> Tensor:
     shape = (len(demos), num_steps, flat.shape[1])
     below = flat.index_select(0, at).view(shape)
     above = flat.index_select(0, at + 1).view(shape)
-    return below * (1 - frac) + above * frac
+    return below.mul_(1 - frac).add_(above.mul_(frac))     # below (1 - frac) + above frac
 
 
 def weight_span(centred: Tensor, max_rank: int | None = None) -> tuple[Tensor, Tensor]:
@@ -552,7 +583,8 @@ class TacProMPMixture(nn.Module):
             alpha = self.frame_alpha.to(traj)
             traj[..., chans] = frames.to_frame(traj[..., chans], poses[:, None, :], alpha)
         if self._quat:
-            q = traj[..., self._quat]
+            quat = self._quat_index()
+            q = traj[..., quat]
             err = (q.norm(dim=-1) - 1).abs().mean()
             if float(err) > 0.05:
                 raise ValueError(f"channels {self._quat} of group {self.orientation!r} are not "
@@ -560,22 +592,32 @@ class TacProMPMixture(nn.Module):
                                  f"that group holds joint angles, pass orientation=None "
                                  f"(train.py: data.arm=joints)")
             ref = None if fit or self.quat_ref.numel() == 0 else self.quat_ref.to(q)
-            q, finals = make_sign_consistent(q, ref)
-            traj = traj.clone()
-            traj[..., self._quat] = q
+            if ref is None:     # make_sign_consistent(q) with the sequential rule in numpy
+                q = make_continuous(q)
+                signs = SignChain()
+                q = q * signs.extend(q[:, -1]).to(q)[:, None, None]
+                finals = q[:, -1]
+            else:
+                q, finals = make_sign_consistent(q, ref)
+            traj[..., quat] = q           # traj is resample_demos' own (a new tensor)
             if fit:
                 self.quat_ref = finals.clone()
         if fit:
             chans = [c for g in self.scale_groups for c in self.layout.channels(g)]
             self.offset, self.scale = fit_minmax(traj, chans, value_range=self.scale_range)
         offset, scale = self.offset.to(traj), self.scale.to(traj)
-        normalised = (traj - offset) / scale
+        normalised = torch.sub(traj, offset).div_(scale)
         if self._framed:
             chans = self.layout.channels(self.orientation)
             traj = traj.clone()
             traj[..., chans] = frames.from_frame(traj[..., chans], poses[:, None, :],
                                                  self.frame_alpha.to(traj))
         return traj, normalised
+
+    def _quat_index(self):
+        """The quaternion channels as a slice when they are consecutive (a view, no copy)."""
+        q = self._quat
+        return slice(q[0], q[-1] + 1) if q == list(range(q[0], q[-1] + 1)) else q
 
     def _demo_frames(self, traj: Tensor, raw_ctx: Tensor) -> tuple[Tensor, Tensor]:
         """Each demo's frame pose (N, 3) and frame object (N,) long: of the frame context's
@@ -721,27 +763,18 @@ class TacProMPMixture(nn.Module):
         refuse_half(weights_dtype, "weights_dtype")
         chans = [c for g in self.scale_groups for c in self.layout.channels(g)]
         # pass 1: count, quaternion signs (sequential, as make_sign_consistent), min and max
-        n, lo, hi, aligned, signs, ctxs, quat_err = 0, None, None, [], [], [], 0.0
+        n, lo, hi, signs, ctxs, quat_err = 0, None, None, [], [], 0.0
         device = dtype = None
-        prev = None              # aligned final quaternions of the demos so far (growing buffer)
+        chain = SignChain()
         for demos, raw_ctx in self._stream_items(chunks):
             if device is None:
                 device, dtype = demos[0].device, demos[0].dtype
                 self.to(device=device, dtype=torch.float64)
-                prev = torch.empty(0, 4, dtype=torch.float64, device=device)
             traj = resample_demos(demos, self.num_steps)
             if self._quat:
                 q = make_continuous(traj[..., self._quat])
                 quat_err += float((q.norm(dim=-1) - 1).abs().sum())
-                finals = q[:, -1]
-                sign = torch.ones(q.shape[0], dtype=q.dtype, device=q.device)
-                for i in range(q.shape[0]):
-                    if prev.shape[0] == 0:
-                        sign[i] = -1.0 if float(finals[i, 0]) < 0 else 1.0
-                    else:
-                        d = prev @ finals[i]
-                        sign[i] = -1.0 if float(d[d.abs().argmax()]) < 0 else 1.0
-                    prev = torch.cat([prev, (finals[i] * sign[i])[None]])
+                sign = chain.extend(q[:, -1]).to(q)
                 signs.append(sign)
                 traj = traj.clone()
                 traj[..., self._quat] = q * sign[:, None, None]
@@ -765,7 +798,7 @@ class TacProMPMixture(nn.Module):
                 raise ValueError(f"channels {self._quat} of group {self.orientation!r} are not "
                                  f"unit quaternions (mean | |q| - 1 | = {err:.3f}); if that "
                                  f"group holds joint angles, pass orientation=None")
-            self.quat_ref = prev.clone()
+            self.quat_ref = chain.aligned().to(device)
         d = self.num_channels
         bounds = torch.zeros(1, 2, d, dtype=torch.float64, device=device)
         if chans:          # fit_minmax of the two rows (min, max): the scaler of all demos

@@ -141,3 +141,18 @@ def test_fit_stream_of_a_dataset_on_disk_equals_fit_of_the_loaded_dataset(tmp_pa
     _assert_same_fit(TacProMP(**kw).fit_stream(chunks), whole)
     with pytest.raises(ValueError, match="chunk_size"):
         DemoChunks(tmp_path / "d", layout, chunk_size=0)
+
+
+def test_sign_chain_in_batches_equals_make_sign_consistent():
+    from tacpromp_torch.mixture import SignChain
+    from tacpromp_torch.orientation import make_continuous, make_sign_consistent
+    g = torch.Generator().manual_seed(4)
+    q = torch.randn(150, 6, 4, generator=g, dtype=torch.float64)
+    q = q / q.norm(dim=-1, keepdim=True)
+    q[::3] *= -1
+    ref_q, ref_finals = make_sign_consistent(q)
+    chain = SignChain()
+    cont = make_continuous(q)
+    signs = torch.cat([chain.extend(cont[i:i + 40, -1]) for i in range(0, 150, 40)])
+    assert torch.equal(cont * signs[:, None, None], ref_q)
+    assert torch.equal(chain.aligned(), ref_finals)

@@ -349,8 +349,7 @@ def trajectory_prior_variance(basis: Tensor, U: Tensor, C: Tensor, sigma2: Tenso
     rows = a.reshape(d * t, r)
     eye = torch.eye(C.shape[-1], device=C.device, dtype=C.dtype)
     core = (C - sigma2 * eye).reshape(-1, *C.shape[-2:])                      # (n, r, r)
-    # one component at a time: the (D T, r) product is the largest intermediate
-    var = torch.stack([((rows @ c) * rows).sum(-1).reshape(d, t).T for c in core])  # (n, T, D)
+    var = torch.stack([row_quadratic(rows, c).reshape(d, t).T for c in core])  # (n, T, D)
     var = var.reshape(*C.shape[:-2], *var.shape[-2:])
     return var + sigma2 * (basis ** 2).sum(-1)[:, None]
 
@@ -377,6 +376,22 @@ def whitened_trajectories(basis: Tensor, moments: Conditioned, num_channels: int
     white = torch.linalg.solve_triangular(moments.chol, cross.transpose(-1, -2),
                                           upper=False)                      # (..., m, P)
     return white.reshape(*white.shape[:-1], num_channels, k) @ basis.T         # (..., m, D, T)
+
+
+def row_quadratic(rows: Tensor, q: Tensor, square: bool = False) -> Tensor:
+    """diag(X Q X^T) (n,) for rows X (n, r) and Q (r, r); with ``square``, diag(X Q Q^T X^T)
+    for Q (r, m). In blocks of rows whose products stay in cache, into reused buffers."""
+    n, r = rows.shape
+    out = rows.new_empty(n)
+    step = max(64, (1 << 16) // max(r, 1))
+    prod, sq = rows.new_empty(min(step, n), q.shape[1]), rows.new_empty(min(step, n), q.shape[1])
+    for lo in range(0, n, step):
+        x = rows[lo:lo + step]
+        k = x.shape[0]
+        y = torch.mm(x, q, out=prod[:k])
+        torch.mul(y, y if square else x, out=sq[:k])
+        torch.sum(sq[:k], -1, out=out[lo:lo + k])
+    return out
 
 
 def trajectory_factor(basis: Tensor, factor: Tensor, num_channels: int) -> Tensor:
@@ -532,16 +547,7 @@ class MixtureConditioning:
         d, t, r = traj_factor.shape
         rows = traj_factor.reshape(d * t, r)
         low = white.shape[0] < r              # fewer observed values than span directions
-        q = white.T if low else white.T @ white                              # (r, m) | Q (r, r)
-        red = rows.new_empty(d * t)
-        step = max(64, (1 << 16) // max(r, 1))  # rows per block: the products stay in cache
-        prod, sq = rows.new_empty(step, q.shape[1]), rows.new_empty(step, q.shape[1])
-        for lo in range(0, d * t, step):
-            x = rows[lo:lo + step]
-            n = x.shape[0]
-            y = torch.mm(x, q, out=prod[:n])
-            torch.mul(y, y if low else x, out=sq[:n])
-            torch.sum(sq[:n], -1, out=red[lo:lo + n])
+        red = row_quadratic(rows, white.T if low else white.T @ white, low)
         red = red.reshape(d, t).T                                            # (T, D)
         obs = self.obs
         m_traj = obs.traj_size

@@ -703,8 +703,7 @@ class TacProMPMixture(nn.Module):
         index = self._demo_frames(raw, raw_ctx)[1] if self._framed else None
         return FitData(raw, span, self.init_features(normalised), device, dtype, index)
 
-    def fit_stream(self, chunks, callback=None, *, weights_dtype: torch.dtype = torch.float64
-                   ) -> "TacProMPMixture":
+    def fit_stream(self, chunks, callback=None) -> "TacProMPMixture":
         """Fit on demonstrations streamed in chunks, never holding more than one chunk of
         trajectories: the same fit as :meth:`fit` on all of them (to rounding).
 
@@ -714,8 +713,8 @@ class TacProMPMixture(nn.Module):
         ``(demos, context)`` for a model with context. The first pass fits the quaternion
         signs (the same sequential rule as :meth:`fit`), the min-max scaling and the context's
         standardisation; the second computes the basis weights of each chunk into one (N, P)
-        array of ``weights_dtype`` (float64: 8 N P bytes; the demos themselves, 8 N T D bytes,
-        are never held at once). The span (randomised above ``max_rank``) and EM then run as in
+        float64 array (8 N P bytes; the demos themselves, 8 N T D bytes, are never held at
+        once; the span then needs about two more such arrays). The span (randomised above ``max_rank``) and EM then run as in
         :meth:`fit`. Not for ``arm_frame`` other than ``"world"``.
 
         Example::
@@ -724,7 +723,7 @@ class TacProMPMixture(nn.Module):
             model.fit_stream(chunks)                        # == model.fit(demos)
             model.fit_stream(DemoChunks("data/train", layout, chunk_size=500))
         """
-        data = self.prepare_fit_stream(chunks, weights_dtype=weights_dtype)
+        data = self.prepare_fit_stream(chunks)
         const = data.span.const
         report = None if callback is None else \
             (lambda it, ll: callback(it, float(ll.max()) + const))
@@ -749,8 +748,7 @@ class TacProMPMixture(nn.Module):
             else:
                 yield demos, self.context_spec.stack(ctx, len(demos), device=demos[0].device)
 
-    def prepare_fit_stream(self, chunks, weights_dtype: torch.dtype = torch.float64
-                           ) -> FitData:
+    def prepare_fit_stream(self, chunks) -> FitData:
         """:meth:`prepare_fit` of demonstrations streamed in chunks (see :meth:`fit_stream`);
         ``FitData.raw`` is None (the trajectories are not kept)."""
         if iter(chunks) is chunks:
@@ -760,7 +758,6 @@ class TacProMPMixture(nn.Module):
         if self._framed:
             raise ValueError(f"fit_stream does not support arm_frame={self.arm_frame!r} (the "
                              f"frame needs every demo's trajectory); use fit")
-        refuse_half(weights_dtype, "weights_dtype")
         chans = [c for g in self.scale_groups for c in self.layout.channels(g)]
         # pass 1: count, quaternion signs (sequential, as make_sign_consistent), min and max
         n, lo, hi, signs, ctxs, quat_err = 0, None, None, [], [], 0.0
@@ -809,7 +806,7 @@ class TacProMPMixture(nn.Module):
             raw_ctx = torch.cat(ctxs)
             self.ctx_offset, self.ctx_scale = standardiser(raw_ctx)
         # pass 2: the basis weights (and final states) of every chunk
-        w = torch.empty(n, self.num_weights, dtype=weights_dtype, device=device)
+        w = torch.empty(n, self.num_weights, dtype=torch.float64, device=device)
         final = torch.empty(n, d, dtype=torch.float64, device=device)
         start = 0
         for j, (demos, _) in enumerate(self._stream_items(chunks)):
@@ -827,7 +824,6 @@ class TacProMPMixture(nn.Module):
             start = rows.stop
         if start != n:
             raise ValueError("the chunks changed between the two passes (fewer demos)")
-        w = w if w.dtype == torch.float64 else w.to(torch.float64)
         if raw_ctx is None:
             span = self.span(w)
         else:

@@ -23,7 +23,7 @@ from .basis import fit_weights, gaussian_basis, phase, resample, trajectories_fr
 from .context import ContextSpec, standardiser
 from .em import COV_MODELS, GMM, EMSettings, EMState, component_log_prob
 from .layout import ChannelLayout
-from .orientation import make_sign_consistent, normalize
+from .orientation import make_continuous, make_sign_consistent, normalize
 from .posterior import TrajectoryPosterior
 from .scaling import fit_minmax
 
@@ -58,6 +58,12 @@ def refuse_half(dtype: torch.dtype, what: str) -> None:
                          f".double()")
 
 
+def _all_finite(x: Tensor) -> bool:
+    """No NaN or inf in x: a finite sum proves it (any NaN or inf makes the sum non-finite);
+    an overflowing sum of finite values falls back to the element-wise check."""
+    return bool(torch.isfinite(x.sum())) or bool(torch.isfinite(x).all())
+
+
 def as_demo_list(demos, num_channels: int) -> list[Tensor]:
     """Validate demonstrations: an (N, T, D) tensor/array or a list of (T_i, D) ones."""
     if isinstance(demos, Tensor) or hasattr(demos, "__array__"):
@@ -72,7 +78,7 @@ def as_demo_list(demos, num_channels: int) -> list[Tensor]:
             raise ValueError("no demonstrations given")
         refuse_half(demos.dtype, "the demonstrations")
         if demos.is_floating_point() and demos.shape[2] == num_channels and \
-                demos.shape[1] >= 2 and bool(torch.isfinite(demos).all()):
+                demos.shape[1] >= 2 and _all_finite(demos):
             return list(demos)        # one check for the whole batch
         demos = list(demos)
     elif isinstance(demos, (list, tuple)):
@@ -94,12 +100,72 @@ def as_demo_list(demos, num_channels: int) -> list[Tensor]:
                              f"{num_channels} channels, so each demo must be (T, {num_channels})")
         if d.shape[0] < 2:
             raise ValueError(f"demo {i} has {d.shape[0]} step(s); at least 2 are needed")
+        out.append(d)
+    same = len({(d.dtype, d.device) for d in out}) == 1
+    if same and _all_finite(torch.cat(out)):                    # one check for all demos
+        return out
+    for i, d in enumerate(out):
         if not bool(torch.isfinite(d).all()):
             bad = (~torch.isfinite(d)).nonzero()[0].tolist()
             raise ValueError(f"demo {i} holds NaN or inf (first at step {bad[0]}, channel "
                              f"{bad[1]})")
-        out.append(d)
     return out
+
+
+class SignChain:
+    """The signs of whole demos of :func:`orientation.make_sign_consistent` without a
+    reference, over demos given in any number of batches: the first demo's final quaternion
+    takes w >= 0, each later one the sign that agrees with the most similar (largest |dot|)
+    aligned final quaternion before it. ``aligned()``: those (N, 4)."""
+
+    def __init__(self):
+        self._aligned = np.empty((64, 4))
+        self.n = 0
+
+    def extend(self, finals: Tensor) -> Tensor:
+        """Signs (n,) of the next demos, from their final quaternions (n, 4)."""
+        f = finals.detach().to("cpu", torch.float64).numpy()
+        out = np.empty(len(f))
+        for i, q in enumerate(f):
+            if self.n == self._aligned.shape[0]:
+                self._aligned = np.concatenate([self._aligned, np.empty_like(self._aligned)])
+            if self.n == 0:
+                sign = -1.0 if q[0] < 0 else 1.0
+            else:
+                d = self._aligned[:self.n] @ q
+                sign = -1.0 if d[np.abs(d).argmax()] < 0 else 1.0
+            out[i] = sign
+            self._aligned[self.n] = q * sign
+            self.n += 1
+        return torch.from_numpy(out).to(finals.device)
+
+    def aligned(self) -> Tensor:
+        return torch.from_numpy(self._aligned[:self.n].copy())
+
+
+def resample_demos(demos: list[Tensor], num_steps: int) -> Tensor:
+    """:func:`basis.resample` of validated demos in float64, batched: one gather for all demos
+    (the same positions, ``torch.linspace`` per distinct length, and the same arithmetic)."""
+    if all(d.shape[0] == num_steps for d in demos):
+        out = torch.stack(demos)
+        return out if out.dtype == torch.float64 else out.to(torch.float64)
+    device = demos[0].device
+    lengths = [d.shape[0] for d in demos]
+    rows = {n: torch.linspace(0.0, n - 1, num_steps, device=device, dtype=torch.float64)
+            for n in sorted(set(lengths))}
+    pos = torch.stack([rows[n] for n in lengths])                            # (N, T)
+    size = torch.tensor(lengths, device=device)
+    lo = torch.minimum(pos.floor().long(), (size - 2)[:, None])
+    frac = (pos - lo)[..., None]
+    start = torch.cumsum(size, 0) - size
+    flat = torch.cat(demos)
+    if flat.dtype != torch.float64:
+        flat = flat.to(torch.float64)
+    at = (lo + start[:, None]).reshape(-1)
+    shape = (len(demos), num_steps, flat.shape[1])
+    below = flat.index_select(0, at).view(shape)
+    above = flat.index_select(0, at + 1).view(shape)
+    return below.mul_(1 - frac).add_(above.mul_(frac))     # below (1 - frac) + above frac
 
 
 def weight_span(centred: Tensor, max_rank: int | None = None) -> tuple[Tensor, Tensor]:
@@ -148,7 +214,8 @@ class WeightSpan:
 class FitData:
     """The demonstrations of a fit, prepared once (:meth:`TacProMPMixture.prepare_fit`)."""
 
-    raw: Tensor                 # (N, T, D) resampled, sign-consistent, raw units
+    raw: Tensor | None          # (N, T, D) resampled, sign-consistent, raw units (None:
+                                # a streamed fit, :meth:`TacProMPMixture.fit_stream`)
     span: WeightSpan            # their weights in span coordinates
     features: Tensor | None     # (N, f) what seeds half the EM restarts
     device: torch.device        # of the demonstrations: the fitted model's device and dtype
@@ -500,8 +567,12 @@ class TacProMPMixture(nn.Module):
         :meth:`fit`) is needed:
         ``normalised`` then holds the arm relative to the blended frame, ``raw`` stays in the world.
         """
-        demos = as_demo_list(demos, self.num_channels)
-        traj = resample([d.to(torch.float64) for d in demos], self.num_steps)
+        return self._preprocess(as_demo_list(demos, self.num_channels), fit, context)
+
+    def _preprocess(self, demos: list[Tensor], fit: bool = False, context=None
+                    ) -> tuple[Tensor, Tensor]:
+        """:meth:`preprocess` of validated demos (:func:`as_demo_list`)."""
+        traj = resample_demos(demos, self.num_steps)
         if self._framed:
             raw_ctx = self.context_spec.stack(context, traj.shape[0], device=traj.device)
             poses, _ = self._demo_frames(traj, raw_ctx)
@@ -512,7 +583,8 @@ class TacProMPMixture(nn.Module):
             alpha = self.frame_alpha.to(traj)
             traj[..., chans] = frames.to_frame(traj[..., chans], poses[:, None, :], alpha)
         if self._quat:
-            q = traj[..., self._quat]
+            quat = self._quat_index()
+            q = traj[..., quat]
             err = (q.norm(dim=-1) - 1).abs().mean()
             if float(err) > 0.05:
                 raise ValueError(f"channels {self._quat} of group {self.orientation!r} are not "
@@ -520,22 +592,32 @@ class TacProMPMixture(nn.Module):
                                  f"that group holds joint angles, pass orientation=None "
                                  f"(train.py: data.arm=joints)")
             ref = None if fit or self.quat_ref.numel() == 0 else self.quat_ref.to(q)
-            q, finals = make_sign_consistent(q, ref)
-            traj = traj.clone()
-            traj[..., self._quat] = q
+            if ref is None:     # make_sign_consistent(q) with the sequential rule in numpy
+                q = make_continuous(q)
+                signs = SignChain()
+                q = q * signs.extend(q[:, -1]).to(q)[:, None, None]
+                finals = q[:, -1]
+            else:
+                q, finals = make_sign_consistent(q, ref)
+            traj[..., quat] = q           # traj is resample_demos' own (a new tensor)
             if fit:
                 self.quat_ref = finals.clone()
         if fit:
             chans = [c for g in self.scale_groups for c in self.layout.channels(g)]
             self.offset, self.scale = fit_minmax(traj, chans, value_range=self.scale_range)
         offset, scale = self.offset.to(traj), self.scale.to(traj)
-        normalised = (traj - offset) / scale
+        normalised = torch.sub(traj, offset).div_(scale)
         if self._framed:
             chans = self.layout.channels(self.orientation)
             traj = traj.clone()
             traj[..., chans] = frames.from_frame(traj[..., chans], poses[:, None, :],
                                                  self.frame_alpha.to(traj))
         return traj, normalised
+
+    def _quat_index(self):
+        """The quaternion channels as a slice when they are consecutive (a view, no copy)."""
+        q = self._quat
+        return slice(q[0], q[-1] + 1) if q == list(range(q[0], q[-1] + 1)) else q
 
     def _demo_frames(self, traj: Tensor, raw_ctx: Tensor) -> tuple[Tensor, Tensor]:
         """Each demo's frame pose (N, 3) and frame object (N,) long: of the frame context's
@@ -560,7 +642,7 @@ class TacProMPMixture(nn.Module):
             return self.weights(normalised.to(self.mean))
         demos = as_demo_list(demos, self.num_channels)
         raw_ctx = self.context_spec.stack(context, len(demos), device=self.mean.device)
-        _, normalised = self.preprocess(demos, context=raw_ctx)
+        _, normalised = self._preprocess(demos, context=raw_ctx)
         w = self.weights(normalised.to(self.mean))
         return torch.cat([w, self.standardise_context(raw_ctx.to(self.mean))], -1)
 
@@ -610,16 +692,144 @@ class TacProMPMixture(nn.Module):
                 raise ValueError("context given to a model without context: construct it with "
                                  "context={group: size}")
             self.to(device=device, dtype=torch.float64)
-            raw, normalised = self.preprocess(demos, fit=True)
+            raw, normalised = self._preprocess(demos, fit=True)
             span = self.span(self.weights(normalised))
             return FitData(raw, span, self.init_features(normalised), device, dtype)
         raw_ctx = self.context_spec.stack(context, len(demos), device=device)
         self.to(device=device, dtype=torch.float64)
         self.ctx_offset, self.ctx_scale = standardiser(raw_ctx)
-        raw, normalised = self.preprocess(demos, fit=True, context=raw_ctx)
+        raw, normalised = self._preprocess(demos, fit=True, context=raw_ctx)
         span = self.span_with_context(self.weights(normalised), self.standardise_context(raw_ctx))
         index = self._demo_frames(raw, raw_ctx)[1] if self._framed else None
         return FitData(raw, span, self.init_features(normalised), device, dtype, index)
+
+    def fit_stream(self, chunks, callback=None) -> "TacProMPMixture":
+        """Fit on demonstrations streamed in chunks, never holding more than one chunk of
+        trajectories: the same fit as :meth:`fit` on all of them (to rounding).
+
+        ``chunks``: a re-iterable (it is read twice: a list, a :class:`data.DemoChunks` over a
+        dataset on disk, or any object whose ``__iter__`` starts again) of chunks, each the
+        ``demos`` of :meth:`fit` ((n, T, D) or a list of (T_i, D)) or a pair
+        ``(demos, context)`` for a model with context. The first pass fits the quaternion
+        signs (the same sequential rule as :meth:`fit`), the min-max scaling and the context's
+        standardisation; the second computes the basis weights of each chunk into one (N, P)
+        float64 array (8 N P bytes; the demos themselves, 8 N T D bytes, are never held at
+        once; the span then needs about two more such arrays). The span (randomised above ``max_rank``) and EM then run as in
+        :meth:`fit`. Not for ``arm_frame`` other than ``"world"``.
+
+        Example::
+
+            chunks = [demos[i:i + 500] for i in range(0, len(demos), 500)]
+            model.fit_stream(chunks)                        # == model.fit(demos)
+            model.fit_stream(DemoChunks("data/train", layout, chunk_size=500))
+        """
+        data = self.prepare_fit_stream(chunks)
+        const = data.span.const
+        report = None if callback is None else \
+            (lambda it, ll: callback(it, float(ll.max()) + const))
+        return self.store_fit(data, self.start_em(data).run(report).result())
+
+    def _stream_items(self, chunks):
+        """Validated chunks: (demos list, raw context (n, c) or None) per chunk."""
+        for item in chunks:
+            if isinstance(item, tuple):
+                if len(item) != 2:
+                    raise ValueError(f"a chunk pair must be (demos, context), got {len(item)} "
+                                     f"items")
+                demos, ctx = item
+            else:
+                demos, ctx = item, None
+            demos = as_demo_list(demos, self.num_channels)
+            if self.context_spec is None:
+                if ctx is not None:
+                    raise ValueError("context given to a model without context: construct it "
+                                     "with context={group: size}")
+                yield demos, None
+            else:
+                yield demos, self.context_spec.stack(ctx, len(demos), device=demos[0].device)
+
+    def prepare_fit_stream(self, chunks) -> FitData:
+        """:meth:`prepare_fit` of demonstrations streamed in chunks (see :meth:`fit_stream`);
+        ``FitData.raw`` is None (the trajectories are not kept)."""
+        if iter(chunks) is chunks:
+            raise ValueError("fit_stream reads the chunks twice: pass a re-iterable (a list, a "
+                             "DemoChunks, an object whose __iter__ starts again), not an "
+                             "iterator or generator")
+        if self._framed:
+            raise ValueError(f"fit_stream does not support arm_frame={self.arm_frame!r} (the "
+                             f"frame needs every demo's trajectory); use fit")
+        chans = [c for g in self.scale_groups for c in self.layout.channels(g)]
+        # pass 1: count, quaternion signs (sequential, as make_sign_consistent), min and max
+        n, lo, hi, signs, ctxs, quat_err = 0, None, None, [], [], 0.0
+        device = dtype = None
+        chain = SignChain()
+        for demos, raw_ctx in self._stream_items(chunks):
+            if device is None:
+                device, dtype = demos[0].device, demos[0].dtype
+                self.to(device=device, dtype=torch.float64)
+            traj = resample_demos(demos, self.num_steps)
+            if self._quat:
+                q = make_continuous(traj[..., self._quat])
+                quat_err += float((q.norm(dim=-1) - 1).abs().sum())
+                sign = chain.extend(q[:, -1]).to(q)
+                signs.append(sign)
+                traj = traj.clone()
+                traj[..., self._quat] = q * sign[:, None, None]
+            if chans:
+                flat = traj[..., chans].reshape(-1, len(chans))
+                c_lo, c_hi = flat.min(0).values, flat.max(0).values
+                lo = c_lo if lo is None else torch.minimum(lo, c_lo)
+                hi = c_hi if hi is None else torch.maximum(hi, c_hi)
+            if raw_ctx is not None:
+                ctxs.append(raw_ctx.to(torch.float64))
+            n += len(demos)
+        if device is None:
+            raise ValueError("no demonstrations given")
+        need = max(2, self.n_components)
+        if n < need:
+            raise ValueError(f"{n} demonstrations for {self.n_components} components: need at "
+                             f"least {need}")
+        if self._quat:
+            err = quat_err / (n * self.num_steps)
+            if err > 0.05:
+                raise ValueError(f"channels {self._quat} of group {self.orientation!r} are not "
+                                 f"unit quaternions (mean | |q| - 1 | = {err:.3f}); if that "
+                                 f"group holds joint angles, pass orientation=None")
+            self.quat_ref = chain.aligned().to(device)
+        d = self.num_channels
+        bounds = torch.zeros(1, 2, d, dtype=torch.float64, device=device)
+        if chans:          # fit_minmax of the two rows (min, max): the scaler of all demos
+            bounds[0, 0, chans], bounds[0, 1, chans] = lo, hi
+        self.offset, self.scale = fit_minmax(bounds, chans, value_range=self.scale_range)
+        raw_ctx = None
+        if self.context_spec is not None:
+            raw_ctx = torch.cat(ctxs)
+            self.ctx_offset, self.ctx_scale = standardiser(raw_ctx)
+        # pass 2: the basis weights (and final states) of every chunk
+        w = torch.empty(n, self.num_weights, dtype=torch.float64, device=device)
+        final = torch.empty(n, d, dtype=torch.float64, device=device)
+        start = 0
+        for j, (demos, _) in enumerate(self._stream_items(chunks)):
+            rows = slice(start, start + len(demos))
+            if rows.stop > n:
+                raise ValueError("the chunks changed between the two passes (more demos)")
+            traj = resample_demos(demos, self.num_steps)
+            if self._quat:
+                traj = traj.clone()
+                traj[..., self._quat] = make_continuous(traj[..., self._quat]) * \
+                    signs[j][:, None, None]
+            normalised = (traj - self.offset) / self.scale
+            w[rows] = self.weights(normalised)
+            final[rows] = normalised[:, -1, :]
+            start = rows.stop
+        if start != n:
+            raise ValueError("the chunks changed between the two passes (fewer demos)")
+        if raw_ctx is None:
+            span = self.span(w)
+        else:
+            span = self.span_with_context(w, self.standardise_context(raw_ctx))
+        del w
+        return FitData(None, span, self._final_features(final), device, dtype)
 
     def em_settings(self, n_components: int | None = None) -> EMSettings:
         """This model's EM settings, for ``n_components`` (default: the model's)."""
@@ -701,9 +911,11 @@ class TacProMPMixture(nn.Module):
 
     def init_features(self, normalised: Tensor) -> Tensor | None:
         """Standardised final states (N, D) of normalised demos, seeding half the EM starts."""
+        return self._final_features(normalised[:, -1, :])
+
+    def _final_features(self, final: Tensor) -> Tensor | None:
         if self.init != "both":
             return None
-        final = normalised[:, -1, :]
         return (final - final.mean(0)) / final.std(0).clamp_min(1e-9)
 
     # ------------------------------------------------------------------ the trajectory prior
@@ -782,6 +994,32 @@ class TacProMPMixture(nn.Module):
         if name not in cache[1]:
             cache[1][name] = make()
         return cache[1][name]
+
+    def _layout(self, key: tuple, make):
+        """``make()`` for an observation layout ``key`` (groups, steps, noise, context entries),
+        kept for the most recent 32 layouts of this fitted state: the observation operator and,
+        once conditioned on, its prepared :class:`MixtureConditioning` (every factorisation that
+        does not depend on the targets)."""
+        from collections import OrderedDict
+        lru = self._cached("layouts", OrderedDict)
+        if key in lru:
+            lru.move_to_end(key)
+            return lru[key]
+        value = lru[key] = make()
+        if len(lru) > 32:
+            lru.popitem(last=False)
+        return value
+
+    def _conditioning(self, obs, y: Tensor) -> cond.MixtureConditioning:
+        """Every component conditioned on the targets y (n, m) through ``obs``; what does not
+        depend on y is prepared once per cached observation layout (:meth:`_layout`)."""
+        prepared = getattr(obs, "_prepared", None)
+        if prepared is None or prepared.means is not self.mean:
+            prepared = cond.MixtureConditioning(self.mean, self.core, self.log_weights,
+                                                self.factor, self.sigma2, obs, None,
+                                                self._traj_factor())
+            obs._prepared = prepared
+        return prepared.with_targets(y)
 
     def _arm_prior_cross(self) -> Tensor:
         """Per-step prior covariance (C, T, 3) of the channel pairs of :meth:`_arm_pairs` of
@@ -930,10 +1168,15 @@ class TacProMPMixture(nn.Module):
             channels += chans
             values.append(v)
         y = torch.cat(values, -1) if len(values) > 1 else values[0]
-        ch = torch.tensor(channels, device=opts["device"], dtype=torch.long)
-        y = (y - self.offset[ch]) / self.scale[ch]
-        obs = cond.ObservationModel(self.basis.to(**opts)[idx], ch,
-                                    self.noise_var.to(**opts)[ch], self.num_channels)
+
+        def make():
+            ch = torch.tensor(channels, device=opts["device"], dtype=torch.long)
+            return (cond.ObservationModel(self.basis.to(**opts)[idx], ch,
+                                          self.noise_var.to(**opts)[ch], self.num_channels,
+                                          torch.tensor(idx, device=opts["device"])),
+                    self.offset[ch], self.scale[ch])
+        obs, offset, scale = self._layout(("legacy", tuple(observations), tuple(idx)), make)
+        y = (y - offset) / scale
         return obs, y.reshape(*batch, -1), batch
 
     def _observe(self, observations: Mapping, at, context, noise: Mapping | None = None):
@@ -1005,26 +1248,37 @@ class TacProMPMixture(nn.Module):
             if start is not None:
                 start = start.expand(*batch, 3)
                 seen = (None, None, start) if seen is None else (seen[0], seen[1], start)
-        blocks, values = [], []
+        values = []
         for group, chans, idx, v in parsed:
             if self._quat and group == self.orientation:
                 v = self._observed_arm(v, idx, seen)
-            ch, offset, scale, var = self._cached(f"group:{group}", lambda g=group: (
+            _, offset, scale, _ = self._cached(f"group:{group}", lambda g=group: (
                 self._group_tensors(g)))
-            if noise is not None and group in noise:
-                var = torch.full_like(var, float(noise[group]))
             y = (v - offset) / scale
             values.append(y.expand(*batch, *y.shape[-2:]).reshape(*batch, -1))
-            blocks.append((self.basis.to(**opts)[idx], ch, var))
-        cidx, cnoise = None, None
+        cidx = None
         if seen is not None and seen[0] is not None:
             cidx, raw = seen[:2]
             values.append(self.standardise_context_at(raw, cidx))
-            cnoise = self._cached("context_noise", lambda: self.context_spec.noise_vector(
-                **opts) / self.ctx_scale ** 2)[cidx]
-        obs = cond.StackedObservation(blocks, self.num_channels, self.num_basis, cidx, cnoise,
-                                      self.context_size)
-        return obs, torch.cat(values, -1), batch, seen
+
+        def make():
+            blocks, steps = [], []
+            for group, _, idx, _ in parsed:
+                ch, _, _, var = self._cached(f"group:{group}", lambda g=group: (
+                    self._group_tensors(g)))
+                if noise is not None and group in noise:
+                    var = torch.full_like(var, float(noise[group]))
+                blocks.append((self.basis.to(**opts)[idx], ch, var))
+                steps.append(torch.tensor(idx, device=opts["device"]))
+            cnoise = None if cidx is None else self._cached(
+                "context_noise", lambda: self.context_spec.noise_vector(**opts) /
+                self.ctx_scale ** 2)[cidx]
+            return cond.StackedObservation(blocks, self.num_channels, self.num_basis, cidx,
+                                           cnoise, self.context_size, steps)
+        key = ("stacked", tuple((g, tuple(idx), None if noise is None else noise.get(g))
+                                for g, _, idx, _ in parsed),
+               None if cidx is None else tuple(cidx.tolist()))
+        return self._layout(key, make), torch.cat(values, -1), batch, seen
 
     def _group_tensors(self, group: str) -> tuple[Tensor, Tensor, Tensor, Tensor]:
         """A group's channel indices, offsets, scales and noise variances."""
@@ -1245,25 +1499,20 @@ class TacProMPMixture(nn.Module):
             if seen is not None:
                 flat = lambda x: None if x is None else x.reshape(-1, x.shape[-1])  # noqa: E731
                 seen = (seen[0], flat(seen[1]), flat(seen[2]))
-        cm = cond.MixtureConditioning(self.mean, self.core, self.log_weights, self.factor,
-                                      self.sigma2, obs, y.reshape(-1, y.shape[-1]))
+        cm = self._conditioning(obs, y.reshape(-1, y.shape[-1]))
         if select is not None:
             self._select_component(cm, select, observations, at, context, noise)
+        # the mean now; the variance (var_of: a function) when the posterior's is first read
         if self._framed:
-            w, traj, var = self._condition_object_frame(cm, seen, mixture)
+            w, traj, var_of = self._condition_object_frame(cm, seen, mixture)
         elif mixture:
-            w, traj, var = self._moment_matched(cm)
-            traj, var = self.to_raw(traj, var)
+            w, traj, var_n = self._moment_matched(cm)
+            traj = self.to_raw(traj)
+            var_of = lambda: var_n() * self.scale ** 2  # noqa: E731
         else:
             w = cm.weights_mean()
-            traj = self.mean_trajectory(w)
-            comps = sorted(set(cm.component.tolist()))
-            if len(comps) == 1:
-                var = self._posterior_variance(cm, comps[0]).expand(len(cm.y), -1, -1)
-            else:
-                which = torch.searchsorted(torch.tensor(comps, device=cm.y.device), cm.component)
-                var = torch.stack([self._posterior_variance(cm, c) for c in comps])[which]
-            traj, var = self.to_raw(traj, var)
+            traj = self.to_raw(self.mean_trajectory(w))
+            var_of = partial(self._variance_on_component, cm)
         shape = lambda x: x.reshape(*batch, *x.shape[1:])  # noqa: E731
         rows = torch.arange(cm.y.shape[0], device=cm.y.device)
         maha2 = cm.mahalanobis2[rows, cm.component]
@@ -1279,7 +1528,8 @@ class TacProMPMixture(nn.Module):
                 f"values); the posterior is an extrapolation (see posterior.extrapolating)",
                 ExtrapolationWarning, stacklevel=2)
         ctx_mean = None if self.context_spec is None else shape(self.raw_context(w))
-        return TrajectoryPosterior(shape(traj), shape(var), cm.component.reshape(batch),
+        return TrajectoryPosterior(shape(traj), lambda: shape(var_of()),
+                                   cm.component.reshape(batch),
                                    shape(cm.probs), shape(cm.log_marginal), shape(w),
                                    partial(self._posterior_weight_covariance, cm, batch),
                                    partial(self._posterior_sample, cm, batch, seen),
@@ -1314,8 +1564,7 @@ class TacProMPMixture(nn.Module):
         else:
             obs, y, _, _ = self._observe(sub_obs, sub_at, sub_ctx, sub_noise or None)
         y = y.reshape(-1, y.shape[-1]).expand(cm.y.shape[0], -1)
-        sel = cond.MixtureConditioning(self.mean, self.core, self.log_weights, self.factor,
-                                       self.sigma2, obs, y)
+        sel = self._conditioning(obs, y)
         cm.probs, cm.component = sel.probs, sel.component
 
     def _map_pose(self, w: Tensor, comp: Tensor, seen: tuple | None) -> Tensor:
@@ -1337,59 +1586,82 @@ class TacProMPMixture(nn.Module):
             w = cm.weights_mean()
             pose = self._map_pose(w, cm.component, seen)
             traj = self.mean_trajectory(w)
-            comps = sorted(set(cm.component.tolist()))
-            if len(comps) == 1:
-                var, cross = self._posterior_moments(cm, comps[0])
-                var, cross = var[None], cross[None]
-            else:
-                var = torch.empty_like(traj)
-                cross = torch.empty(*traj.shape[:2], 3, dtype=traj.dtype, device=traj.device)
-                for c in comps:
-                    sel = cm.component == c
-                    var[sel], cross[sel] = self._posterior_moments(cm, c)
-            traj, var = self._to_world(traj, var, pose, cross)
-            return w, traj, var
-        ws, trajs, varis = [], [], []
+
+            def variance() -> Tensor:
+                comps = sorted(set(cm.component.tolist()))
+                if len(comps) == 1:
+                    var, cross = self._posterior_moments(cm, comps[0])
+                    var, cross = var[None], cross[None]
+                else:
+                    var = torch.empty_like(traj)
+                    cross = torch.empty(*traj.shape[:2], 3, dtype=traj.dtype,
+                                        device=traj.device)
+                    for c in comps:
+                        sel = cm.component == c
+                        var[sel], cross[sel] = self._posterior_moments(cm, c)
+                return self._to_world(traj, var, pose, cross)[1]
+            return w, self._to_world(traj, None, pose), variance
+        ws, trajs, poses = [], [], []
         for c in range(self.n_components):
             comp = torch.full((n,), c, device=cm.y.device, dtype=torch.long)
             w_c = cm.posterior_mean(c, rows)
             # the mixture's moments are those of Psi w: quaternions normalised after mixing
-            v_c, a_c = self._posterior_moments(cm, c)
-            t_c, v_c = self._to_world(self.mean_trajectory(w_c), v_c,
-                                      self._map_pose(w_c, comp, seen), a_c, linear=True)
+            poses.append(self._map_pose(w_c, comp, seen))
+            trajs.append(self._to_world(self.mean_trajectory(w_c), None, poses[-1], linear=True))
             ws.append(w_c)
-            trajs.append(t_c)
-            varis.append(v_c)
         pw = cm.probs[..., None, None]
-        traj_all, var_all = torch.stack(trajs, 1), torch.stack(varis, 1)
-        traj = (pw * traj_all).sum(1)
-        var = ((pw * (var_all + traj_all ** 2)).sum(1) - traj ** 2).clamp_min(0)
-        traj = traj.clone()
+        traj_all = torch.stack(trajs, 1)
+        traj_lin = (pw * traj_all).sum(1)
+        traj = traj_lin.clone()
         traj[..., self._quat] = normalize(traj[..., self._quat])
-        return (cm.probs[..., None] * torch.stack(ws, 1)).sum(1), traj, var
+
+        def variance() -> Tensor:
+            varis = []
+            for c in range(self.n_components):
+                v_c, a_c = self._posterior_moments(cm, c)
+                varis.append(self._to_world(self.mean_trajectory(ws[c]), v_c, poses[c], a_c,
+                                            linear=True)[1])
+            var_all = torch.stack(varis, 1)
+            return ((pw * (var_all + traj_all ** 2)).sum(1) - traj_lin ** 2).clamp_min(0)
+        return (cm.probs[..., None] * torch.stack(ws, 1)).sum(1), traj, variance
 
     def _posterior_variance(self, cm: cond.MixtureConditioning, c: int) -> Tensor:
-        """Per-step variance (T, D) of component c after conditioning: eq. (7) through eq. (3)."""
-        mom = cm.moments(c)
-        if self.context_spec is not None:      # the trajectory weights' rows of Sigma H^T
-            mom = cond.Conditioned(mom.cross[..., :self.num_weights, :], mom.chol,
-                                   mom.prior_obs_mean)
-        red = cond.trajectory_variance_reduction(self.basis, mom, self.num_channels)
+        """Per-step variance (T, D) of component c after conditioning: eq. (7) through eq. (3),
+        in the span (:meth:`MixtureConditioning.variance_reduction`)."""
+        red = cm.variance_reduction(c, self.basis.to(self.mean), self._traj_factor())
         return (self.prior_var[c] - red).clamp_min(0)
 
-    def _moment_matched(self, cm: cond.MixtureConditioning) -> tuple[Tensor, Tensor, Tensor]:
-        """Mean weights (n, P), mean (n, T, D) and variance (n, T, D) of the posterior mixture,
-        every component weighted by p(d | y)."""
+    def _traj_factor(self) -> Tensor:
+        """Psi U (D, T, r): the span's directions as trajectories, formed once per fitted
+        state (what H U and the per-step variances are read from)."""
+        return self._cached("traj_factor", lambda: cond.trajectory_factor(
+            self.basis.to(self.mean), self.factor[:self.num_weights], self.num_channels))
+
+    def _variance_on_component(self, cm: cond.MixtureConditioning) -> Tensor:
+        """Raw-unit per-step variance (n, T, D) of every observation's component d*."""
+        comps = sorted(set(cm.component.tolist()))
+        if len(comps) == 1:
+            var = self._posterior_variance(cm, comps[0]).expand(len(cm.y), -1, -1)
+        else:
+            which = torch.searchsorted(torch.tensor(comps, device=cm.y.device), cm.component)
+            var = torch.stack([self._posterior_variance(cm, c) for c in comps])[which]
+        return var * self.scale ** 2
+
+    def _moment_matched(self, cm: cond.MixtureConditioning):
+        """Mean weights (n, P), mean (n, T, D) and a function giving the variance (n, T, D) of
+        the posterior mixture, every component weighted by p(d | y)."""
         rows = torch.arange(cm.y.shape[0], device=cm.y.device)
         ws = [cm.posterior_mean(c, rows) for c in range(self.n_components)]
         w_all = torch.stack(ws, 1)                                             # (n, C, P)
         traj_all = torch.stack([self.mean_trajectory(w) for w in ws], 1)       # (n, C, T, D)
-        var_all = torch.stack([self._posterior_variance(cm, c)
-                               for c in range(self.n_components)])             # (C, T, D)
         pw = cm.probs[..., None, None]
         traj = (pw * traj_all).sum(1)
-        var = ((pw * (var_all + traj_all ** 2)).sum(1) - traj ** 2).clamp_min(0)
-        return (cm.probs[..., None] * w_all).sum(1), traj, var
+
+        def variance() -> Tensor:
+            var_all = torch.stack([self._posterior_variance(cm, c)
+                                   for c in range(self.n_components)])         # (C, T, D)
+            return ((pw * (var_all + traj_all ** 2)).sum(1) - traj ** 2).clamp_min(0)
+        return (cm.probs[..., None] * w_all).sum(1), traj, variance
 
     def _posterior_weight_covariance(self, cm: cond.MixtureConditioning, batch: tuple
                                      ) -> Tensor:

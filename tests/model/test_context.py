@@ -17,7 +17,7 @@ from tacpromp_torch import TacProMP, TacProMPMixture
 from tacpromp_torch.checkpoint import load_checkpoint, save_model
 from tacpromp_torch.conditioning import ObservationModel, StackedObservation
 
-from conftest import SMALL, SMALL_NOISE, _small_demos
+from small_data import SMALL, SMALL_NOISE, _small_demos
 
 CTX_NOISE = {"object": [1e-6, 4e-6, 1e-4]}
 
@@ -372,7 +372,7 @@ REFERENCE_COMMIT = "e81d51f"
 _REFERENCE_SCRIPT = textwrap.dedent("""
     import sys, torch
     sys.path.insert(0, sys.argv[2])
-    from conftest import _small_demos
+    from small_data import _small_demos
     from tacpromp_torch import TacProMPMixture
     torch.set_num_threads(1)
     demos = _small_demos(n=15)

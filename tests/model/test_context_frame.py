@@ -13,7 +13,7 @@ from tacpromp_torch import TacProMPMixture
 from tacpromp_torch import frames
 from tacpromp_torch.orientation import quaternion_to_matrix
 
-from conftest import SMALL, SMALL_NOISE
+from small_data import SMALL, SMALL_NOISE
 
 # placements outside the training range are extrapolations by design: the warning is expected
 pytestmark = pytest.mark.filterwarnings("ignore::tacpromp_torch.ExtrapolationWarning")

@@ -171,6 +171,44 @@ class InteractionConfig:
 
 
 @_config
+class PlacementConfig:
+    """Offsets of every object from its nominal pose, drawn per demonstration: ``x``, ``y`` [m]
+    and ``yaw_deg`` uniform in [lo, hi]; or, with ``distance`` [lo, hi] [m], the planar offset
+    at a distance drawn uniformly in that range in a uniformly drawn direction (``x`` and ``y``
+    then stay at 0). A draw whose objects (or stands) would touch is drawn again."""
+
+    x: Range = (0.0, 0.0)
+    y: Range = (0.0, 0.0)
+    yaw_deg: Range = (0.0, 0.0)
+    distance: Optional[Range] = None
+
+    def __post_init__(self):
+        for key in ("x", "y", "yaw_deg") + (("distance",) if self.distance is not None else ()):
+            lo, hi = getattr(self, key)
+            if lo > hi:
+                raise ValueError(f"{key}: lo {lo} > hi {hi}")
+        if self.distance is not None:
+            if self.distance[0] < 0:
+                raise ValueError(f"distance: must be >= 0, got {list(self.distance)}")
+            if self.x != (0.0, 0.0) or self.y != (0.0, 0.0):
+                raise ValueError("distance replaces x and y: leave them at [0, 0]")
+
+
+@_config
+class MocapConfig:
+    """The motion-capture measurement of the placement recorded as the demo's context: the
+    true planar pose plus Gaussian noise of these standard deviations."""
+
+    position: float = 0.001             # [m] on x and on y
+    yaw_deg: float = 0.5
+
+    def __post_init__(self):
+        if self.position < 0 or self.yaw_deg < 0:
+            raise ValueError(f"noise must be >= 0, got position {self.position}, "
+                             f"yaw_deg {self.yaw_deg}")
+
+
+@_config
 class SceneConfig:
     name: str
     physics: PhysicsConfig
@@ -187,6 +225,20 @@ class SceneConfig:
     turn_share: float = 1.0             # the transit turns the hand in this share of it
     joint_bump: float = 0.15            # random offset of a joint-space transit [rad]
     check_noisy: bool = False           # execute() judges the grasp on the noisy reading
+    placement: Optional[PlacementConfig] = None        # objects moved in every demo (None: fixed)
+    test_placement: Optional[PlacementConfig] = None   # the test split's (None: ``placement``)
+    mocap: MocapConfig = MocapConfig()                 # noise of the measured placement
+
+    def split_placement(self, split: str) -> Optional[PlacementConfig]:
+        """The placement of the demos of ``split`` ("train" or "test"); None: nominal poses."""
+        if split == "test" and self.test_placement is not None:
+            return self.test_placement
+        return self.placement
+
+    @property
+    def moved(self) -> bool:
+        """Whether any split moves the objects (its demos then carry placement context)."""
+        return self.placement is not None or self.test_placement is not None
 
     def __post_init__(self):
         objects = {o.name: o for o in self.objects}
@@ -288,4 +340,4 @@ def _plain(v):
 
 __all__ = ["SceneConfig", "PhysicsConfig", "HandConfig", "TableConfig", "PedestalConfig",
            "PartConfig", "ObjectConfig", "InitialPoseConfig", "TimingConfig", "SuccessConfig",
-           "CloseConfig", "InteractionConfig"]
+           "CloseConfig", "InteractionConfig", "PlacementConfig", "MocapConfig"]

@@ -32,6 +32,8 @@ IK_TOL_ROT = 0.05       # rad
 # ... and by more than this, unreachable: the execution stops there and fails
 IK_GIVE_UP_POS = 0.03   # m
 IK_GIVE_UP_ROT = 0.3    # rad
+# a robot started where it stands (``start``) blends into the motion over this many steps
+START_BLEND = 30        # 0.5 s at 60 recorded steps per second
 _TOL = np.array([IK_TOL_POS, IK_TOL_ROT])
 _GIVE_UP = np.array([IK_GIVE_UP_POS, IK_GIVE_UP_ROT])
 
@@ -152,7 +154,8 @@ def check_grasp(world: World, tactile_mN: np.ndarray, expected: list[int] | None
 
 def execute(scene: SceneConfig | dict, arm, hand, arm_kind: str = "pose", sensor_noise="default", seed: int = 0,
             controller: str = "position", strict: bool = False, world: World | None = None,
-            target: str | None = None) -> ExecutionResult:
+            target: str | None = None, placement=None, start=None,
+            start_blend: int = START_BLEND) -> ExecutionResult:
     """Execute arm trajectory ``arm`` (T, 7) and hand trajectory ``hand`` (T, 5) in ``scene``
     (a SceneConfig or its dict; ``world``: an already built world of it to reuse).
 
@@ -169,12 +172,31 @@ def execute(scene: SceneConfig | dict, arm, hand, arm_kind: str = "pose", sensor
     raises ``ValueError``. ``controller``: "position" or
     "inverse_dynamics". ``target``: the object the motion should grasp; a grasp that holds
     another object instead is a failure.
+
+    ``placement`` ({object: (x, y, yaw [rad])}, e.g. a test demo's true placement,
+    :func:`sim.placement.demo_placement`) puts those objects there first (not with ``world``).
+    ``start`` (arm joints (7,), hand actuator commands (5,)): the robot starts there, where it
+    stands, instead of at the trajectory's first state: pose trajectories are then first tracked
+    forward from it (on its IK branch), and the difference between the start and the
+    trajectory's first state fades out over the first ``start_blend`` steps (minimum jerk, in
+    joint space and on the hand commands), so the robot moves from where it is into the motion.
     """
     arm = np.asarray(arm.detach().cpu() if hasattr(arm, "detach") else arm, dtype=float)
     hand = np.asarray(hand.detach().cpu() if hasattr(hand, "detach") else hand, dtype=float)
     if arm.ndim != 2 or arm.shape[1] != 7 or hand.shape != (len(arm), 5):
         raise ValueError(f"execute wants arm (T, 7) and hand (T, 5), got {arm.shape}, {hand.shape}")
+    if start is not None:
+        start = (np.asarray(start[0], dtype=float).reshape(-1),
+                 np.asarray(start[1], dtype=float).reshape(-1))
+        if start[0].shape != (7,) or start[1].shape != (5,):
+            raise ValueError(f"start wants arm joints (7,) and hand (5,), got "
+                             f"{start[0].shape}, {start[1].shape}")
     own = world is None
+    if placement is not None:
+        if not own:
+            raise ValueError("execute: placement needs a world built here (world=None)")
+        from .placement import placed_scene
+        scene = placed_scene(SceneConfig.coerce(scene), placement)
     if own:
         world = World.build(scene)
     try:
@@ -185,7 +207,7 @@ def execute(scene: SceneConfig | dict, arm, hand, arm_kind: str = "pose", sensor
         if arm_kind == "pose":
             poses = arm.copy()
             poses[:, 3:] /= np.linalg.norm(poses[:, 3:], axis=1, keepdims=True)
-            q_arm, ik_err = _track(poses, seed)
+            q_arm, ik_err = _track(poses, seed, start=None if start is None else start[0])
             extra["ik_error"] = ik_err
             missed = (ik_err > _TOL).any(axis=1)
             if strict and missed.any():
@@ -216,6 +238,12 @@ def execute(scene: SceneConfig | dict, arm, hand, arm_kind: str = "pose", sensor
             q_arm = arm
         else:
             raise ValueError(f"arm_kind must be 'pose' or 'joints', not {arm_kind!r}")
+        if start is not None:       # from where the robot stands into the motion
+            fade = 1.0 - min_jerk_profile(len(q_arm), start_blend)[:, None]
+            q_arm = np.clip(q_arm + fade * (start[0] - q_arm[0]), world.robot.arm_lower,
+                            world.robot.arm_upper)
+            hand = hand + fade * (start[1] - hand[0])
+            q_arm[0], hand[0] = start
         world.reset(q_arm[0], hand[0])
         sensors = TactileSensors(world.robot, sensor_noise, np.random.default_rng(seed))
         rec = rollout(world, q_arm, hand, sensors, controller)
@@ -236,6 +264,12 @@ def execute(scene: SceneConfig | dict, arm, hand, arm_kind: str = "pose", sensor
     finally:
         if own:
             world.close()
+
+
+def min_jerk_profile(T: int, n: int) -> np.ndarray:
+    """(T,) 0 at step 0 rising by minimum jerk to 1 at step ``n`` (and after)."""
+    s = np.clip(np.arange(T) / max(int(n), 1), 0.0, 1.0)
+    return 10 * s ** 3 - 15 * s ** 4 + 6 * s ** 5
 
 
 def _miss_text(err: np.ndarray) -> str:
@@ -284,7 +318,7 @@ def _runs(steps: np.ndarray) -> list[tuple[int, int]]:
     return runs
 
 
-def _track(poses: np.ndarray, seed: int, tries: int = 6, retries: int = 0
+def _track(poses: np.ndarray, seed: int, tries: int = 6, retries: int = 0, start=None
            ) -> tuple[np.ndarray, np.ndarray]:
     """Waypoint IK of ``poses`` (T, 7), warm-started waypoint by waypoint, best effort.
 
@@ -320,6 +354,11 @@ def _track(poses: np.ndarray, seed: int, tries: int = 6, retries: int = 0
             best = (key, q.numpy().copy(), err.copy())
         return key[2] == 0
 
+    if start is not None:
+        # from where the robot stands, forward on its own branch: kept if it reaches everything
+        q_s, e_s = inverse_kinematics(torch.as_tensor(poses), torch.as_tensor(start), **kw)
+        if consider(q_s, e_s):
+            return best[1], best[2]
     # the branch nearest the rest posture, as the demonstrator picks its grasp posture
     home = torch.as_tensor(ARM_HOME)
     grasp = dict(restarts=24, seed=seed, restart_scale=0.6, prefer=home, on_miss="nearest",

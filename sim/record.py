@@ -7,9 +7,18 @@ Each demonstration runs in one of ``workers`` processes (each its own PyBullet D
 A failed grasp (object knocked over or displaced, a fingertip of the pattern without contact,
 an unexpected finger in contact, no reachable start) is reported and replaced by a new attempt
 with a new seed; the failures are counted in the returned ``info``.
+
+With ``scene.placement`` (every split) or ``scene.test_placement`` (the test split), every
+attempt first draws where the objects stand (:mod:`sim.placement`, from its own random stream,
+so the demonstrator's draws are those of the fixed scene) and records in the demo, per object,
+the true planar pose (``placement_<object>``) and the pose as motion capture measured it
+(``context_<object>``): (T, 3) arrays, x [m], y [m], yaw [rad], the same row at every step.
+``info["context"]`` names them. A fixed scene records exactly what it recorded before.
 """
 from __future__ import annotations
 
+import dataclasses
+import math
 import multiprocessing as mp
 import re
 import time
@@ -56,22 +65,45 @@ def _init_worker(scene: SceneConfig) -> None:
 
 def _run_job(args) -> dict:
     index, label, seed, split, noise = args
-    from .demonstrator import demonstrate
+    from . import placement
+    from .demonstrator import _nominal_pre_grasp_joints, demonstrate
     from .scenes import World
     failures = []
     for attempt in range(MAX_ATTEMPTS):
         s = demo_seed(seed, split, index, attempt)
+        scene, poses = _SCENE, None
+        if _SCENE.moved:
+            # the placement (own random streams, so the demonstrator's draws stay as they are):
+            # the split's offsets, or the nominal poses in a split without placement
+            cfg = _SCENE.split_placement(split)
+            poses = (placement.draw(_SCENE, cfg, np.random.default_rng([s, 3])) if cfg
+                     else placement.nominal(_SCENE))
+            scene = placement.placed_scene(_SCENE, poses)
+            if label not in _NOMINAL:   # the warm start: from the nominal scene, not this one
+                nominal = World.build(_SCENE)
+                nominal.extra["nominal_pre_grasp"] = _NOMINAL
+                try:
+                    _nominal_pre_grasp_joints(nominal, label)
+                finally:
+                    nominal.close()
         # A fresh world for every attempt (0.1 s): restoreState leaves solver state behind, and
         # grasps are chaotic enough that a client's history would change the demo. The nominal
         # pre-grasp IK (a function of the scene alone) is shared between the worlds of a worker.
-        world = World.build(_SCENE)
+        world = World.build(scene)
         world.extra["nominal_pre_grasp"] = _NOMINAL
         try:
             demo, failure, _ = demonstrate(world, label, s, noise)
         finally:
             world.close()
         if demo is not None:
-            return {"index": index, "label": label, "seed": s, "arrays": demo.arrays,
+            arrays = demo.arrays
+            if poses is not None:       # the true and the measured placement, (T, 3) rows
+                measured = placement.measure(_SCENE, poses, np.random.default_rng([s, 4]))
+                T = len(arrays["tactile"])
+                for name in poses:
+                    arrays[placement.truth_array(name)] = np.tile(poses[name], (T, 1))
+                    arrays[placement.context_array(name)] = np.tile(measured[name], (T, 1))
+            return {"index": index, "label": label, "seed": s, "arrays": arrays,
                     "failures": failures}
         failures.append(failure)
     raise RuntimeError(f"demo {index} (interaction {label}) failed {MAX_ATTEMPTS} times: "
@@ -128,5 +160,17 @@ def generate(scene: SceneConfig | dict, split: str, *, seed: int, demos_per_inte
             "seconds": round(time.perf_counter() - t0, 2), "workers": workers,
             "hand": "actuator commands (glove mapping); hand_measured: measured actuator angles",
             "scene_config": scene.to_dict()}
+    if scene.moved:
+        from .placement import context_array, truth_array
+        info["context"] = {
+            "groups": {o.name: context_array(o.name) for o in scene.objects},
+            "truth": {o.name: truth_array(o.name) for o in scene.objects},
+            "layout": "(T, 3) per object, the same row at every step: planar pose of the "
+                      "object's bottom centre, x [m], y [m], yaw [rad], world frame",
+            "measured": "motion capture: truth + N(0, sd^2)",
+            "noise_sd": {"x_m": scene.mocap.position, "y_m": scene.mocap.position,
+                         "yaw_rad": math.radians(scene.mocap.yaw_deg)},
+            "placement": (dataclasses.asdict(scene.split_placement(split))
+                          if scene.split_placement(split) else None)}
     demos = [Demonstration(r["arrays"], label=r["label"], seed=r["seed"]) for r in results]
     return demos, info

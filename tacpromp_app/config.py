@@ -123,6 +123,8 @@ def validate(cfg: DictConfig, schema: type = TrainConfig) -> DictConfig:
     typed.eval.execute = execution(typed, scene)
     n = typed.model.n_components
     build_model(typed, 1 if n == "auto" else n)     # the model checks its own arguments
+    if typed.model.get("context"):
+        build_model(typed, 1 if n == "auto" else n, context=True)
     for key, callback in typed.callbacks.items():   # so do the callbacks
         try:
             hydra.utils.instantiate(callback)
@@ -176,22 +178,49 @@ def scene_config(cfg: DictConfig) -> SceneConfig:
         raise ConfigError(str(e)) from None
 
 
-def model_kwargs(cfg: DictConfig) -> dict:
+# the keys of the context model (the tacpromp_context rows); the paper's models get none of them
+CONTEXT_KEYS = ("context", "context_noise", "arm_frame", "frame_context")
+
+
+def context_noise(cfg: DictConfig) -> dict:
+    """Per context group the measurement variance of the motion capture (``scene.mocap``):
+    (3,) [m^2, m^2, rad^2] of (x, y, yaw), unless ``model.context_noise`` gives it."""
+    import math
+    given = cfg.model.get("context_noise")
+    if given is not None:
+        return OmegaConf.to_container(given, resolve=True)
+    mocap = scene_config(cfg).mocap
+    var = [mocap.position ** 2, mocap.position ** 2, math.radians(mocap.yaw_deg) ** 2]
+    return {g: var for g in cfg.model.context}
+
+
+def model_kwargs(cfg: DictConfig, context: bool = False) -> dict:
     """The model's keyword arguments: ``cfg.model`` but ``_target_`` and ``n_components``;
-    joint-angle arm data carries no quaternion (``orientation=None``)."""
+    joint-angle arm data carries no quaternion (``orientation=None``). ``context``: those of the
+    context model (``model.context`` groups, their noise, ``model.arm_frame``); else the keys
+    of :data:`CONTEXT_KEYS` are left out."""
     kw = OmegaConf.to_container(cfg.model, resolve=True)
     kw.pop("_target_")
     kw.pop("n_components")
+    for key in CONTEXT_KEYS:
+        kw.pop(key, None)
+    if context:
+        kw["context"] = dict(cfg.model.context)
+        kw["context_noise"] = context_noise(cfg)
+        for key in ("arm_frame", "frame_context"):
+            if cfg.model.get(key) is not None:
+                kw[key] = cfg.model[key]
     if cfg.data.arm == "joints":
         kw["orientation"] = None
     return kw
 
 
-def build_model(cfg: DictConfig, n_components) -> TacProMPMixture:
-    """``cfg.model`` instantiated with ``n_components``; a value the model rejects raises
-    :class:`ConfigError` naming its key under ``model.``."""
+def build_model(cfg: DictConfig, n_components, context: bool = False) -> TacProMPMixture:
+    """``cfg.model`` instantiated with ``n_components`` (``context``: the context model); a
+    value the model rejects raises :class:`ConfigError` naming its key under ``model.``."""
     try:
-        return hydra.utils.instantiate({"_target_": cfg.model._target_, **model_kwargs(cfg)},
+        return hydra.utils.instantiate({"_target_": cfg.model._target_,
+                                        **model_kwargs(cfg, context)},
                                        n_components=n_components, _convert_="all")
     except InstantiationException as e:
         unknown = re.search(r"unexpected keyword argument '(\w+)'", str(e))

@@ -24,7 +24,13 @@ SPLITS = ("train", "test")
 
 def dataset_key(cfg: DictConfig, split: str) -> str:
     from sim import WORLD_VERSION
-    blob = {"scene": OmegaConf.to_container(cfg.scene, resolve=True), "seed": int(cfg.seed),
+    scene = OmegaConf.to_container(cfg.scene, resolve=True)
+    if scene.get("placement") is None and scene.get("test_placement") is None:
+        for key in ("placement", "test_placement", "mocap"):   # a fixed scene: what it recorded
+            scene.pop(key, None)                               # before these keys, same key
+    elif split == "train" and scene.get("placement") is not None:
+        scene.pop("test_placement", None)       # the train demos do not depend on it
+    blob = {"scene": scene, "seed": int(cfg.seed),
             "demos_per_interaction": int(cfg.data.demos_per_interaction),
             "sensor_noise": str(cfg.data.sensor_noise), "split": split, "format": 1,
             "world": WORLD_VERSION}

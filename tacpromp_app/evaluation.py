@@ -30,10 +30,12 @@ ROBOT_MEASURES = {"hand": ("hand_rad", 1), "arm_position": ("arm_position_cm", 1
                   "arm_joints": ("arm_joints_rad", 1)}
 
 
-def component_interactions(model: TacProMPMixture, demos, labels: torch.Tensor) -> dict:
+def component_interactions(model: TacProMPMixture, demos, labels: torch.Tensor,
+                           context=None) -> dict:
     """Which interaction each component stands for: the majority label of the training demos it
     is most responsible for (labels are used for this evaluation only, never for fitting)."""
-    resp = model.responsibilities(demos).argmax(-1)
+    resp = (model.responsibilities(demos) if context is None
+            else model.responsibilities(demos, context=context)).argmax(-1)
     return {int(c): int(torch.mode(labels[resp == c]).values) for c in resp.unique()}
 
 
@@ -94,13 +96,57 @@ def score_execution(arm_kind: str, want: torch.Tensor, s_star: torch.Tensor, res
     return out
 
 
-def condition_final(model: TacProMPMixture, s_star: torch.Tensor):
-    """The posterior given the final tactile state ``s_star`` (eq. 10 picks the component).
-    A target far outside the training data is flagged on the posterior (``extrapolating``,
-    ``mahalanobis``) and reported by the caller, not as a Python warning."""
+def condition_final(model: TacProMPMixture, s_star: torch.Tensor, start=None, context=None):
+    """The posterior given the final tactile state ``s_star`` (eq. 10 picks the component),
+    and, where given, the robot's start state ``start`` = (arm (7,), hand (5,)) at step 0 and the
+    measured ``context`` ({group: (size,)}). A target far outside the training data is flagged
+    on the posterior (``extrapolating``, ``mahalanobis``) and reported by the caller, not as a
+    Python warning."""
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", ExtrapolationWarning)
-        return model.condition({"tactile": s_star}, at=-1)
+        if start is None and context is None:
+            return model.condition({"tactile": s_star}, at=-1)
+        obs, at = {"tactile": s_star}, {"tactile": -1}
+        if start is not None:
+            obs.update(arm=start[0].to(s_star), hand=start[1].to(s_star))
+            at.update(arm=0, hand=0)
+        kw = {"context": context} if context is not None else {}
+        return model.condition(obs, at=at, **kw)
+
+
+# The rows of the results table: name -> (model, conditioned on the start state, on the context).
+# promp and tacpromp are the paper's protocol (the final touch only).
+ROWS = {"tacpromp": ("tacpromp", False, False), "promp": ("promp", False, False),
+        "tacpromp_start": ("tacpromp", True, False),
+        "tacpromp_context": ("tacpromp_context", False, True),
+        "tacpromp_context_start": ("tacpromp_context", True, True)}
+
+
+def demo_context(model, demo, scene=None) -> dict | None:
+    """{group: (size,) tensor} of the measured context a demo recorded for ``model``'s context
+    groups (arrays ``context_<group>``, :mod:`sim.placement`); None for a model without."""
+    groups = getattr(model, "context_sizes", None)
+    if not groups:
+        return None
+    from sim.placement import context_array
+    out = {}
+    for g in groups:
+        name = context_array(g)
+        if name not in demo.arrays:
+            raise ValueError(f"the demo records no context array {name!r} for context group "
+                             f"{g!r} (arrays: {sorted(demo.arrays)}): record the dataset with "
+                             f"scene.placement set")
+        out[g] = torch.as_tensor(np.asarray(demo.arrays[name])[0], dtype=model.mean.dtype)
+    return out
+
+
+def dataset_context(model, ds) -> dict | None:
+    """{group: (N, size)} of the measured context of every demo of ``ds`` (see
+    :func:`demo_context`)."""
+    per = [demo_context(model, d) for d in ds.demos]
+    if per[0] is None:
+        return None
+    return {g: torch.stack([c[g] for c in per]) for g in per[0]}
 
 
 def robot_truth(model: TacProMPMixture, ds, arm_kind: str) -> torch.Tensor:
@@ -120,29 +166,50 @@ def summarise(values: list[float]) -> list[float] | None:
 
 
 def evaluate(cfg: DictConfig, models: dict, train_demos, train_labels, test_ds, test_demos,
-             console: Console) -> dict:
+             console: Console, train_ds=None) -> dict:
     """The paper's protocol: condition on the final tactile state only, pick the most probable
     component, execute the posterior mean in simulation, compare with the test demonstration.
-    Interaction recognition counts the test demos that carry a label (>= 0)."""
+    Interaction recognition counts the test demos that carry a label (>= 0).
+
+    Beside the paper's rows (``promp``, ``tacpromp``), over the same test demos, the same noise
+    and the same executor: ``tacpromp_start`` (also conditioned on the robot's start state,
+    the test demo's arm pose and hand at step 0) and, with a context model
+    (``models["tacpromp_context"]``), ``tacpromp_context`` (touch + the measured object
+    placement) and ``tacpromp_context_start`` (touch + placement + start state). Executions
+    happen where the test demo's objects stood (its recorded true placement); a row
+    conditioned on the start state, and every row of a scene whose objects move, starts the
+    robot at the test demo's start state (``sim.executor.execute(start=...)``)."""
     layout = models["tacpromp"].layout
     tac, hand, arm = (layout.slices[g] for g in ("tactile", "hand", "arm"))
     scene = scene_config(cfg) if cfg.eval.execute else None
     if scene is not None:
         from sim.executor import execute  # PyBullet is loaded only when something is executed
-    mapping = component_interactions(models["tacpromp"], train_demos, train_labels)
+        from sim.placement import demo_placement
+    rows_run = [r for r, (m, _, _) in ROWS.items() if m in models]
+    contexts = {m: dataset_context(models[m], train_ds) if train_ds is not None else None
+                for m in models}
+    maps = {m: component_interactions(models[m], train_demos, train_labels, contexts.get(m))
+            for m in models if m != "promp"}
+    mapping = maps["tacpromp"]
     truth = models["tacpromp"].preprocess(test_demos)[0]          # (n, T, D) raw, resampled
     # An executed motion is compared with the robot states the test demo reached.
     measured = robot_truth(models["tacpromp"], test_ds, cfg.data.arm) if scene else truth
     table, per_demo = {}, []
-    bar = console.bar(total=len(models) * len(test_demos), unit="run",
+    bar = console.bar(total=len(rows_run) * len(test_demos), unit="run",
                       desc="executing in simulation" if scene else "scoring predictions")
-    for name, model in models.items():
+    for name in rows_run:
+        model_name, use_start, use_context = ROWS[name]
+        model = models[model_name]
         rows, failures, recognised = [], [], []
         for i, demo in enumerate(test_demos):
             s_star = demo[-1, tac].to(model.mean)
-            post = condition_final(model, s_star)
-            label = int(test_ds.demos[i].label)
-            interaction = mapping.get(int(post.component), -1) if name == "tacpromp" else None
+            record = test_ds.demos[i]
+            start = (truth[i, 0, arm], truth[i, 0, hand]) if use_start else None
+            context = demo_context(model, record) if use_context else None
+            post = condition_final(model, s_star, start, context)
+            label = int(record.label)
+            interaction = (maps[model_name].get(int(post.component), -1)
+                           if model_name != "promp" else None)
             if interaction is not None and label >= 0:
                 recognised.append(interaction == label)
             row = {"demo": i, "label": label, "model": name,
@@ -158,11 +225,15 @@ def evaluate(cfg: DictConfig, models: dict, train_demos, train_labels, test_ds, 
                 # the object the test demo grasped: holding another one is a failure
                 target = (scene.interactions[label].object
                           if 0 <= label < len(scene.interactions) else None)
+                placement = demo_placement(record.arrays, scene)
+                at_start = None
+                if use_start or scene.moved:       # where the robot stood in the test demo
+                    at_start = (record.arrays["arm_joints"][0], record.arrays["hand"][0])
                 res = execute(scene, post.mean[:, arm].detach().cpu().numpy(),
                               post.mean[:, hand].detach().cpu().numpy(), arm_kind=cfg.data.arm,
                               sensor_noise=cfg.data.sensor_noise,
-                              seed=int(test_ds.demos[i].seed), controller=cfg.eval.controller,
-                              target=target)
+                              seed=int(record.seed), controller=cfg.eval.controller,
+                              target=target, placement=placement, start=at_start)
                 row.update(score_execution(cfg.data.arm, measured[i], s_star, res, layout))
                 (failures if row["failure"] else rows).append(row)
             per_demo.append(row)

@@ -29,6 +29,22 @@ MEASURE_NOTES = (
     "squares the norm of the tactile difference: 'as printed, squared' is that [N^2]; 'norm' "
     "is the norm itself [N], the unit of the paper's Tables I-II.")
 MODELS = (("promp", "ProMPs"), ("tacpromp", "TacProMPs"))
+# every row a run may report, in table order (tacpromp_app/evaluation.py: ROWS)
+ROW_LABELS = (("promp", "ProMPs"), ("tacpromp", "TacProMPs"),
+              ("tacpromp_start", "TacProMPs+start"), ("tacpromp_context", "TacProMPs+object"),
+              ("tacpromp_context_start", "TacProMPs+obj+start"))
+ROW_NOTES = {
+    "tacpromp_start": "TacProMPs+start: also conditioned on the robot's start state (the test "
+                      "demo's arm pose and hand at step 0), executed from that state",
+    "tacpromp_context": "TacProMPs+object: the context model, conditioned on the final touch "
+                        "and the measured placement of the objects",
+    "tacpromp_context_start": "TacProMPs+obj+start: the context model, conditioned on the "
+                              "final touch, the measured placement and the start state"}
+
+
+def rows_of(table: dict) -> list[tuple[str, str]]:
+    """(key, label) of the rows a results table holds, in table order."""
+    return [(k, label) for k, label in ROW_LABELS if k in table]
 
 
 def measure_name(m: str) -> tuple[str, str]:
@@ -38,9 +54,10 @@ def measure_name(m: str) -> tuple[str, str]:
     return (what + ", whole trajectory" if m != base else what), unit
 
 
-def recognition(results: dict) -> str | None:
-    """'k/n': test demos whose interaction TacProMPs recognised, of those with a label."""
-    rows = [r for r in results["per_demo"] if r["model"] == "tacpromp"
+def recognition(results: dict, row: str = "tacpromp") -> str | None:
+    """'k/n': test demos whose interaction the row ``row`` (default TacProMPs) recognised, of
+    those with a label."""
+    rows = [r for r in results["per_demo"] if r["model"] == row
             and r.get("interaction") is not None and r["label"] >= 0]
     if not rows:
         return None
@@ -83,22 +100,30 @@ def results_markdown(results: dict) -> str:
                   "test demos, failures counted apart (and included in the second table). "
                   "Eq. (12) at the conditioned (final) step; 'whole trajectory': over all steps"
                   + (" (the paper's numbers stand beside the first)." if paper else "."), "",
-                  MEASURE_NOTES, "",
-                  "| measure | unit | ProMPs (this run) | TacProMPs (this run) |"
-                  + (" ProMPs (paper) | TacProMPs (paper) |" if paper else ""),
-                  "|---|---|---|---|" + ("---|---|" if paper else "")]
+                  MEASURE_NOTES, ""]
+        rows = rows_of(t)
+        notes = [ROW_NOTES[k] for k, _ in rows if k in ROW_NOTES]
+        if notes:
+            lines += ["; ".join(notes) + ".", ""]
+        lines += ["| measure | unit | " + " | ".join(f"{label} (this run)" for _, label in rows)
+                  + " |" + (" ProMPs (paper) | TacProMPs (paper) |" if paper else ""),
+                  "|---|---|" + "---|" * len(rows) + ("---|---|" if paper else "")]
         for m in _measures(t):
             what, unit = measure_name(m)
-            row = f"| {what} | {unit} | {_fmt(t['promp'].get(m))} | {_fmt(t['tacpromp'].get(m))} |"
+            row = f"| {what} | {unit} | " + " | ".join(_fmt(t[k].get(m)) for k, _ in rows) + " |"
             if paper:
                 row += (f" {_fmt(paper.get('promp', {}).get(m))} | "
                         f"{_fmt(paper.get('tacpromp', {}).get(m))} |")
             lines.append(row)
-        lines.append(f"| failures | | {t['promp']['failures']}/{t['promp']['n_test']} | "
-                     f"{t['tacpromp']['failures']}/{t['tacpromp']['n_test']} |"
+        lines.append("| failures | | " + " | ".join(f"{t[k]['failures']}/{t[k]['n_test']}"
+                                                    for k, _ in rows) + " |"
                      + (" | |" if paper else ""))
-        lines.append(f"| targets outside the training data (extrapolated) | | "
-                     f"{extrapolated(t['promp'])} | {extrapolated(t['tacpromp'])} |"
+        recs = [recognition(results, k) if k != "promp" else "" for k, _ in rows]
+        if any(recs):
+            lines.append("| interaction recognition | | " + " | ".join(r or "" for r in recs)
+                         + " |" + (" | |" if paper else ""))
+        lines.append("| targets outside the training data (extrapolated) | | "
+                     + " | ".join(extrapolated(t[k]) for k, _ in rows) + " |"
                      + (" | |" if paper else ""))
         lines += ["", "A test target is outside the training data where its Mahalanobis distance "
                   "under the chosen component exceeds the chi-square threshold of the model "
@@ -107,15 +132,15 @@ def results_markdown(results: dict) -> str:
         lines += ["", "Every execution, failed ones included (a motion refused before its first "
                   "step is scored as the robot standing at its home posture, hand open, touching "
                   "nothing, for the whole trajectory):", "",
-                  "| measure | unit | ProMPs (this run) | TacProMPs (this run) |",
-                  "|---|---|---|---|"]
+                  "| measure | unit | " + " | ".join(f"{label} (this run)" for _, label in rows)
+                  + " |", "|---|---|" + "---|" * len(rows)]
         for m in _measures(t):
             what, unit = measure_name(m)
-            lines.append(f"| {what} | {unit} | {_fmt(t['promp']['all'].get(m))} | "
-                         f"{_fmt(t['tacpromp']['all'].get(m))} |")
+            lines.append(f"| {what} | {unit} | "
+                         + " | ".join(_fmt(t[k]["all"].get(m)) for k, _ in rows) + " |")
         lines.append("| test demos scored (failed; refused before the first step) | | "
                      + " | ".join(f"{t[k]['n_test']} ({t[k]['failures']}; "
-                                  f"{t[k].get('not_moved', 0)})" for k in ("promp", "tacpromp"))
+                                  f"{t[k].get('not_moved', 0)})" for k, _ in rows)
                      + " |")
     rows = [r for r in results["per_demo"] if r.get("failure")
             or (r.get("interaction") is not None and r["interaction"] != r["label"])]
@@ -152,7 +177,8 @@ def console_table(results: dict) -> list[str]:
             pairs = [f"{n}: {m:.4f}" for n, m in zip(lo["n_components"], lo["rmse_mean"])]
             out += ["  " + "  ".join(pairs[i:i + 8]) for i in range(0, len(pairs), 8)]
         return out
-    head = f"{'measure':<44s}{'unit':<6s}{'ProMPs':<19s}{'TacProMPs':<19s}"
+    rows = rows_of(t)
+    head = f"{'measure':<44s}{'unit':<6s}" + "".join(f"{label:<{_w(k)}s}" for k, label in rows)
     if paper:
         head += f"{'ProMPs (paper)':<19s}{'TacProMPs (paper)'}"
     how = ("motions executed in simulation" if results["scored"] == "executed in simulation"
@@ -163,24 +189,31 @@ def console_table(results: dict) -> list[str]:
         if m.endswith("_traj"):
             continue
         what, unit = measure_name(m)
-        row = f"{what:<44s}{unit:<6s}" + "".join(f"{_fmt(t[k].get(m)):<19s}" for k, _ in MODELS)
+        row = f"{what:<44s}{unit:<6s}" + "".join(f"{_fmt(t[k].get(m)):<{_w(k)}s}"
+                                                 for k, _ in rows)
         if paper:
             row += "".join(f"{_fmt(paper.get(k, {}).get(m)):<19s}" for k, _ in MODELS)
         out.append(row.rstrip())
     every = "arm position Delta_a^p, every execution"
-    if any(t[k]["all"].get("arm_position_cm") for k, _ in MODELS):
+    if any(t[k]["all"].get("arm_position_cm") for k, _ in rows):
         out.append(f"{every:<44s}{'cm':<6s}" + "".join(
-            f"{_fmt(t[k]['all'].get('arm_position_cm')):<19s}" for k, _ in MODELS).rstrip())
-    out.append(f"{'failures':<50s}" + "".join(f"{t[k]['failures']}/{t[k]['n_test']}".ljust(19)
-                                               for k, _ in MODELS).rstrip())
-    rec = recognition(results)
-    if rec:
-        out.append(f"{'interaction recognition':<50s}{'':<19s}{rec}")
-    far = {k: t[k].get("extrapolating", 0) for k, _ in MODELS}
+            f"{_fmt(t[k]['all'].get('arm_position_cm')):<{_w(k)}s}" for k, _ in rows).rstrip())
+    out.append(f"{'failures':<50s}" + "".join(f"{t[k]['failures']}/{t[k]['n_test']}".ljust(_w(k))
+                                               for k, _ in rows).rstrip())
+    recs = [(recognition(results, k) if k != "promp" else None) or "" for k, _ in rows]
+    if any(recs):
+        out.append(f"{'interaction recognition':<50s}"
+                   + "".join(r.ljust(_w(k)) for r, (k, _) in zip(recs, rows)).rstrip())
+    far = {k: t[k].get("extrapolating", 0) for k, _ in rows}
     if any(far.values()):
         out.append("warning: test targets outside the training data (extrapolated): "
-                   + ", ".join(f"{label} {extrapolated(t[k])}" for k, label in MODELS))
+                   + ", ".join(f"{label} {extrapolated(t[k])}" for k, label in rows))
     return out
+
+
+def _w(key: str) -> int:
+    """Console column width of a row: the paper's two as before, the others a little wider."""
+    return 19 if key in ("promp", "tacpromp") else 21
 
 
 def write_results(results: dict, run_dir: Path, writers) -> str:

@@ -29,7 +29,7 @@ from .evaluation import evaluate
 from .report import console_table, log_em_curve, log_hparams, make_figures, write_results
 
 
-MODELS = {"tacpromp": "TacProMPs", "promp": "ProMPs"}
+MODELS = {"tacpromp": "TacProMPs", "promp": "ProMPs", "tacpromp_context": "TacProMPs + context"}
 
 
 def choose_components(scores: dict[int, tuple[float, float]], tolerance: float) -> int:
@@ -101,6 +101,15 @@ def fit(cfg: DictConfig, model: TacProMPMixture, demos, run_dir: Path, name: str
     module = EMModule(model)
     trainer.fit(module, datamodule=DemoDataModule(demos, cfg.data.batch_size), ckpt_path=start)
     return module.model, trainer.logger
+
+
+def fit_context(cfg: DictConfig, model: TacProMPMixture, demos, train_ds) -> TacProMPMixture:
+    """The context model fitted on ``demos`` with each demo's measured context (the arrays
+    ``context_<group>`` of ``train_ds``), by the model's own EM (not through Lightning, whose
+    data module carries trajectories only)."""
+    from .evaluation import dataset_context
+    context = dataset_context(model, train_ds)
+    return model.fit(demos, context=context)
 
 
 def check_resume(cfg: DictConfig, run_dir: Path) -> None:
@@ -232,6 +241,24 @@ def experiment(cfg: DictConfig, run_dir: Path, con: Console) -> dict:
                        f"{k} EM iteration{'s' * (k != 1)}")
             con.detail(f"{name}: {models[name].n_iter_} EM iterations, log-likelihood "
                        f"{models[name].log_likelihood_:.1f}; checkpoint {ckpt}")
+        if cfg.model.get("context"):    # the context model: same demos, noise, components
+            name = "tacpromp_context"
+            ckpt = run_dir / f"{name}.ckpt"
+            if cfg.resume and ckpt.is_file():
+                models[name] = read_checkpoint(ckpt)[0]
+                say.append(f"{MODELS[name]} reused from {ckpt.name}")
+            else:
+                models[name] = fit_context(cfg, build_model(cfg, n_components, context=True),
+                                           demos, train_ds)
+                save_model(models[name], ckpt, {"experiment": cfg.experiment,
+                                                "arm": cfg.data.arm,
+                                                "layout": dict(cfg.model.layout),
+                                                "n_demos": len(demos),
+                                                "dataset": str(train_path),
+                                                "config": checkpoint_config(cfg)})
+                say.append(f"{MODELS[name]} ({', '.join(cfg.model.context)}; arm frame "
+                           f"{cfg.model.get('arm_frame') or 'world'}), "
+                           f"{models[name].n_iter_} EM iterations")
     timings["fit_s"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()   # evaluation on new test demonstrations, executed in simulation
@@ -241,7 +268,8 @@ def experiment(cfg: DictConfig, run_dir: Path, con: Console) -> dict:
                   "scored": "LOOCV only (no test demonstrations: data.test_path not given)"}
             say.append("no test demos (data.test_path not given): LOOCV only")
         else:
-            ev = evaluate(cfg, models, demos, train_ds.labels, test_ds, test_demos, con)
+            ev = evaluate(cfg, models, demos, train_ds.labels, test_ds, test_demos, con,
+                          train_ds=train_ds)
             say.append(f"{len(test_demos)} test demos from {test_path}, {ev['scored']}")
     timings["evaluate_s"] = time.perf_counter() - t0
 

@@ -17,3 +17,10 @@ n_init: 5
 max_iter: 200
 tol: 1.0e-7
 seed: ${seed}
+# The context model (rows tacpromp_context*): the same mixture, its weights extended by the
+# measured placement of the objects (dataset arrays context_<group>, sim/placement.py). null:
+# no context model (the paper's experiments).
+context: null               # {group: size}, e.g. {toy: 3}: the planar pose (x, y, yaw) per object
+context_noise: null         # {group: variances}; null: from scene.mocap
+arm_frame: world            # world | object: the grasp part of the arm motion relative to the object
+frame_context: null         # the context group that holds the frame's (x, y, yaw)

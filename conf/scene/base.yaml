@@ -46,3 +46,14 @@ success:                        # a grasp failed if the object moved or the fing
   max_displacement: 0.03
   max_tilt_deg: 20
   min_finger_force: 0.15        # [N] for every finger of the interaction's pattern
+
+# Objects moved from their nominal poses (sim/placement.py): offsets x, y [m], yaw_deg [deg]
+# drawn uniformly per demonstration in [lo, hi] (or `distance: [lo, hi]` [m] in a random
+# direction instead of x and y), collision-free between objects. null: the paper's fixed scene.
+# test_placement: the test split's (null: the same as placement). The placement as motion
+# capture measures it (mocap noise, standard deviations) is recorded in every demo as context.
+placement: null
+test_placement: null
+mocap:
+  position: 0.001               # [m] on x and y
+  yaw_deg: 0.5

@@ -1,0 +1,16 @@
+# @package _global_
+# Paper III-B with the objects moved: in every demonstration (train and test) each of the four
+# objects (with its stand) is placed up to 5 cm off its nominal place in x and y and turned up
+# to 20 deg, drawn per demonstration, no two objects or stands within 1 cm (sim/placement.py).
+# The context is the measured placement of all four objects (12 values: which object a grasp
+# is for is the touch's to tell, not the context's).
+defaults:
+  - override /scene: multi_object
+  - _self_
+
+experiment: multi_object_moved
+paper: null
+scene:
+  placement: {x: [-0.05, 0.05], y: [-0.05, 0.05], yaw_deg: [-20, 20]}
+model:
+  context: {bottle: 3, carton: 3, mug: 3, bar: 3}

@@ -84,6 +84,8 @@ class TrainConfig:
 class TargetConfig:
     dataset: Optional[str] = None
     index: int = 0
+    object_pose: Optional[Any] = None   # [x, y, yaw] or {object: [x, y, yaw]}; None: the demo's
+    start: str = "none"                 # demo: from the demo's start state; none: not
 
 
 @dataclass

@@ -122,10 +122,15 @@ ROWS = {"tacpromp": ("tacpromp", False, False), "promp": ("promp", False, False)
         "tacpromp_context_start": ("tacpromp_context", True, True)}
 
 
-def demo_context(model, demo, scene=None) -> dict | None:
+def context_groups(model) -> dict[str, int]:
+    """{group: size} of a model's context ({} for a model without)."""
+    return dict(getattr(model, "context_sizes", None) or {})
+
+
+def demo_context(model, demo) -> dict | None:
     """{group: (size,) tensor} of the measured context a demo recorded for ``model``'s context
     groups (arrays ``context_<group>``, :mod:`sim.placement`); None for a model without."""
-    groups = getattr(model, "context_sizes", None)
+    groups = context_groups(model)
     if not groups:
         return None
     from sim.placement import context_array

@@ -6,6 +6,12 @@ Writes the posterior mean and variance of every channel to ``output`` (.npz) in 
 directory, by default ``infer-<checkpoint name>-<index>/`` next to the checkpoint; with
 ``execute`` runs the posterior mean in the simulation and reports ATRE (eq. 11) and the robot
 RMSE (eq. 12); ``render`` adds pictures of the execution.
+
+A context model (``tacpromp_context.ckpt`` of a moved-object experiment) is conditioned on the
+object's pose too: ``target.object_pose=[x,y,yaw]`` (metres, radians, world frame; a model with
+several context groups takes ``{group: [x,y,yaw]}``), by default the target demo's measured
+placement; the execution puts the object there. ``target.start=demo`` conditions on the
+demo's start state (arm pose and hand at step 0) and executes from it.
 """
 from __future__ import annotations
 
@@ -21,7 +27,8 @@ from tacpromp_torch.checkpoint import atomic_write
 from .config import ConfigError, InferConfig, recorded_in, scene_config, validate
 from .console import Console
 from .datasets import check_user_datasets, dataset_path, read_demos
-from .evaluation import condition_final, robot_truth, score_execution
+from .evaluation import (condition_final, context_groups, demo_context, robot_truth,
+                         score_execution)
 from .report import MEASURE_NAMES
 from .train import read_checkpoint
 
@@ -54,6 +61,9 @@ def infer(cfg: DictConfig) -> dict:
     i = cfg.target.index
     if not 0 <= i < len(demos):
         raise ConfigError(f"target.index={i} is out of range: {source} has {len(demos)} demos")
+    if cfg.target.start not in ("demo", "none"):
+        raise ConfigError(f"target.start must be 'demo' or 'none', got {cfg.target.start!r}")
+    object_poses(cfg, model, ds.demos[i])      # checked before anything is written
     if cfg.execute or cfg.render:
         scene = scene_config(cfg)
         simulated = not (cfg.target.dataset or cfg.data.path or cfg.data.test_path)
@@ -68,12 +78,61 @@ def infer(cfg: DictConfig) -> dict:
         return _infer(cfg, model, arm_kind, source, ds, demos, run_dir, con)
 
 
+def object_poses(cfg, model, demo) -> dict | None:
+    """{context group: (3,) pose} to condition a context model on: ``target.object_pose``
+    ([x, y, yaw] for a model with one context group, or {group: [x, y, yaw]}; groups not given:
+    the target demo's measured ones), None for a model without context. Raises
+    :class:`ConfigError` naming what does not fit."""
+    from omegaconf import OmegaConf
+    groups = context_groups(model)
+    given = cfg.target.object_pose
+    if given is not None and not isinstance(given, (list, tuple, dict)):
+        given = OmegaConf.to_container(given, resolve=True)
+    if not groups:
+        if given is not None:
+            raise ConfigError(f"target.object_pose={given}: the checkpoint's model has no "
+                              f"context (fit one with model.context, e.g. +exp=hardness_moved, "
+                              f"and use its tacpromp_context.ckpt)")
+        return None
+    if isinstance(given, (list, tuple)):
+        if len(groups) != 1:
+            raise ConfigError(f"target.object_pose: the model has {len(groups)} context groups "
+                              f"({', '.join(groups)}): give {{group: [x, y, yaw]}}")
+        given = {next(iter(groups)): given}
+    given = dict(given or {})
+    unknown = set(given) - set(groups)
+    if unknown:
+        raise ConfigError(f"target.object_pose: unknown context groups {sorted(unknown)}; the "
+                          f"model's: {', '.join(groups)}")
+    out = {}
+    for g, size in groups.items():
+        if g in given:
+            v = np.asarray(given[g], dtype=float).reshape(-1)
+            if v.shape != (size,) or not np.isfinite(v).all():
+                raise ConfigError(f"target.object_pose.{g}: expected {size} finite numbers "
+                                  f"[x m, y m, yaw rad], got {given[g]}")
+            out[g] = torch.as_tensor(v, dtype=model.mean.dtype)
+    missing = [g for g in groups if g not in out]
+    if missing:
+        try:
+            recorded = demo_context(model, demo)
+        except ValueError as e:
+            raise ConfigError(f"target.object_pose: not given for {missing}, and {e}") from None
+        out.update({g: recorded[g] for g in missing})
+    return out
+
+
 def _infer(cfg, model, arm_kind: str, source: Path, ds, demos, run_dir: Path,
            con: Console) -> dict:
     i = cfg.target.index
     tac, hand, arm = (model.layout.slices[g] for g in ("tactile", "hand", "arm"))
     s_star = demos[i][-1, tac].to(model.mean)
-    post = condition_final(model, s_star)
+    context = object_poses(cfg, model, ds.demos[i])
+    start = None
+    if cfg.target.start == "demo":
+        first = model.preprocess([demos[i]])[0][0, 0]
+        start = (first[arm], first[hand])
+    post = condition_final(model, s_star, start, context)
     out = {"mean": post.mean.detach().cpu().numpy(), "variance": post.variance.cpu().numpy(),
            "component": int(post.component), "mahalanobis": float(post.mahalanobis),
            "extrapolating": bool(post.extrapolating),
@@ -81,6 +140,12 @@ def _infer(cfg, model, arm_kind: str, source: Path, ds, demos, run_dir: Path,
            "desired_tactile_mN": s_star.cpu().numpy()}
     con.line(f"checkpoint {cfg.checkpoint}; desired tactile response: the final state of demo "
              f"{i} of {len(demos)} in {source}")
+    if context is not None:
+        out["object_pose"] = np.concatenate([c.cpu().numpy() for c in context.values()])
+        con.line("object pose (x m, y m, yaw rad): " + "; ".join(
+            f"{g} {np.round(c.cpu().numpy(), 4).tolist()}" for g, c in context.items()))
+    if start is not None:
+        con.line("start state: the demo's arm pose and hand at step 0")
     if out["extrapolating"]:
         con.line(f"warning: the desired tactile response lies far outside the training data "
                  f"(Mahalanobis distance {out['mahalanobis']:.3g} under component "
@@ -93,10 +158,19 @@ def _infer(cfg, model, arm_kind: str, source: Path, ds, demos, run_dir: Path,
     if cfg.execute or cfg.render:
         from sim.executor import execute   # PyBullet is loaded only when something is executed
         scene = scene_config(cfg)
+        from sim.placement import demo_placement
+        record = ds.demos[i]
+        # the objects where the demo had them, those given by target.object_pose there instead
+        placement = demo_placement(record.arrays, scene) or {}
+        if cfg.target.object_pose is not None:
+            placement.update({g: c.cpu().numpy() for g, c in context.items()
+                              if g in {o.name for o in scene.objects}})
         with con.stage("execute") as say:
             res = execute(scene, out["mean"][:, arm], out["mean"][:, hand], arm_kind=arm_kind,
-                          sensor_noise=cfg.data.sensor_noise, seed=int(ds.demos[i].seed),
-                          controller=cfg.eval.controller)
+                          sensor_noise=cfg.data.sensor_noise, seed=int(record.seed),
+                          controller=cfg.eval.controller, placement=placement or None,
+                          start=((record.arrays["arm_joints"][0], record.arrays["hand"][0])
+                                 if start is not None else None))
             truth = robot_truth(model, ds, arm_kind)[i]   # robot states against robot states
             errors = score_execution(arm_kind, truth, s_star, res, model.layout)
             errors["grasped"] = bool(res.grasped)
@@ -112,7 +186,9 @@ def _infer(cfg, model, arm_kind: str, source: Path, ds, demos, run_dir: Path,
         rows.append(("failure", errors["failure"] or "none", ""))
         if cfg.render:
             with con.stage("render") as say:
-                out["pictures"] = pictures(scene, res, run_dir)
+                from sim.placement import placed_scene
+                out["pictures"] = pictures(placed_scene(scene, placement) if placement
+                                           else scene, res, run_dir)
                 say.append(f"{len(out['pictures'])} pictures")
     path = run_dir / cfg.output
     arrays = {k: np.asarray(v) for k, v in out.items() if k not in ("errors", "pictures")}

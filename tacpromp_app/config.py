@@ -59,6 +59,7 @@ class EvalConfig:
     controller: str = "position"
     execute: Optional[bool] = None     # None: execute when the test demos are the scene's own
     figures: bool = True
+    rows: Optional[list] = None        # rows of the results table to run (None: every one)
 
 
 @dataclass
@@ -209,9 +210,11 @@ def model_kwargs(cfg: DictConfig, context: bool = False) -> dict:
     if context:
         kw["context"] = dict(cfg.model.context)
         kw["context_noise"] = context_noise(cfg)
-        for key in ("arm_frame", "frame_context"):
-            if cfg.model.get(key) is not None:
-                kw[key] = cfg.model[key]
+        frame = cfg.model.get("arm_frame") or "world"
+        kw["arm_frame"] = frame
+        if frame == "object" and cfg.model.get("frame_context") is not None:
+            fc = cfg.model.frame_context
+            kw["frame_context"] = fc if isinstance(fc, str) else list(fc)
     if cfg.data.arm == "joints":
         kw["orientation"] = None
     return kw

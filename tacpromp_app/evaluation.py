@@ -124,7 +124,8 @@ ROWS = {"tacpromp": ("tacpromp", False, False), "promp": ("promp", False, False)
 
 def context_groups(model) -> dict[str, int]:
     """{group: size} of a model's context ({} for a model without)."""
-    return dict(getattr(model, "context_sizes", None) or {})
+    spec = getattr(model, "context_spec", None)
+    return dict(spec.sizes) if spec is not None else {}
 
 
 def demo_context(model, demo) -> dict | None:
@@ -191,6 +192,12 @@ def evaluate(cfg: DictConfig, models: dict, train_demos, train_labels, test_ds, 
         from sim.executor import execute  # PyBullet is loaded only when something is executed
         from sim.placement import demo_placement
     rows_run = [r for r, (m, _, _) in ROWS.items() if m in models]
+    if cfg.eval.get("rows"):                  # a subset, e.g. the context rows of a model option
+        unknown = set(cfg.eval.rows) - set(rows_run)
+        if unknown:
+            raise ValueError(f"eval.rows: {sorted(unknown)} not available here (rows: "
+                             f"{', '.join(rows_run)})")
+        rows_run = [r for r in rows_run if r in cfg.eval.rows]
     contexts = {m: dataset_context(models[m], train_ds) if train_ds is not None else None
                 for m in models}
     maps = {m: component_interactions(models[m], train_demos, train_labels, contexts.get(m))

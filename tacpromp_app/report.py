@@ -74,7 +74,8 @@ def _fmt(v) -> str:
 
 
 def _measures(table: dict) -> list[str]:
-    return [m for m in table["tacpromp"] if m in MEASURE_NAMES
+    first = table.get("tacpromp") or next(iter(table.values()))
+    return [m for m in first if m in MEASURE_NAMES
             or m.removesuffix("_traj") in MEASURE_NAMES]
 
 
@@ -183,7 +184,8 @@ def console_table(results: dict) -> list[str]:
         head += f"{'ProMPs (paper)':<19s}{'TacProMPs (paper)'}"
     how = ("motions executed in simulation" if results["scored"] == "executed in simulation"
            else "predicted trajectories scored, not executed")
-    out = [f"results on {t['tacpromp']['n_test']} test demos ({how}); mean +- 2 sigma over "
+    n_test = next(iter(t.values()))["n_test"]
+    out = [f"results on {n_test} test demos ({how}); mean +- 2 sigma over "
            "the successful ones", head.rstrip()]
     for m in _measures(t):
         if m.endswith("_traj"):

@@ -275,7 +275,8 @@ def experiment(cfg: DictConfig, run_dir: Path, con: Console) -> dict:
 
     results = {
         "experiment": cfg.experiment, "n_components": n_components, "n_components_rule": rule,
-        "recognition_rate": ev["table"]["tacpromp"]["recognition_rate"] if ev["table"] else None,
+        "recognition_rate": (ev["table"].get("tacpromp") or {}).get("recognition_rate")
+        if ev["table"] else None,
         "loocv": {"n_components": sorted(scores),
                   "rmse_mean": [scores[n][0] for n in sorted(scores)],
                   "rmse_std": [scores[n][1] for n in sorted(scores)]},

@@ -8,3 +8,6 @@ controller: position        # position | inverse_dynamics (sim/executor.py)
 execute: null               # run the inferred motions in simulation (else score the predictions);
                             # null: when the test demos are the scene's own (not with data.path)
 figures: true
+rows: null                  # rows of the results table to run, e.g. [tacpromp_context, tacpromp_context_start]
+                            # (null: every row the models allow: promp, tacpromp, tacpromp_start, and
+                            # with a context model tacpromp_context, tacpromp_context_start)

@@ -16,4 +16,4 @@ scene:
   placement: {x: [-0.05, 0.05], y: [-0.05, 0.05], yaw_deg: [-20, 20]}
 model:
   context: {toy: 3}            # the toy's measured planar pose (x, y, yaw)
-  frame_context: toy
+  frame_context: toy           # arm_frame=object: the frame is the toy's

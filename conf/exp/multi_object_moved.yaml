@@ -14,3 +14,4 @@ scene:
   placement: {x: [-0.05, 0.05], y: [-0.05, 0.05], yaw_deg: [-20, 20]}
 model:
   context: {bottle: 3, carton: 3, mug: 3, bar: 3}
+  frame_context: [bottle, carton, mug, bar]   # arm_frame=object: each component's own object

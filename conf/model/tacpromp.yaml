@@ -23,4 +23,4 @@ seed: ${seed}
 context: null               # {group: size}, e.g. {toy: 3}: the planar pose (x, y, yaw) per object
 context_noise: null         # {group: variances}; null: from scene.mocap
 arm_frame: world            # world | object: the grasp part of the arm motion relative to the object
-frame_context: null         # the context group that holds the frame's (x, y, yaw)
+frame_context: null         # arm_frame=object: the context group(s) holding the frame's (x, y, yaw)

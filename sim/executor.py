@@ -32,8 +32,10 @@ IK_TOL_ROT = 0.05       # rad
 # ... and by more than this, unreachable: the execution stops there and fails
 IK_GIVE_UP_POS = 0.03   # m
 IK_GIVE_UP_ROT = 0.3    # rad
-# a robot started where it stands (``start``) blends into the motion over this many steps
-START_BLEND = 30        # 0.5 s at 60 recorded steps per second
+# a robot started where it stands (``start``) blends into the motion over this share of it
+# (the demonstrations' transit from their random start ends at phase 0.3-0.5) ...
+START_BLEND = 0.4
+
 _TOL = np.array([IK_TOL_POS, IK_TOL_ROT])
 _GIVE_UP = np.array([IK_GIVE_UP_POS, IK_GIVE_UP_ROT])
 
@@ -155,7 +157,7 @@ def check_grasp(world: World, tactile_mN: np.ndarray, expected: list[int] | None
 def execute(scene: SceneConfig | dict, arm, hand, arm_kind: str = "pose", sensor_noise="default", seed: int = 0,
             controller: str = "position", strict: bool = False, world: World | None = None,
             target: str | None = None, placement=None, start=None,
-            start_blend: int = START_BLEND) -> ExecutionResult:
+            start_blend: float = START_BLEND) -> ExecutionResult:
     """Execute arm trajectory ``arm`` (T, 7) and hand trajectory ``hand`` (T, 5) in ``scene``
     (a SceneConfig or its dict; ``world``: an already built world of it to reuse).
 
@@ -176,10 +178,12 @@ def execute(scene: SceneConfig | dict, arm, hand, arm_kind: str = "pose", sensor
     ``placement`` ({object: (x, y, yaw [rad])}, e.g. a test demo's true placement,
     :func:`sim.placement.demo_placement`) puts those objects there first (not with ``world``).
     ``start`` (arm joints (7,), hand actuator commands (5,)): the robot starts there, where it
-    stands, instead of at the trajectory's first state: pose trajectories are then first tracked
-    forward from it (on its IK branch), and the difference between the start and the
-    trajectory's first state fades out over the first ``start_blend`` steps (minimum jerk, in
-    joint space and on the hand commands), so the robot moves from where it is into the motion.
+    stands, instead of at the trajectory's first state, and moves from there into the motion:
+    a pose trajectory's difference to the start pose (FK of the start joints; position, and
+    rotation about one axis) fades out by minimum jerk over the first ``start_blend`` share of
+    the trajectory, as a Cartesian transit, and is tracked forward from the start posture (on
+    its IK branch) where that reaches every waypoint; a joint-space difference left at the
+    start (another branch) and the hand's difference fade out over the same share.
     """
     arm = np.asarray(arm.detach().cpu() if hasattr(arm, "detach") else arm, dtype=float)
     hand = np.asarray(hand.detach().cpu() if hasattr(hand, "detach") else hand, dtype=float)
@@ -207,6 +211,9 @@ def execute(scene: SceneConfig | dict, arm, hand, arm_kind: str = "pose", sensor
         if arm_kind == "pose":
             poses = arm.copy()
             poses[:, 3:] /= np.linalg.norm(poses[:, 3:], axis=1, keepdims=True)
+            if start is not None:
+                poses = blend_from(poses, forward_kinematics(torch.as_tensor(start[0]))
+                                   .numpy(), start_blend)
             q_arm, ik_err = _track(poses, seed, start=None if start is None else start[0])
             extra["ik_error"] = ik_err
             missed = (ik_err > _TOL).any(axis=1)
@@ -239,7 +246,8 @@ def execute(scene: SceneConfig | dict, arm, hand, arm_kind: str = "pose", sensor
         else:
             raise ValueError(f"arm_kind must be 'pose' or 'joints', not {arm_kind!r}")
         if start is not None:       # from where the robot stands into the motion
-            fade = 1.0 - min_jerk_profile(len(q_arm), start_blend)[:, None]
+            fade = 1.0 - min_jerk_profile(len(q_arm), max(1, round(start_blend *
+                                                                 (len(q_arm) - 1))))[:, None]
             q_arm = np.clip(q_arm + fade * (start[0] - q_arm[0]), world.robot.arm_lower,
                             world.robot.arm_upper)
             hand = hand + fade * (start[1] - hand[0])
@@ -264,6 +272,30 @@ def execute(scene: SceneConfig | dict, arm, hand, arm_kind: str = "pose", sensor
     finally:
         if own:
             world.close()
+
+
+def blend_from(poses: np.ndarray, start: np.ndarray, share: float) -> np.ndarray:
+    """Poses (T, 7) [position, wxyz] moved so that they begin at ``start`` (7,): the offset
+    from ``start`` to the first pose (a translation, and a rotation about one axis) applied
+    in full at step 0 and fading out by minimum jerk to none after ``share`` of the steps."""
+    from tacpromp_torch.orientation import (axis_angle_to_matrix, make_continuous,
+                                            matrix_to_quaternion, matrix_to_rotation_vector,
+                                            quaternion_to_matrix)
+    T = len(poses)
+    fade = 1.0 - min_jerk_profile(T, max(1, round(share * (T - 1))))
+    R = quaternion_to_matrix(torch.as_tensor(poses[:, 3:], dtype=torch.float64)).numpy()
+    R0 = quaternion_to_matrix(torch.as_tensor(start[3:], dtype=torch.float64)).numpy()
+    rv = matrix_to_rotation_vector(torch.as_tensor(R0 @ R[0].T)).numpy()
+    angle = float(np.linalg.norm(rv))
+    axis = rv / angle if angle > 1e-12 else np.array([0.0, 0.0, 1.0])
+    out = poses.copy()
+    out[:, :3] += fade[:, None] * (start[:3] - poses[0, :3])
+    Rb = np.stack([axis_angle_to_matrix(axis, f * angle) @ Rt for f, Rt in zip(fade, R)])
+    q = make_continuous(matrix_to_quaternion(torch.as_tensor(Rb)).numpy())
+    if np.dot(q[-1], poses[-1, 3:]) < 0:         # the same hemisphere as the given poses
+        q = -q
+    out[:, 3:] = q
+    return out
 
 
 def min_jerk_profile(T: int, n: int) -> np.ndarray:

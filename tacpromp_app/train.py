@@ -256,9 +256,10 @@ def experiment(cfg: DictConfig, run_dir: Path, con: Console) -> dict:
                                                 "n_demos": len(demos),
                                                 "dataset": str(train_path),
                                                 "config": checkpoint_config(cfg)})
+                k = models[name].n_iter_
                 say.append(f"{MODELS[name]} ({', '.join(cfg.model.context)}; arm frame "
                            f"{cfg.model.get('arm_frame') or 'world'}), "
-                           f"{models[name].n_iter_} EM iterations")
+                           f"{k} EM iteration{'s' * (k != 1)}")
     timings["fit_s"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()   # evaluation on new test demonstrations, executed in simulation

@@ -33,7 +33,9 @@ def test_train_writes_results_checkpoints_and_tensorboard(trained):
             assert m in entry
     md = (run / "results.md").read_text()
     assert md.startswith("# Results: hardness")
-    assert len(saved["per_demo"]) == 4
+    # the paper's two rows and tacpromp_start (touch + start state), each over the 2 test demos
+    assert list(saved["table"]) == ["tacpromp", "promp", "tacpromp_start"]
+    assert len(saved["per_demo"]) == 6
     for r in saved["per_demo"]:               # where a failure began, for every execution
         assert isinstance(r["object_moved"], dict) and isinstance(r["bridged"], list)
         assert len(r["ik_miss_max"]) == 2

@@ -277,3 +277,8 @@ def demonstrate(world: World, label: int, seed: int, sensor_noise="default"
         return None, failure, plan.variation
     demo = Demonstration(arrays=rec, label=int(label), seed=int(seed))
     return demo, None, plan.variation
+
+
+# the IK warm start of an interaction's pre-grasp, computed once per world (sim.record fills it
+# from the nominal scene when the objects are moved)
+nominal_pre_grasp_joints = _nominal_pre_grasp_joints

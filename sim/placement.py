@@ -59,7 +59,7 @@ def collisions(scene: SceneConfig, clearance: float = CLEARANCE) -> list[tuple[s
     import pybullet as pb
     from pybullet_utils.bullet_client import BulletClient
 
-    from .scenes import _make_object
+    from .scenes import make_object
     p = BulletClient(pb.DIRECT)
     try:
         table_top = 2 * scene.table.half_extents[2]
@@ -72,7 +72,7 @@ def collisions(scene: SceneConfig, clearance: float = CLEARANCE) -> list[tuple[s
                                              basePosition=[o.position[0], o.position[1],
                                                            table_top + he[2]]))
                 base = table_top + 2 * he[2]
-            bodies[o.name] = own + [_make_object(p, o, base).body]
+            bodies[o.name] = own + [make_object(p, o, base).body]
         return [(a, b) for a, b in itertools.combinations(bodies, 2)
                 if any(p.getClosestPoints(u, v, clearance)
                        for u in bodies[a] for v in bodies[b])]

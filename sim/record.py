@@ -66,7 +66,7 @@ def _init_worker(scene: SceneConfig) -> None:
 def _run_job(args) -> dict:
     index, label, seed, split, noise = args
     from . import placement
-    from .demonstrator import _nominal_pre_grasp_joints, demonstrate
+    from .demonstrator import demonstrate, nominal_pre_grasp_joints
     from .scenes import World
     failures = []
     for attempt in range(MAX_ATTEMPTS):
@@ -83,7 +83,7 @@ def _run_job(args) -> dict:
                 nominal = World.build(_SCENE)
                 nominal.extra["nominal_pre_grasp"] = _NOMINAL
                 try:
-                    _nominal_pre_grasp_joints(nominal, label)
+                    nominal_pre_grasp_joints(nominal, label)
                 finally:
                     nominal.close()
         # A fresh world for every attempt (0.1 s): restoreState leaves solver state behind, and

@@ -270,3 +270,6 @@ def _make_object(p, o: ObjectConfig, table_top: float) -> SceneObject:
         p.changeDynamics(body, link, **kw)
     axes = [np.array([1.0, 0, 0]) if q.horizontal else np.array([0, 0, 1.0]) for q in parts]
     return SceneObject(o.name, body, pos, yaw, [q.name for q in parts], centres, axes, o)
+
+
+make_object = _make_object      # one object of a scene config built in a client (sim.placement)

@@ -104,6 +104,7 @@ def test_infer_takes_an_object_pose_and_a_start_state(moved_run, compose_cfg):
 @pytest.mark.slow
 def test_a_tiny_simulated_moved_experiment(tmp_path, compose_cfg):
     """+exp=hardness_moved end to end on tiny sizes: every row executed, finite measures."""
+    tmp = tmp_path
     cfg = compose_cfg("+exp=hardness_moved", f"data.root={tmp / 'data'}", f"run_dir={tmp / 'run'}",
                       "data.demos_per_interaction=2", "scene.n_test=2", "model.num_basis=10",
                       "model.num_steps=50", "model.n_init=2", "eval.loocv.enabled=false",

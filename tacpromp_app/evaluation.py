@@ -239,7 +239,9 @@ def evaluate(cfg: DictConfig, models: dict, train_demos, train_labels, test_ds, 
                           if 0 <= label < len(scene.interactions) else None)
                 placement = demo_placement(record.arrays, scene)
                 at_start = None
-                if use_start or scene.moved:       # where the robot stood in the test demo
+                # where the robot stood in the test demo; a demo without recorded joints starts
+                # at the motion's own first state (as the paper's rows), its start being a pose
+                if (use_start or scene.moved) and "arm_joints" in record.arrays:
                     at_start = (record.arrays["arm_joints"][0], record.arrays["hand"][0])
                 res = execute(scene, post.mean[:, arm].detach().cpu().numpy(),
                               post.mean[:, hand].detach().cpu().numpy(), arm_kind=cfg.data.arm,

@@ -1,0 +1,91 @@
+"""scripts/touch_model.py: its leave-one-out R^2 against the closed form, its path shift against
+PyBullet's own kinematics, and the whole script on a tiny recording (slow)."""
+import importlib.util
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def _script():
+    spec = importlib.util.spec_from_file_location("touch_model", ROOT / "scripts" / "touch_model.py")
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules["touch_model"] = mod
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_loo_r2_matches_the_hat_matrix_closed_form():
+    pytest.importorskip("sklearn")
+    from sklearn.linear_model import LinearRegression
+    tm = _script()
+    rng = np.random.default_rng(3)
+    X = rng.normal(size=(20, 4))
+    Y = X @ rng.normal(size=(4, 2)) + 0.5 * rng.normal(size=(20, 2))
+    # PRESS of least squares with an intercept: residual_i / (1 - h_ii)
+    A = np.column_stack([np.ones(20), X])
+    H = A @ np.linalg.solve(A.T @ A, A.T)
+    res = Y - H @ Y
+    press = ((res / (1 - np.diag(H))[:, None]) ** 2).sum(0)
+    want = 1 - press / ((Y - Y.mean(0)) ** 2).sum(0)
+    np.testing.assert_allclose(tm.loo_r2(X, Y, LinearRegression()), want, rtol=1e-9)
+    # the mean alone scores 1 - (n / (n - 1))^2 under leave-one-out
+    from sklearn.dummy import DummyRegressor
+    np.testing.assert_allclose(tm.loo_r2(X, Y, DummyRegressor()), 1 - (20 / 19) ** 2, rtol=1e-9)
+
+
+def test_spread_takes_demos_in_turn_per_interaction():
+    tm = _script()
+
+    class D:
+        def __init__(self, label):
+            self.label = label
+    demos = [D(0), D(0), D(0), D(1), D(2), D(2)]
+    assert [d.label for d in tm.spread(demos, 5)] == [0, 1, 2, 0, 2]
+    assert len(tm.spread(demos, 99)) == 6
+
+
+@pytest.mark.slow
+def test_path_shift_moves_the_flange_by_dx_in_pybullet(scene_world):
+    tm = _script()
+    from sim.robot import ARM_HOME
+    q = np.stack([ARM_HOME, ARM_HOME + 0.1, ARM_HOME - 0.1])
+    dx = np.array([0.0006, -0.0003, 0.0008])
+    q2, err = tm.shift_path(q, dx)
+    assert err < 1e-10
+    with scene_world("hardness") as world:
+        r = world.robot
+        for a, b in zip(q, q2):
+            r.reset(a, np.zeros(5))
+            p0 = np.array(world.p.getLinkState(r.body, r.flange, computeForwardKinematics=1)[4])
+            o0 = world.p.getLinkState(r.body, r.flange, computeForwardKinematics=1)[5]
+            r.reset(b, np.zeros(5))
+            p1 = np.array(world.p.getLinkState(r.body, r.flange, computeForwardKinematics=1)[4])
+            o1 = world.p.getLinkState(r.body, r.flange, computeForwardKinematics=1)[5]
+            np.testing.assert_allclose(p1 - p0, dx, atol=2e-6)     # PyBullet's float32 states
+            np.testing.assert_allclose(o1, o0, atol=1e-6)              # orientation kept
+
+
+@pytest.mark.slow
+def test_touch_model_script_on_a_tiny_recording(tmp_path):
+    pytest.importorskip("sklearn")
+    tm = _script()
+    res = tm.main(["--scenes", "hardness", "--root", str(tmp_path), "--smooth-demos", "1",
+                   "--directions", "1", "--replay-demos", "1", "--eps", "0", "--mm", "0",
+                   "--override", "data.demos_per_interaction=4", "scene.n_test=1",
+                   "--json", str(tmp_path / "out.json")])["hardness"]
+    # the same commands in a fresh world give the same touch, bit for bit
+    assert res["smoothness"]["per_eps_N"]["max"] == 0.0
+    assert res["smoothness"]["per_mm_N"]["max"] == 0.0
+    # the sensor noise draws leave the physics alone: the zero-noise re-recording is the demo
+    assert res["replay"]["rerecorded_joints_max_diff_rad"] == 0.0
+    assert res["replay"]["zero_joints"]["n"] == 5
+    assert set(res["information"]) == {"left_hard", "right_hard", "top_soft"}
+    assert all(row["n"] == 4 for row in res["information"].values())
+    c = res["conditioning"]
+    assert c["n_components"] == 3 and c["n_test"] == 1
+    assert np.isfinite(c["arm_position_cm"]["posterior"])
+    assert (tmp_path / "out.json").is_file()

@@ -47,7 +47,8 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
-MEASURES = ("smooth", "replay", "info", "cond")
+MEASURES = ("smooth", "replay", "info", "cond", "phantom")
+DEFAULT_MEASURES = ("smooth", "replay", "info", "cond")
 
 
 def log(*args) -> None:
@@ -258,6 +259,64 @@ def conditioning(cfg, train_path, test_path, components) -> dict:
     return res
 
 
+def phantom_scan(scene, demos, threshold: float = 0.5) -> dict:
+    """Re-simulate recorded demos (zero sensor noise; the physics is the recording's) and count
+    recorded steps where a fingertip reads above ``threshold`` [N] while no PyBullet contact
+    point on its pad (penetrating or carrying normal force) existed in any physics step of that
+    recorded step, and steps above the motors' ceiling (:func:`sim.robot.fingertip_force_limits`).
+    The contacts are read by wrapping the world's ``stepSimulation``, apart from the sensors."""
+    from sim.demonstrator import demonstrate
+    from sim.robot import fingertip_force_limits
+    from sim.scenes import World
+    rows = []
+    for i, d in enumerate(demos):
+        world = World.build(scene)
+        p, r = world.p, world.robot
+        pads = {j: k for k, j in enumerate(r.pads)}
+        touched = []
+        step = p.stepSimulation
+
+        def stepped():
+            step()
+            t = np.zeros(5, dtype=bool)
+            for c in p.getContactPoints(bodyA=r.body):
+                if c[3] in pads and (c[8] < 0 or c[9] > 0):
+                    t[pads[c[3]]] = True
+            touched.append(t)
+        p.stepSimulation = stepped
+        try:
+            demo, failure, _ = demonstrate(world, int(d.label), int(d.seed), "zero")
+            limit = fingertip_force_limits(r.finger_effort, r.thumb_factor)
+        finally:
+            world.close()
+        if demo is None:
+            rows.append({"demo": i, "failure": failure})
+            continue
+        T = len(demo.arrays["tactile"])
+        n = world.substeps
+        contact = np.array(touched[-T * n:]).reshape(T, n, 5).any(axis=1)
+        force = np.linalg.norm(demo.arrays["tactile"].reshape(T, 5, 3), axis=2) / 1000.0
+        ph = np.argwhere((force > threshold) & ~contact)
+        over = np.argwhere(force > limit)
+        rows.append({"demo": i, "label": int(d.label), "phantom_steps": len(ph),
+                     "over_limit_steps": len(over),
+                     "worst_phantom_N": float(force[tuple(ph.T)].max()) if len(ph) else 0.0,
+                     "first": ph[0].tolist() if len(ph) else None,
+                     "max_N": float(force.max()),
+                     "same_joints": bool(np.array_equal(demo.arrays["arm_joints"],
+                                                        d.arrays["arm_joints"]))})
+        log(f"  phantom demo {i}: {rows[-1]}")
+    ok = [r for r in rows if "phantom_steps" in r]
+    return {"n_demos": len(rows), "rerecord_failed": len(rows) - len(ok),
+            "demos_with_phantom": sum(r["phantom_steps"] > 0 for r in ok),
+            "demos_over_limit": sum(r["over_limit_steps"] > 0 for r in ok),
+            "worst_phantom_N": max([r["worst_phantom_N"] for r in ok], default=0.0),
+            "max_N": max([r["max_N"] for r in ok], default=0.0),
+            "all_same_joints": all(r["same_joints"] for r in ok),
+            "flagged": [r for r in rows if r.get("phantom_steps") or r.get("over_limit_steps")
+                        or "failure" in r]}
+
+
 def measure_scene(scene_name: str, args) -> dict:
     from tacpromp_app.config import scene_config
     from tacpromp_app.datasets import ensure_dataset
@@ -279,6 +338,11 @@ def measure_scene(scene_name: str, args) -> dict:
         t0 = time.perf_counter()
         out["replay"] = replay(scene, spread(test.demos, args.replay_demos))
         out["replay"]["seconds"] = round(time.perf_counter() - t0, 1)
+    if "phantom" in args.measures:
+        t0 = time.perf_counter()
+        train = load_dataset(paths["train"]).demos
+        out["phantom"] = phantom_scan(scene, train[:args.phantom_demos])
+        out["phantom"]["seconds"] = round(time.perf_counter() - t0, 1)
     if "info" in args.measures:
         out["information"] = information(load_dataset(paths["train"]))
     if "cond" in args.measures:
@@ -295,7 +359,11 @@ def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--scenes", nargs="+", default=["hardness", "multi_object"])
     ap.add_argument("--root", default=str(ROOT / "data"), help="dataset cache (data.root)")
-    ap.add_argument("--measures", nargs="+", default=list(MEASURES), choices=MEASURES)
+    ap.add_argument("--measures", nargs="+", default=list(DEFAULT_MEASURES), choices=MEASURES,
+                    help="phantom (not by default): re-simulate train demos, count readings "
+                         "that are not touch")
+    ap.add_argument("--phantom-demos", type=int, default=None, help="train demos to re-simulate "
+                    "for phantom (default all)")
     ap.add_argument("--smooth-demos", type=int, default=3, help="test demos, in turn per interaction")
     ap.add_argument("--replay-demos", type=int, default=3, help="test demos, in turn per interaction")
     ap.add_argument("--directions", type=int, default=2, help="random shifts per demo")

@@ -16,4 +16,6 @@
 # The world's version: raised whenever a change to the world changes the demonstrations it
 # records for the same scene config and seed, so dataset caches keyed by it are recorded afresh.
 # 2: one IK for the demonstrator and the executor.
-WORLD_VERSION = 2
+# 3: the approach continues from the transit's last posture (no arm jump between them); a demo
+#    with a fingertip reading that is not touch (sim.tactile) is a failure and is replaced.
+WORLD_VERSION = 3

@@ -240,9 +240,10 @@ def plan_demo(world: World, label: int, rng) -> Plan:
         # a teleoperator steers clear of the scene on the way: redraw a colliding transit
         if any(_path_hits(world, q) for q in q_transit[::3]):
             continue
-        # the transit must end on the pre-grasp IK branch for the approach to be smooth
-        if np.abs(q_transit[-1] - q_pre).max() > 0.3:
-            q_approach = _ik(world, approach, q_transit[-1])
+        # the approach goes on from where the transit ended: the arm is redundant, and a
+        # transit that reaches the pre-grasp pose in another posture than q_pre (by up to
+        # 0.3 rad seen) would make the arm jump there within one recorded step
+        q_approach = _ik(world, approach, q_transit[-1])
         break
     else:
         raise PlanningError(f"no reachable initial pose in {MAX_DRAWS} draws")
@@ -271,6 +272,7 @@ def demonstrate(world: World, label: int, seed: int, sensor_noise="default"
     sensors = TactileSensors(world.robot, sensor_noise, np.random.default_rng([seed, 1]))
     rec = rollout(world, plan.arm_q, plan.hand, sensors)
     failure = check_grasp(world, noise_free_reading(world.robot), plan.expected, plan.unexpected)
+    failure = failure or sensors.failure()       # a reading that was not touch (sim.tactile)
     ref = nominal_grasp_quaternion(world, world.scene.interactions[label])
     rec["arm_pose"][:, 3:] = make_continuous(rec["arm_pose"][:, 3:], ref)
     if failure is not None:

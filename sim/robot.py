@@ -53,6 +53,7 @@ MOUNT_AXIS_Y = 0.07           # where the flange axis meets the palm, along the 
 PALM_HALF = (0.012, 0.048, 0.046)   # palm box half sizes (x, y, z) [m], y centred at 0.045
 PHALANX_WIDTH = 0.015
 DISTAL_LENGTH = 0.022
+PAD_CENTRE = (-0.0055, 0.002, 0.0)    # the pad box's centre in the fingertip frame [m]
 
 
 def panda_urdf_path() -> Path:
@@ -90,6 +91,45 @@ def mount_transform() -> tuple[np.ndarray, np.ndarray]:
     R = np.stack([x_p, y_p, z_p], axis=1)
     xyz = np.array([0.0, 0.0, MOUNT_OFFSET]) - R @ np.array([0.0, MOUNT_AXIS_Y, 0.0])
     return xyz, R
+
+
+def _rz(a: float) -> np.ndarray:
+    c, s_ = math.cos(a), math.sin(a)
+    return np.array([[c, -s_, 0.0], [s_, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def pad_levers() -> dict[str, list[float]]:
+    """finger -> distance [m] from each of its flexion joints' axes (proximal, medial, distal)
+    to its pad's centre, finger straight (every flexion joint at 0). Flexion joints turn about
+    their local z axis and a phalanx extends along local -y, so the levers lie in that plane."""
+    fig = hand_figures()
+    tip = fig["fingertip_frame"]
+    R_tip = _rz(tip["rpy"][2])
+    pad = np.asarray(tip["xyz"], float) + R_tip @ np.asarray(PAD_CENTRE, float)
+    out = {}
+    for finger in FINGERS:
+        if finger == "thumb":
+            L = fig["thumb_phalanx_length"]
+            R_d = _rz(fig["thumb"]["distal_joint"]["rpy"][2])
+        else:
+            L = fig["phalanx_length"]
+            R_d = np.eye(3)
+        in_medial = np.array([0.0, -L, 0.0]) + R_d @ pad        # pad centre in the medial frame
+        in_proximal = np.array([0.0, -L, 0.0]) + in_medial
+        out[finger] = [float(np.hypot(*v[:2])) for v in (in_proximal, in_medial, pad)]
+    return out
+
+
+def fingertip_force_limits(max_torque: float, thumb_factor: float = 1.0) -> np.ndarray:
+    """(5,) a ceiling [N] on the force a finger's own motors can press its pad with, in
+    :data:`FINGERS` order: every flexion joint's torque limit over its lever to the pad centre,
+    summed (as if all of them pushed along the same line at once; no posture does better). A
+    fingertip reading above it is not the finger's squeeze."""
+    out = []
+    for finger, levers in pad_levers().items():
+        tau = max_torque * (thumb_factor if finger == "thumb" else 1.0)
+        out.append(sum(tau / r for r in levers))
+    return np.array(out)
 
 
 # --------------------------------------------------------------------------------------------
@@ -149,7 +189,7 @@ def hand_urdf_fragment(finger_effort: float = 0.5) -> str:
         out.append(_joint(f"{finger}_pad_joint", "fixed", parent, f"{finger}_pad", tip["xyz"],
                           tip["rpy"]))
         # the pad covers the distal phalanx's palm side: 12 x 22 x 15 mm, just inside the pulp
-        out.append(_box_link(f"{finger}_pad", [0.012, DISTAL_LENGTH, w], [-0.0055, 0.002, 0.0],
+        out.append(_box_link(f"{finger}_pad", [0.012, DISTAL_LENGTH, w], list(PAD_CENTRE),
                              0.004, pad_rgba))
 
     for finger in ("index", "middle", "ring", "little"):

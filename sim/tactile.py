@@ -11,12 +11,23 @@ then a noise model (:data:`NOISE_MODELS`, chosen by name) is applied:
 
     reading = gain * force + bias + additive,   gain ~ N(1, multiplicative) per step and axis,
     additive ~ N(0, additive_mN), bias ~ N(0, bias_mN) drawn once per demonstration and axis.
+
+The sensors also judge their own readings (noise free, per recorded step): a fingertip force
+above :data:`PHANTOM_N` while that pad touches nothing (no PyBullet contact point on it with
+penetration or normal force, in any physics step of the recorded step), or above the ceiling of
+what the finger's motors can press with (:func:`sim.robot.fingertip_force_limits`), is not touch;
+:meth:`TactileSensors.failure` names the first such reading. A demonstration with one is a failed
+demonstration (the pad's reaction also carries its own inertia: a jerk of the arm reads as force).
 """
 from __future__ import annotations
 
 from dataclasses import dataclass
 
 import numpy as np
+
+from .robot import FINGERS, fingertip_force_limits
+
+PHANTOM_N = 0.5     # [N] a fingertip reading above this with nothing in contact is not touch
 
 
 @dataclass(frozen=True)
@@ -49,7 +60,8 @@ def noise_model(name_or_model) -> SensorNoise:
 class TactileSensors:
     """The five fingertip sensors of a :class:`sim.robot.Robot` (15 values, mN)."""
 
-    def __init__(self, robot, noise="default", rng: np.random.Generator | None = None):
+    def __init__(self, robot, noise="default", rng: np.random.Generator | None = None,
+                 force_limit=None):
         self.robot = robot
         self.noise = noise_model(noise)
         self.rng = rng if rng is not None else np.random.default_rng(0)
@@ -59,6 +71,13 @@ class TactileSensors:
         p = robot.p
         self._pad_mass = np.array([p.getDynamicsInfo(robot.body, j)[0] for j in robot.pads])
         self._gravity = float(p.getPhysicsEngineParameters()["gravityAccelerationZ"])
+        self.force_limit = (np.asarray(force_limit, dtype=float) * np.ones(5)
+                            if force_limit is not None else
+                            fingertip_force_limits(robot.finger_effort, robot.thumb_factor))
+        self._pad_of = {j: k for k, j in enumerate(robot.pads)}
+        self._touched = np.zeros(5, dtype=bool)
+        self.step = 0                   # recorded steps read so far
+        self.events: list[tuple[int, int, float, str]] = []   # (step, finger, force N, why)
 
     def _reaction(self) -> np.ndarray:
         states = self.robot.p.getJointStates(self.robot.body, self.robot.pads)
@@ -78,16 +97,49 @@ class TactileSensors:
         """(15,) contact force on each pad [N] in its fingertip frame, now (noise free)."""
         return self._reaction() - self._weight()
 
+    def touching(self) -> np.ndarray:
+        """(5,) whether each pad is in contact now: a PyBullet contact point on it that
+        penetrates or carries normal force."""
+        out = np.zeros(5, dtype=bool)
+        r = self.robot
+        for c in r.p.getContactPoints(bodyA=r.body):
+            k = self._pad_of.get(c[3])
+            if k is not None and (c[8] < 0.0 or c[9] > 0.0):
+                out[k] = True
+        return out
+
     def accumulate(self) -> None:
         """Call after every physics step of a recorded step."""
         self._acc += self._reaction()
         self._n += 1
+        self._touched |= self.touching()
+
+    def judge(self, f_mN: np.ndarray, touched: np.ndarray) -> None:
+        """Note readings (noise free, (15,) mN) that are not touch (see the module text)."""
+        force = np.linalg.norm(np.asarray(f_mN, dtype=float).reshape(5, 3), axis=1) / 1000.0
+        for k in range(5):
+            if force[k] > self.force_limit[k]:
+                self.events.append((self.step, k, float(force[k]),
+                                    f"above the motors' ceiling {self.force_limit[k]:.1f} N"))
+            elif force[k] > PHANTOM_N and not touched[k]:
+                self.events.append((self.step, k, float(force[k]), "nothing in contact"))
+
+    def failure(self) -> str | None:
+        """None if every reading so far was touch, else what the first one that was not is."""
+        if not self.events:
+            return None
+        t, k, f, why = self.events[0]
+        return (f"phantom force on the {FINGERS[k]} fingertip at step {t} ({f:.2f} N, {why}; "
+                f"{len(self.events)} such readings)")
 
     def read(self) -> np.ndarray:
         """(15,) reading [mN] of the recorded step: mean of the accumulated steps, plus noise."""
         f = (self._acc / max(self._n, 1) - self._weight()) * 1000.0
+        self.judge(f, self._touched)
         self._acc[:] = 0.0
         self._n = 0
+        self._touched[:] = False
+        self.step += 1
         n = self.noise
         if n.multiplicative or n.additive_mN or n.bias_mN:
             gain = 1.0 + self.rng.normal(0.0, 1.0, 15) * n.multiplicative

@@ -89,3 +89,114 @@ def test_touch_model_script_on_a_tiny_recording(tmp_path):
     assert c["n_components"] == 3 and c["n_test"] == 1
     assert np.isfinite(c["arm_position_cm"]["posterior"])
     assert (tmp_path / "out.json").is_file()
+
+
+# ---- readings that are not touch (sim.tactile) ---------------------------------------------
+@pytest.mark.slow
+def test_pad_levers_match_pybullet_link_frames(scene_world):
+    """The levers of the motors' force ceiling against PyBullet's joint axes and pad centres."""
+    from sim.robot import FINGERS, pad_levers
+    with scene_world("hardness") as world:
+        p, r = world.p, world.robot
+        r.reset(np.zeros(7), np.zeros(5))
+        names = {p.getJointInfo(r.body, j)[1].decode(): j for j in range(p.getNumJoints(r.body))}
+        for k, finger in enumerate(FINGERS):
+            centre = np.array(p.getLinkState(r.body, r.pads[k])[0])     # the pad's centre of mass
+            got = []
+            for part in ("proximal", "medial", "distal"):
+                s = p.getLinkState(r.body, names[f"{finger}_{part}"])
+                o = np.array(s[4])
+                z = np.array(p.getMatrixFromQuaternion(s[5])).reshape(3, 3)[:, 2]
+                v = centre - o
+                got.append(np.linalg.norm(v - np.dot(v, z) * z))
+            np.testing.assert_allclose(got, pad_levers()[finger], atol=1e-6)
+
+
+def _free_sensors(world):
+    from sim.tactile import TactileSensors
+    world.reset()
+    return TactileSensors(world.robot, "zero")
+
+
+@pytest.mark.slow
+def test_a_reading_with_nothing_in_contact_is_a_failure(scene_world, monkeypatch):
+    from sim.tactile import PHANTOM_N
+    with scene_world("hardness") as world:
+        s = _free_sensors(world)
+        assert not s.touching().any()                 # the parked robot touches nothing
+        for _ in range(3):                            # a quiet step: the pads' weight only
+            world.p.stepSimulation()
+            s.accumulate()
+        s.read()
+        assert s.failure() is None
+        # a synthetic reading of 2 N on the little finger's pad, nothing in contact
+        real = s._reaction
+        bump = np.zeros(15)
+        bump[12:15] = [0.0, 2.0, 0.0]
+        monkeypatch.setattr(s, "_reaction", lambda: real() + bump)
+        world.p.stepSimulation()
+        s.accumulate()
+        s.read()
+        msg = s.failure()
+        assert msg is not None and "little" in msg and "step 1" in msg and "nothing" in msg
+        # just under the threshold: not flagged
+        s2 = _free_sensors(world)
+        bump2 = np.zeros(15)
+        bump2[4] = PHANTOM_N * 0.9
+        monkeypatch.setattr(s2, "_reaction", lambda: s2.__class__._reaction(s2) + bump2)
+        world.p.stepSimulation()
+        s2.accumulate()
+        s2.read()
+        assert s2.failure() is None
+
+
+@pytest.mark.slow
+def test_a_reading_above_the_motors_ceiling_is_a_failure_even_in_contact(scene_world,
+                                                                          monkeypatch):
+    with scene_world("hardness") as world:
+        s = _free_sensors(world)
+        monkeypatch.setattr(s, "touching", lambda: np.ones(5, dtype=bool))
+        world.p.stepSimulation()
+        s.accumulate()
+        s.read()
+        assert s.failure() is None                    # in contact, and small: touch
+        f = np.zeros(15)
+        f[3:6] = [0.0, 0.0, 1.2 * s.force_limit[1]]
+        monkeypatch.setattr(s, "_reaction", lambda: f)
+        world.p.stepSimulation()
+        s.accumulate()
+        s.read()
+        assert "index" in s.failure() and "ceiling" in s.failure()
+
+
+@pytest.mark.slow
+def test_recorded_demos_have_no_phantom_forces(scene_config):
+    """Recorded demos re-simulated with the contacts read apart from the sensors."""
+    tm = _script()
+    from sim.record import generate
+    scene = scene_config("hardness")
+    demos, info = generate(scene, "train", seed=0, demos_per_interaction=1, sensor_noise="zero",
+                           progress=False)
+    res = tm.phantom_scan(scene, demos)
+    assert res["n_demos"] == 3 and res["rerecord_failed"] == 0 and res["all_same_joints"]
+    assert res["demos_with_phantom"] == 0 and res["demos_over_limit"] == 0
+    assert res["max_N"] > 1.0                        # the grasps did press
+
+
+@pytest.mark.slow
+def test_the_hardness_demo_that_jerked_the_arm_is_now_smooth_and_clean(scene_config):
+    """Train demo 20 of seed 0 (world 2) jumped 0.26 rad in one step between transit and
+    approach and read 0.59 N on the thumb with nothing in contact; its seed now records a
+    demo without either."""
+    from sim.demonstrator import demonstrate
+    from sim.record import demo_seed
+    from sim.scenes import World
+    scene = scene_config("hardness")
+    world = World.build(scene)
+    try:
+        demo, failure, _ = demonstrate(world, 1, demo_seed(0, "train", 20, 0), "zero")
+    finally:
+        world.close()
+    assert failure is None
+    step = np.abs(np.diff(demo.arrays["arm_joints"], axis=0)).max()
+    assert step < 0.1                                 # rad per recorded step (1/60 s)

@@ -263,10 +263,9 @@ def phantom_scan(scene, demos, threshold: float = 0.5) -> dict:
     """Re-simulate recorded demos (zero sensor noise; the physics is the recording's) and count
     recorded steps where a fingertip reads above ``threshold`` [N] while no PyBullet contact
     point on its pad (penetrating or carrying normal force) existed in any physics step of that
-    recorded step, and steps above the motors' ceiling (:func:`sim.robot.fingertip_force_limits`).
+    recorded step, and steps above the motors' ceiling (:meth:`sim.robot.Robot.force_ceiling`).
     The contacts are read by wrapping the world's ``stepSimulation``, apart from the sensors."""
     from sim.demonstrator import demonstrate
-    from sim.robot import fingertip_force_limits
     from sim.scenes import World
     rows = []
     for i, d in enumerate(demos):
@@ -286,7 +285,7 @@ def phantom_scan(scene, demos, threshold: float = 0.5) -> dict:
         p.stepSimulation = stepped
         try:
             demo, failure, _ = demonstrate(world, int(d.label), int(d.seed), "zero")
-            limit = fingertip_force_limits(r.finger_effort, r.thumb_factor)
+            limit = r.force_ceiling()
         finally:
             world.close()
         if demo is None:

@@ -37,6 +37,20 @@ class HandConfig:
     max_torque: float                   # [Nm] force limit of every finger joint's position motor
     pad_friction: float                 # lateral friction of the fingertip pads
     thumb_factor: float = 1.0           # the thumb's motors are this much stronger
+    actuator_torque: Optional[float] = None   # [Nm] stall torque of each actuator's servo, shared
+                                              # over its coupled joints (sim/robot.py); None:
+                                              # every joint's motor has max_torque
+    servo_gain: float = 0.2             # position gain of the finger joints' motors
+    pad_stiffness: Optional[float] = None     # [N/m] contact stiffness of the pads; None: rigid
+    pad_damping: Optional[float] = None       # [N s/m] with pad_stiffness
+
+    def __post_init__(self):
+        if self.pad_stiffness is not None and self.pad_damping is None:
+            raise ValueError("hand: a pad_stiffness needs a pad_damping")
+        if self.actuator_torque is not None and self.actuator_torque <= 0:
+            raise ValueError(f"hand.actuator_torque must be > 0, got {self.actuator_torque}")
+        if not 0.0 < self.servo_gain <= 1.0:
+            raise ValueError(f"hand.servo_gain must be in (0, 1], got {self.servo_gain}")
 
 
 @_config

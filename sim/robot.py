@@ -120,16 +120,34 @@ def pad_levers() -> dict[str, list[float]]:
     return out
 
 
-def fingertip_force_limits(max_torque: float, thumb_factor: float = 1.0) -> np.ndarray:
+def fingertip_force_limits(max_torque: float, thumb_factor: float = 1.0,
+                           servo: bool = False) -> np.ndarray:
     """(5,) a ceiling [N] on the force a finger's own motors can press its pad with, in
     :data:`FINGERS` order: every flexion joint's torque limit over its lever to the pad centre,
     summed (as if all of them pushed along the same line at once; no posture does better). A
-    fingertip reading above it is not the finger's squeeze."""
+    fingertip reading above it is not the finger's squeeze. ``max_torque``: every joint's limit,
+    or with ``servo`` the stall torque of each actuator's servo, shared over its joints as
+    :func:`servo_shares` says."""
+    share = servo_shares() if servo else None
     out = []
     for finger, levers in pad_levers().items():
         tau = max_torque * (thumb_factor if finger == "thumb" else 1.0)
-        out.append(sum(tau / r for r in levers))
+        joints = [f"{finger}_{j}" for j in ("proximal", "medial", "distal")]
+        caps = [tau * (share[j] if share else 1.0) for j in joints]
+        out.append(sum(c / r for c, r in zip(caps, levers)))
     return np.array(out)
+
+
+def servo_shares() -> dict[str, float]:
+    """finger joint -> its share of its actuator's torque: m_j / sum(m_k^2) over the actuator's
+    joints k (multipliers m). Joint torques in these shares, tau_j = share_j tau, do the work of
+    an actuator torque tau on the coupled motion q_j = m_j theta: sum_j m_j tau_j = tau."""
+    out = {}
+    for a, joints in actuator_coupling().items():
+        norm = sum(m * m for m in joints.values())
+        for j, m in joints.items():
+            out[j] = m / norm
+    return out
 
 
 # --------------------------------------------------------------------------------------------
@@ -279,9 +297,13 @@ class Robot:
     arm_effort: np.ndarray
     finger_effort: float
     thumb_factor: float = 1.0
+    actuator_torque: float | None = None   # [Nm] servo stall torque; None: per-joint limits
+    servo_gain: float = 0.2                # position gain of the finger joints' motors
 
     @classmethod
-    def load(cls, p, finger_effort: float, thumb_factor: float) -> "Robot":
+    def load(cls, p, finger_effort: float, thumb_factor: float, hand=None) -> "Robot":
+        """Load the robot into client ``p``. ``hand`` (a :class:`sim.config.HandConfig`, or
+        None for stiff joint motors and rigid pads): the servo and pad keys, applied here."""
         body = p.loadURDF(str(urdf_path(finger_effort)), [0, 0, 0], [0, 0, 0, 1],
                           useFixedBase=True, flags=p.URDF_USE_INERTIA_FROM_FILE)
         names = {}
@@ -302,9 +324,18 @@ class Robot:
         for j in range(p.getNumJoints(body)):
             p.changeDynamics(body, j, linearDamping=0.0, angularDamping=0.0)
         arm = [names[n] for n in ARM_JOINTS]
+        if hand is not None:
+            for j in pads:
+                kw = {"lateralFriction": hand.pad_friction}
+                if getattr(hand, "pad_stiffness", None) is not None:
+                    kw.update(contactStiffness=hand.pad_stiffness, contactDamping=hand.pad_damping)
+                p.changeDynamics(body, j, **kw)
         return cls(p, body, arm, flange, finger, pads,
-                   np.array([lower[n] for n in ARM_JOINTS]), np.array([upper[n] for n in ARM_JOINTS]),
-                   np.array([effort[n] for n in ARM_JOINTS]), finger_effort, thumb_factor)
+                   np.array([lower[n] for n in ARM_JOINTS]),
+                   np.array([upper[n] for n in ARM_JOINTS]),
+                   np.array([effort[n] for n in ARM_JOINTS]), finger_effort, thumb_factor,
+                   actuator_torque=getattr(hand, "actuator_torque", None),
+                   servo_gain=float(getattr(hand, "servo_gain", 0.2)))
 
     # ---- state ----------------------------------------------------------------------------
     def finger_targets(self, hand) -> dict[int, float]:
@@ -357,16 +388,41 @@ class Robot:
         self.p.setJointMotorControlArray(self.body, self.arm, self.p.VELOCITY_CONTROL,
                                          forces=[0.0] * 7)
 
+    def joint_torque_limits(self, js: list[int]) -> list[float]:
+        """[Nm] the force limit of each finger joint's motor in ``js``: ``finger_effort``, or with
+        a servo model (``actuator_torque``) its share of its actuator's stall torque
+        (:func:`servo_shares`); the thumb's ``thumb_factor`` times that."""
+        share = servo_shares()
+        name = {j: n for n, j in self.finger_joints.items()}
+        out = []
+        for j in js:
+            f = self.thumb_factor if name[j].startswith("thumb") else 1.0
+            tau = (self.finger_effort if self.actuator_torque is None
+                   else self.actuator_torque * share[name[j]])
+            out.append(f * tau)
+        return out
+
+    def force_ceiling(self) -> np.ndarray:
+        """(5,) :func:`fingertip_force_limits` of this robot's finger motors [N]."""
+        if self.actuator_torque is None:
+            return fingertip_force_limits(self.finger_effort, self.thumb_factor)
+        return fingertip_force_limits(self.actuator_torque, self.thumb_factor, servo=True)
+
     def command_hand(self, hand) -> None:
-        """Coupled joint position control: every finger joint tracks multiplier x command."""
+        """Coupled joint position control: every finger joint tracks multiplier x command.
+
+        Each joint's motor is PyBullet's position motor (a PD velocity servo solved as a
+        constraint: position gain ``servo_gain``, velocity gain 1) pushing with up to its torque
+        limit (:meth:`joint_torque_limits`): with a servo model the actuator's stall torque shared
+        over its joints, so that a stalled finger presses with the work of one servo at its stall
+        torque, sum_j m_j tau_j = stall torque.
+        """
         t = self.finger_targets(hand)
         js = list(t)
         if not hasattr(self, "_efforts"):
-            thumb = {self.finger_joints[n] for n in self.finger_joints if n.startswith("thumb")}
-            self._efforts = [self.finger_effort * (self.thumb_factor if j in thumb else 1.0)
-                             for j in js]
+            self._efforts = self.joint_torque_limits(js)
         self.p.setJointMotorControlArray(self.body, js, self.p.POSITION_CONTROL,
                                          targetPositions=[t[j] for j in js],
                                          forces=self._efforts,
-                                         positionGains=[0.2] * len(js),
+                                         positionGains=[self.servo_gain] * len(js),
                                          velocityGains=[1.0] * len(js))

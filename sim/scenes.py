@@ -142,9 +142,7 @@ class World:
         p.setGravity(0, 0, phys.gravity)
         # the robot first: contact friction directions depend on the order bodies are created
         robot = Robot.load(p, finger_effort=scene.hand.max_torque,
-                           thumb_factor=scene.hand.thumb_factor)
-        for j in robot.pads:
-            p.changeDynamics(robot.body, j, lateralFriction=scene.hand.pad_friction)
+                           thumb_factor=scene.hand.thumb_factor, hand=scene.hand)
         plane = p.createMultiBody(0, p.createCollisionShape(p.GEOM_PLANE),
                                   p.createVisualShape(p.GEOM_PLANE, rgbaColor=[0.9, 0.9, 0.9, 1]))
         t = scene.table

@@ -15,7 +15,7 @@ then a noise model (:data:`NOISE_MODELS`, chosen by name) is applied:
 The sensors also judge their own readings (noise free, per recorded step): a fingertip force
 above :data:`PHANTOM_N` while that pad touches nothing (no PyBullet contact point on it with
 penetration or normal force, in any physics step of the recorded step), or above the ceiling of
-what the finger's motors can press with (:func:`sim.robot.fingertip_force_limits`), is not touch;
+what the finger's motors can press with (:meth:`sim.robot.Robot.force_ceiling`), is not touch;
 :meth:`TactileSensors.failure` names the first such reading. A demonstration with one is a failed
 demonstration (the pad's reaction also carries its own inertia: a jerk of the arm reads as force).
 """
@@ -25,7 +25,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .robot import FINGERS, fingertip_force_limits
+from .robot import FINGERS
 
 PHANTOM_N = 0.5     # [N] a fingertip reading above this with nothing in contact is not touch
 
@@ -72,8 +72,7 @@ class TactileSensors:
         self._pad_mass = np.array([p.getDynamicsInfo(robot.body, j)[0] for j in robot.pads])
         self._gravity = float(p.getPhysicsEngineParameters()["gravityAccelerationZ"])
         self.force_limit = (np.asarray(force_limit, dtype=float) * np.ones(5)
-                            if force_limit is not None else
-                            fingertip_force_limits(robot.finger_effort, robot.thumb_factor))
+                            if force_limit is not None else robot.force_ceiling())
         self._pad_of = {j: k for k, j in enumerate(robot.pads)}
         self._touched = np.zeros(5, dtype=bool)
         self.step = 0                   # recorded steps read so far

@@ -200,3 +200,54 @@ def test_the_hardness_demo_that_jerked_the_arm_is_now_smooth_and_clean(scene_con
     assert failure is None
     step = np.abs(np.diff(demo.arrays["arm_joints"], axis=0)).max()
     assert step < 0.1                                 # rad per recorded step (1/60 s)
+
+
+# ---- the optional servo and pad model (sim.robot, conf keys scene.hand.*) --------------------
+def test_servo_shares_do_the_work_of_one_actuator_torque():
+    """Joint torques in the shares do the actuator torque's work on the coupled motion."""
+    from sim.robot import actuator_coupling, servo_shares
+    share = servo_shares()
+    for a, joints in actuator_coupling().items():
+        assert sum(m * share[j] for j, m in joints.items()) == pytest.approx(1.0, abs=1e-12)
+        # and they are the least-norm such torques: proportional to the multipliers
+        ratios = {share[j] / m for j, m in joints.items()}
+        assert max(ratios) - min(ratios) < 1e-12
+
+
+def test_hand_keys_are_checked():
+    from sim.config import HandConfig
+    HandConfig(max_torque=0.3, pad_friction=0.5, actuator_torque=0.5, pad_stiffness=3000.0,
+               pad_damping=20.0)
+    with pytest.raises(ValueError, match="pad_damping"):
+        HandConfig(max_torque=0.3, pad_friction=0.5, pad_stiffness=3000.0)
+    with pytest.raises(ValueError, match="actuator_torque"):
+        HandConfig(max_torque=0.3, pad_friction=0.5, actuator_torque=0.0)
+    with pytest.raises(ValueError, match="servo_gain"):
+        HandConfig(max_torque=0.3, pad_friction=0.5, servo_gain=0.0)
+
+
+@pytest.mark.slow
+def test_servo_and_pad_keys_reach_pybullet(scene_dict):
+    from sim.config import SceneConfig
+    from sim.robot import actuator_coupling
+    from sim.scenes import World
+    d = scene_dict("hardness")
+    d = {**d, "hand": {**d["hand"], "actuator_torque": 0.52, "pad_stiffness": 3000.0,
+                       "pad_damping": 20.0, "pad_friction": 0.8}}
+    world = World.build(SceneConfig.from_dict(d))
+    try:
+        p, r = world.p, world.robot
+        for j in r.pads:
+            info = p.getDynamicsInfo(r.body, j)
+            assert info[1] == pytest.approx(0.8)                  # lateral friction
+            assert (info[8], info[9]) == (pytest.approx(20.0), pytest.approx(3000.0))
+        names = {j: n for n, j in r.finger_joints.items()}
+        js = list(r.finger_targets(np.zeros(5)))
+        for j, tau in zip(js, r.joint_torque_limits(js)):
+            n = names[j]
+            mult = next(c for c in actuator_coupling().values() if n in c)
+            want = 0.52 * mult[n] / sum(m * m for m in mult.values())
+            want *= d["hand"]["thumb_factor"] if n.startswith("thumb") else 1.0
+            assert tau == pytest.approx(want, rel=1e-12)
+    finally:
+        world.close()

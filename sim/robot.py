@@ -53,6 +53,7 @@ MOUNT_AXIS_Y = 0.07           # where the flange axis meets the palm, along the 
 PALM_HALF = (0.012, 0.048, 0.046)   # palm box half sizes (x, y, z) [m], y centred at 0.045
 PHALANX_WIDTH = 0.015
 DISTAL_LENGTH = 0.022
+PAD_CENTRE = (-0.0055, 0.002, 0.0)    # the pad box's centre in the fingertip frame [m]
 
 
 def panda_urdf_path() -> Path:
@@ -90,6 +91,63 @@ def mount_transform() -> tuple[np.ndarray, np.ndarray]:
     R = np.stack([x_p, y_p, z_p], axis=1)
     xyz = np.array([0.0, 0.0, MOUNT_OFFSET]) - R @ np.array([0.0, MOUNT_AXIS_Y, 0.0])
     return xyz, R
+
+
+def _rz(a: float) -> np.ndarray:
+    c, s_ = math.cos(a), math.sin(a)
+    return np.array([[c, -s_, 0.0], [s_, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def pad_levers() -> dict[str, list[float]]:
+    """finger -> distance [m] from each of its flexion joints' axes (proximal, medial, distal)
+    to its pad's centre, finger straight (every flexion joint at 0). Flexion joints turn about
+    their local z axis and a phalanx extends along local -y, so the levers lie in that plane."""
+    fig = hand_figures()
+    tip = fig["fingertip_frame"]
+    R_tip = _rz(tip["rpy"][2])
+    pad = np.asarray(tip["xyz"], float) + R_tip @ np.asarray(PAD_CENTRE, float)
+    out = {}
+    for finger in FINGERS:
+        if finger == "thumb":
+            L = fig["thumb_phalanx_length"]
+            R_d = _rz(fig["thumb"]["distal_joint"]["rpy"][2])
+        else:
+            L = fig["phalanx_length"]
+            R_d = np.eye(3)
+        in_medial = np.array([0.0, -L, 0.0]) + R_d @ pad        # pad centre in the medial frame
+        in_proximal = np.array([0.0, -L, 0.0]) + in_medial
+        out[finger] = [float(np.hypot(*v[:2])) for v in (in_proximal, in_medial, pad)]
+    return out
+
+
+def fingertip_force_limits(max_torque: float, thumb_factor: float = 1.0,
+                           servo: bool = False) -> np.ndarray:
+    """(5,) a ceiling [N] on the force a finger's own motors can press its pad with, in
+    :data:`FINGERS` order: every flexion joint's torque limit over its lever to the pad centre,
+    summed (as if all of them pushed along the same line at once; no posture does better). A
+    fingertip reading above it is not the finger's squeeze. ``max_torque``: every joint's limit,
+    or with ``servo`` the stall torque of each actuator's servo, shared over its joints as
+    :func:`servo_shares` says."""
+    share = servo_shares() if servo else None
+    out = []
+    for finger, levers in pad_levers().items():
+        tau = max_torque * (thumb_factor if finger == "thumb" else 1.0)
+        joints = [f"{finger}_{j}" for j in ("proximal", "medial", "distal")]
+        caps = [tau * (share[j] if share else 1.0) for j in joints]
+        out.append(sum(c / r for c, r in zip(caps, levers)))
+    return np.array(out)
+
+
+def servo_shares() -> dict[str, float]:
+    """finger joint -> its share of its actuator's torque: m_j / sum(m_k^2) over the actuator's
+    joints k (multipliers m). Joint torques in these shares, tau_j = share_j tau, do the work of
+    an actuator torque tau on the coupled motion q_j = m_j theta: sum_j m_j tau_j = tau."""
+    out = {}
+    for a, joints in actuator_coupling().items():
+        norm = sum(m * m for m in joints.values())
+        for j, m in joints.items():
+            out[j] = m / norm
+    return out
 
 
 # --------------------------------------------------------------------------------------------
@@ -149,7 +207,7 @@ def hand_urdf_fragment(finger_effort: float = 0.5) -> str:
         out.append(_joint(f"{finger}_pad_joint", "fixed", parent, f"{finger}_pad", tip["xyz"],
                           tip["rpy"]))
         # the pad covers the distal phalanx's palm side: 12 x 22 x 15 mm, just inside the pulp
-        out.append(_box_link(f"{finger}_pad", [0.012, DISTAL_LENGTH, w], [-0.0055, 0.002, 0.0],
+        out.append(_box_link(f"{finger}_pad", [0.012, DISTAL_LENGTH, w], list(PAD_CENTRE),
                              0.004, pad_rgba))
 
     for finger in ("index", "middle", "ring", "little"):
@@ -239,9 +297,13 @@ class Robot:
     arm_effort: np.ndarray
     finger_effort: float
     thumb_factor: float = 1.0
+    actuator_torque: float | None = None   # [Nm] servo stall torque; None: per-joint limits
+    servo_gain: float = 0.2                # position gain of the finger joints' motors
 
     @classmethod
-    def load(cls, p, finger_effort: float, thumb_factor: float) -> "Robot":
+    def load(cls, p, finger_effort: float, thumb_factor: float, hand=None) -> "Robot":
+        """Load the robot into client ``p``. ``hand`` (a :class:`sim.config.HandConfig`, or
+        None for stiff joint motors and rigid pads): the servo and pad keys, applied here."""
         body = p.loadURDF(str(urdf_path(finger_effort)), [0, 0, 0], [0, 0, 0, 1],
                           useFixedBase=True, flags=p.URDF_USE_INERTIA_FROM_FILE)
         names = {}
@@ -262,9 +324,18 @@ class Robot:
         for j in range(p.getNumJoints(body)):
             p.changeDynamics(body, j, linearDamping=0.0, angularDamping=0.0)
         arm = [names[n] for n in ARM_JOINTS]
+        if hand is not None:
+            for j in pads:
+                kw = {"lateralFriction": hand.pad_friction}
+                if getattr(hand, "pad_stiffness", None) is not None:
+                    kw.update(contactStiffness=hand.pad_stiffness, contactDamping=hand.pad_damping)
+                p.changeDynamics(body, j, **kw)
         return cls(p, body, arm, flange, finger, pads,
-                   np.array([lower[n] for n in ARM_JOINTS]), np.array([upper[n] for n in ARM_JOINTS]),
-                   np.array([effort[n] for n in ARM_JOINTS]), finger_effort, thumb_factor)
+                   np.array([lower[n] for n in ARM_JOINTS]),
+                   np.array([upper[n] for n in ARM_JOINTS]),
+                   np.array([effort[n] for n in ARM_JOINTS]), finger_effort, thumb_factor,
+                   actuator_torque=getattr(hand, "actuator_torque", None),
+                   servo_gain=float(getattr(hand, "servo_gain", 0.2)))
 
     # ---- state ----------------------------------------------------------------------------
     def finger_targets(self, hand) -> dict[int, float]:
@@ -317,16 +388,41 @@ class Robot:
         self.p.setJointMotorControlArray(self.body, self.arm, self.p.VELOCITY_CONTROL,
                                          forces=[0.0] * 7)
 
+    def joint_torque_limits(self, js: list[int]) -> list[float]:
+        """[Nm] the force limit of each finger joint's motor in ``js``: ``finger_effort``, or with
+        a servo model (``actuator_torque``) its share of its actuator's stall torque
+        (:func:`servo_shares`); the thumb's ``thumb_factor`` times that."""
+        share = servo_shares()
+        name = {j: n for n, j in self.finger_joints.items()}
+        out = []
+        for j in js:
+            f = self.thumb_factor if name[j].startswith("thumb") else 1.0
+            tau = (self.finger_effort if self.actuator_torque is None
+                   else self.actuator_torque * share[name[j]])
+            out.append(f * tau)
+        return out
+
+    def force_ceiling(self) -> np.ndarray:
+        """(5,) :func:`fingertip_force_limits` of this robot's finger motors [N]."""
+        if self.actuator_torque is None:
+            return fingertip_force_limits(self.finger_effort, self.thumb_factor)
+        return fingertip_force_limits(self.actuator_torque, self.thumb_factor, servo=True)
+
     def command_hand(self, hand) -> None:
-        """Coupled joint position control: every finger joint tracks multiplier x command."""
+        """Coupled joint position control: every finger joint tracks multiplier x command.
+
+        Each joint's motor is PyBullet's position motor (a PD velocity servo solved as a
+        constraint: position gain ``servo_gain``, velocity gain 1) pushing with up to its torque
+        limit (:meth:`joint_torque_limits`): with a servo model the actuator's stall torque shared
+        over its joints, so that a stalled finger presses with the work of one servo at its stall
+        torque, sum_j m_j tau_j = stall torque.
+        """
         t = self.finger_targets(hand)
         js = list(t)
         if not hasattr(self, "_efforts"):
-            thumb = {self.finger_joints[n] for n in self.finger_joints if n.startswith("thumb")}
-            self._efforts = [self.finger_effort * (self.thumb_factor if j in thumb else 1.0)
-                             for j in js]
+            self._efforts = self.joint_torque_limits(js)
         self.p.setJointMotorControlArray(self.body, js, self.p.POSITION_CONTROL,
                                          targetPositions=[t[j] for j in js],
                                          forces=self._efforts,
-                                         positionGains=[0.2] * len(js),
+                                         positionGains=[self.servo_gain] * len(js),
                                          velocityGains=[1.0] * len(js))

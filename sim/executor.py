@@ -73,13 +73,15 @@ def inverse_dynamics_torque(world: World, q_des, qd_des, qdd_des, kp=400.0, kd=4
 
 
 def rollout(world: World, arm_q: np.ndarray, hand: np.ndarray, sensors: TactileSensors,
-            controller: str = "position") -> dict[str, np.ndarray]:
+            controller: str = "position", closure: "TouchClosure | None" = None
+            ) -> dict[str, np.ndarray]:
     """Drive the robot along joint targets ``arm_q`` (T, 7) and actuator commands ``hand`` (T, 5).
 
     The robot must already be at ``arm_q[0]``. Between two recorded steps the arm targets are
-    interpolated linearly over the substeps. Returns (T, c) arrays: tactile [mN], hand (the
-    commands), hand_measured, arm_joints, arm_pose (PyBullet's flange pose, wxyz), time and
-    object_pose (7 per object).
+    interpolated linearly over the substeps. ``closure`` (a :class:`TouchClosure`): the hand
+    commands come from it, step by step, given the readings so far (else ``hand`` as it is).
+    Returns (T, c) arrays: tactile [mN], hand (the commands), hand_measured, arm_joints,
+    arm_pose (PyBullet's flange pose, wxyz), time and object_pose (7 per object).
     """
     p, r = world.p, world.robot
     T = len(arm_q)
@@ -97,7 +99,11 @@ def rollout(world: World, arm_q: np.ndarray, hand: np.ndarray, sensors: TactileS
     for t in range(T):
         target = np.asarray(arm_q[t], dtype=float)
         v = (target - prev) / rec_dt
-        r.command_hand(hand[t])
+        if closure is None:
+            cmd = hand[t]
+            r.command_hand(cmd)
+        else:
+            cmd = closure.command(t, r)
         for k in range(1, n + 1):
             s = k / n
             q_k = prev + s * (target - prev)
@@ -113,7 +119,9 @@ def rollout(world: World, arm_q: np.ndarray, hand: np.ndarray, sensors: TactileS
         q, _ = r.arm_state()
         fp = r.flange_pose()
         out["tactile"].append(sensors.read())
-        out["hand"].append(np.asarray(hand[t], dtype=float))
+        if closure is not None:
+            closure.observe(t, out["tactile"][-1])
+        out["hand"].append(np.asarray(cmd, dtype=float))
         out["hand_measured"].append(r.hand_measured())
         out["arm_joints"].append(q)
         out["arm_pose"].append(np.concatenate([fp[:3], xyzw_to_wxyz(fp[3:])]))
@@ -123,6 +131,112 @@ def rollout(world: World, arm_q: np.ndarray, hand: np.ndarray, sensors: TactileS
     arrays["arm_pose"][:, 3:] = make_continuous(q / np.linalg.norm(q, axis=1, keepdims=True))
     arrays["time"] = np.arange(T) * rec_dt
     return arrays
+
+
+# the actuators' fingertips (FINGERS indices), in ACTUATORS order; thumb abduction has none
+ACTUATOR_FINGERS = ([0], [], [1], [2], [3, 4])
+CLOSURE_MIN_RISE = 0.05     # [rad] an actuator whose command rises less at the end does not close
+
+
+class TouchClosure:
+    """A touch-driven final closure: each finger closes until its fingertip force reaches the
+    set point, then holds that force.
+
+    ``hand`` (T, 5): the open-loop actuator commands; ``target_mN`` (15,): the anticipated final
+    touch (e.g. a posterior's mean at the last step); a finger whose anticipated force (norm)
+    is at least ``min_force`` [N] is force-driven. Each flexion actuator with a force-driven
+    fingertip closes as commanded from the start of its final closure (the last step where its
+    command lay within 5 % of its lowest value, counted from the lowest to the final command)
+    and on past the command's end at the mean closing speed of the command's rise, up to its
+    range, until the summed force (norm) of its force-driven fingertips, as the sensors read it
+    at a recorded step, reaches the sum of their set points. From the next step on it holds:
+
+    - ``hold="force"``: the position goal goes on closing as commanded (never back from where
+      it was; the servo keeps pressing) and the servo's torque (current) limit becomes a force
+      loop: every recorded step it is scaled by
+      set point / read force (the ratio clipped to [0.5, 2], the limit to [2 %, 100 %] of the
+      motors' own), so that the stalled finger presses with the set point;
+    - ``hold="torque"``: the same, scaled once at the step the set point was reached;
+    - ``hold="command"``: the position goal stays where it was, at full torque.
+
+    Every other actuator (thumb abduction, fingers anticipated without contact) follows
+    ``hand``. After a rollout ``held_at`` (5,) is the step at which each actuator reached its
+    set point (-1: it did not; -2: not force-driven), ``set_point`` (5,) its set point [N] (nan
+    where not force-driven) and ``effort_scale`` (5,) its final share of its torque limit.
+    """
+
+    HOLDS = ("force", "torque", "command")
+
+    def __init__(self, hand, target_mN, min_force: float, hold: str = "force"):
+        from .robot import actuator_ranges
+        self.hand = np.asarray(hand, dtype=float)
+        target = np.asarray(target_mN, dtype=float)
+        if self.hand.ndim != 2 or self.hand.shape[1] != 5:
+            raise ValueError(f"TouchClosure wants hand commands (T, 5), got {self.hand.shape}")
+        if target.shape != (15,) or not np.isfinite(target).all():
+            raise ValueError(f"TouchClosure wants a finite anticipated touch (15,) [mN], got "
+                             f"shape {target.shape}")
+        if hold not in self.HOLDS:
+            raise ValueError(f"TouchClosure hold must be one of {self.HOLDS}, not {hold!r}")
+        self.hold = hold
+        T = len(self.hand)
+        force = np.linalg.norm(target.reshape(5, 3), axis=1) / 1000.0
+        self.upper = actuator_ranges()[:, 1]
+        self.set_point = np.full(5, np.nan)
+        self.fingers: list[list[int]] = [[] for _ in range(5)]
+        self.start = np.full(5, T)
+        self.end = np.full(5, T)
+        self.rate = np.zeros(5)
+        self.held_at = np.full(5, -2)
+        self.hold_value = np.zeros(5)
+        self.effort_scale = np.ones(5)
+        for a, fingers in enumerate(ACTUATOR_FINGERS):
+            wanted = [k for k in fingers if force[k] >= min_force]
+            u = self.hand[:, a]
+            lo = float(u.min())
+            rise = float(u[-1]) - lo
+            if not wanted or rise < CLOSURE_MIN_RISE:
+                continue
+            t0 = int(np.flatnonzero(u <= lo + 0.05 * rise)[-1])
+            t1 = t0 + int(np.argmax(u[t0:] >= lo + 0.95 * rise))
+            self.fingers[a] = wanted
+            self.set_point[a] = float(force[wanted].sum())
+            self.start[a], self.end[a] = t0, t1
+            self.rate[a] = (u[t1] - u[t0]) / max(t1 - t0, 1)
+            self.held_at[a] = -1
+        self._last = self.hand[0].copy()
+
+    def command(self, t: int, robot) -> np.ndarray:
+        """Command ``robot``'s hand for step ``t``; returns the actuator commands (5,)."""
+        cmd = self.hand[t].copy()
+        for a in np.flatnonzero(self.held_at >= -1):
+            if self.held_at[a] >= 0:      # the goal kept (force, torque: the closure goes on)
+                cmd[a] = (self.hold_value[a] if self.hold == "command"
+                          else max(cmd[a], self.hold_value[a]))
+            elif t > self.end[a]:       # on past the command's end at its closing speed
+                on = self.hand[self.end[a], a] + self.rate[a] * (t - self.end[a])
+                cmd[a] = min(max(cmd[a], on), self.upper[a])
+        self._last = cmd
+        robot.command_hand(cmd, None if (self.effort_scale == 1.0).all() else self.effort_scale)
+        return cmd
+
+    def observe(self, t: int, reading_mN: np.ndarray) -> None:
+        """The sensors' reading (15,) [mN] after step ``t``."""
+        force = np.linalg.norm(np.asarray(reading_mN, dtype=float).reshape(5, 3), axis=1) / 1000.0
+        for a in np.flatnonzero(self.held_at >= -1):
+            f = float(force[self.fingers[a]].sum())
+            if self.held_at[a] == -1:
+                if t >= self.start[a] and f >= self.set_point[a]:
+                    self.held_at[a] = t
+                    self.hold_value[a] = self._last[a]
+                    if self.hold != "command":
+                        self._scale(a, f)
+            elif self.hold == "force":
+                self._scale(a, f)
+
+    def _scale(self, a: int, f: float) -> None:
+        ratio = np.clip(self.set_point[a] / max(f, 1e-6), 0.5, 2.0)
+        self.effort_scale[a] = float(np.clip(self.effort_scale[a] * ratio, 0.02, 1.0))
 
 
 def check_grasp(world: World, tactile_mN: np.ndarray, expected: list[int] | None = None,
@@ -157,7 +271,8 @@ def check_grasp(world: World, tactile_mN: np.ndarray, expected: list[int] | None
 def execute(scene: SceneConfig | dict, arm, hand, arm_kind: str = "pose", sensor_noise="default", seed: int = 0,
             controller: str = "position", strict: bool = False, world: World | None = None,
             target: str | None = None, placement=None, start=None,
-            start_blend: float = START_BLEND) -> ExecutionResult:
+            start_blend: float = START_BLEND, touch_target=None,
+            touch_hold: str = "force") -> ExecutionResult:
     """Execute arm trajectory ``arm`` (T, 7) and hand trajectory ``hand`` (T, 5) in ``scene``
     (a SceneConfig or its dict; ``world``: an already built world of it to reuse).
 
@@ -172,7 +287,10 @@ def execute(scene: SceneConfig | dict, arm, hand, arm_kind: str = "pose", sensor
     pose is unreachable and comes back as ``failure`` with the arm held at the last waypoint
     reached. With ``strict`` any waypoint missed by more than ``IK_TOL_POS`` / ``IK_TOL_ROT``
     raises ``ValueError``. ``controller``: "position" or
-    "inverse_dynamics". ``target``: the object the motion should grasp; a grasp that holds
+    "inverse_dynamics" (the arm; the hand follows ``hand``), or "touch": the arm by position
+    control and the hand's final closure driven by touch towards ``touch_target`` (15,) [mN],
+    the anticipated final touch (:class:`TouchClosure`, holding as ``touch_hold`` says;
+    ``extra["closure"]`` tells each actuator's set point and the step it held at). ``target``: the object the motion should grasp; a grasp that holds
     another object instead is a failure.
 
     ``placement`` ({object: (x, y, yaw [rad])}, e.g. a test demo's true placement,
@@ -189,6 +307,17 @@ def execute(scene: SceneConfig | dict, arm, hand, arm_kind: str = "pose", sensor
     hand = np.asarray(hand.detach().cpu() if hasattr(hand, "detach") else hand, dtype=float)
     if arm.ndim != 2 or arm.shape[1] != 7 or hand.shape != (len(arm), 5):
         raise ValueError(f"execute wants arm (T, 7) and hand (T, 5), got {arm.shape}, {hand.shape}")
+    if controller == "touch":
+        if touch_target is None:
+            raise ValueError("execute: controller 'touch' needs touch_target, the anticipated "
+                             "final touch (15,) [mN]")
+        touch_target = np.asarray(touch_target.detach().cpu() if hasattr(touch_target, "detach")
+                                  else touch_target, dtype=float)
+        TouchClosure(hand, touch_target, 0.0, touch_hold)     # its input checks, up front
+    elif touch_target is not None:
+        raise ValueError(f"execute: touch_target is for controller 'touch', not {controller!r}")
+    elif controller not in ("position", "inverse_dynamics"):
+        raise ValueError(f"unknown controller {controller!r}: position, inverse_dynamics or touch")
     if start is not None:
         start = (np.asarray(start[0], dtype=float).reshape(-1),
                  np.asarray(start[1], dtype=float).reshape(-1))
@@ -254,7 +383,17 @@ def execute(scene: SceneConfig | dict, arm, hand, arm_kind: str = "pose", sensor
             q_arm[0], hand[0] = start
         world.reset(q_arm[0], hand[0])
         sensors = TactileSensors(world.robot, sensor_noise, np.random.default_rng(seed))
-        rec = rollout(world, q_arm, hand, sensors, controller)
+        closure = None
+        if controller == "touch":
+            closure = TouchClosure(hand, touch_target, world.scene.success.min_finger_force,
+                                   touch_hold)
+        rec = rollout(world, q_arm, hand, sensors,
+                      "position" if controller == "touch" else controller, closure)
+        if closure is not None:
+            extra["closure"] = {"set_point": closure.set_point.tolist(),
+                                "held_at": closure.held_at.tolist(),
+                                "start": closure.start.tolist(),
+                                "effort_scale": closure.effort_scale.tolist()}
         if failure is None:
             failure = check_grasp(world, rec["tactile"][-1] if world.scene.check_noisy
                                   else noise_free_reading(world.robot))

@@ -408,21 +408,30 @@ class Robot:
             return fingertip_force_limits(self.finger_effort, self.thumb_factor)
         return fingertip_force_limits(self.actuator_torque, self.thumb_factor, servo=True)
 
-    def command_hand(self, hand) -> None:
+    def command_hand(self, hand, effort_scale=None) -> None:
         """Coupled joint position control: every finger joint tracks multiplier x command.
 
         Each joint's motor is PyBullet's position motor (a PD velocity servo solved as a
         constraint: position gain ``servo_gain``, velocity gain 1) pushing with up to its torque
         limit (:meth:`joint_torque_limits`): with a servo model the actuator's stall torque shared
         over its joints, so that a stalled finger presses with the work of one servo at its stall
-        torque, sum_j m_j tau_j = stall torque.
+        torque, sum_j m_j tau_j = stall torque. ``effort_scale`` (5,) in :data:`ACTUATORS` order:
+        each actuator's joints push with up to that share of their torque limits (a servo's
+        current limit; None: the full limits).
         """
         t = self.finger_targets(hand)
         js = list(t)
         if not hasattr(self, "_efforts"):
             self._efforts = self.joint_torque_limits(js)
+            of = {j: a for a, jn in enumerate(ACTUATORS) for n in actuator_coupling()[jn]
+                  for j in [self.finger_joints[n]]}
+            self._actuator_of = np.array([of[j] for j in js])
+        forces = self._efforts
+        if effort_scale is not None:
+            scale = np.asarray(effort_scale, dtype=float)[self._actuator_of]
+            forces = [float(f * s) for f, s in zip(self._efforts, scale)]
         self.p.setJointMotorControlArray(self.body, js, self.p.POSITION_CONTROL,
                                          targetPositions=[t[j] for j in js],
-                                         forces=self._efforts,
+                                         forces=forces,
                                          positionGains=[self.servo_gain] * len(js),
                                          velocityGains=[1.0] * len(js))

@@ -247,7 +247,10 @@ def evaluate(cfg: DictConfig, models: dict, train_demos, train_labels, test_ds, 
                               post.mean[:, hand].detach().cpu().numpy(), arm_kind=cfg.data.arm,
                               sensor_noise=cfg.data.sensor_noise,
                               seed=int(record.seed), controller=cfg.eval.controller,
-                              target=target, placement=placement, start=at_start)
+                              target=target, placement=placement, start=at_start,
+                              # controller=touch: the final closure towards the anticipated touch
+                              touch_target=(post.mean[-1, tac].detach().cpu().numpy()
+                                            if cfg.eval.controller == "touch" else None))
                 row.update(score_execution(cfg.data.arm, measured[i], s_star, res, layout))
                 (failures if row["failure"] else rows).append(row)
             per_demo.append(row)

@@ -19,6 +19,12 @@ on the motion, on the scenes' recorded datasets (recorded first where not cached
   and a ridge regression (standardised forces, penalty chosen by an inner leave-one-out,
   ``RidgeCV``). R^2 = 1 - PRESS / total sum of squares per output (the mean predicts
   1 - (n / (n - 1))^2, about -0.11 for 20 demos), averaged over outputs that vary;
+- variation (not by default): within each interaction of the train split, what each demo's
+  grasp drew (along the part, shift, depth, yaw, tilt; re-drawn from the demo's seed as the
+  demonstrator draws it, nothing simulated; the grasp pose so re-drawn is checked against the
+  recorded final flange position) predicted from the 15 final forces (LOO R^2, ridge as above),
+  and how much of the final flange position's variance each drawn variable explains alone
+  (LOO R^2 of the position from that variable, linear);
 - conditioning: TacProMPs fitted on the train split, conditioned on each test demo's final touch
   (eq. 10 picks the component); Delta_a^p (final flange position, cm) and Delta_h (final hand,
   rad) of the posterior mean and of the chosen component's prior mean against the test demo
@@ -47,7 +53,7 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
-MEASURES = ("smooth", "replay", "info", "cond", "phantom")
+MEASURES = ("smooth", "replay", "info", "cond", "phantom", "variation")
 DEFAULT_MEASURES = ("smooth", "replay", "info", "cond")
 
 
@@ -216,6 +222,49 @@ def information(ds) -> dict:
     return out
 
 
+def variation(scene, ds) -> dict:
+    """Within-interaction LOO R^2 of each demo's drawn grasp variation from its final touch, and
+    of the final flange position from each drawn variable (see the module text)."""
+    from sklearn.linear_model import LinearRegression, RidgeCV
+    from sklearn.pipeline import make_pipeline
+    from sklearn.preprocessing import StandardScaler
+    from sim.demonstrator import grasp_pose
+    from sim.scenes import World
+    names = ds.meta.get("info", {}).get("interactions")
+    rows, miss = {}, []
+    world = World.build(scene)
+    try:
+        for d in ds.demos:
+            lab = int(d.label)
+            pose, _, var = grasp_pose(world, scene.interactions[lab], np.random.default_rng(
+                int(d.seed)))
+            miss.append(float(np.linalg.norm(pose[:3] - d.arrays["arm_pose"][-1, :3])))
+            v = {"along": var["along"], "shift": var["shift"], "depth": var["depth"],
+                 "yaw": var["yaw"], "tilt_a": var["tilt"] * np.cos(var["tilt_axis"]),
+                 "tilt_b": var["tilt"] * np.sin(var["tilt_axis"])}
+            rows.setdefault(lab, []).append((d.arrays["tactile"][-1] / 1000.0, v,
+                                             d.arrays["arm_pose"][-1, :3]))
+    finally:
+        world.close()
+    ridge = lambda: make_pipeline(StandardScaler(), RidgeCV(alphas=np.logspace(-3, 4, 15)))
+    out = {"grasp_pose_vs_recorded_mm": stats(np.array(miss) * 1000.0)}
+    for lab, rs in sorted(rows.items()):
+        X = np.stack([r[0] for r in rs])
+        P = np.stack([r[2] for r in rs])
+        keys = list(rs[0][1])
+        V = np.array([[r[1][k] for k in keys] for r in rs])
+        row = {"n": len(rs)}
+        keep = V.std(0) > 1e-12
+        r2 = loo_r2(X, V[:, keep], ridge())
+        row["from_touch"] = {k: float(x) for k, x in zip(np.array(keys)[keep], r2)}
+        # the flange position's variance explained by each drawn variable alone (LOO, linear)
+        row["position_from"] = {k: float(loo_r2(V[:, [j]], P, LinearRegression()).mean())
+                                for j, k in enumerate(keys) if keep[j]}
+        row["position_from_all"] = float(loo_r2(V[:, keep], P, LinearRegression()).mean())
+        out[names[lab] if names else str(lab)] = row
+    return out
+
+
 def conditioning(cfg, train_path, test_path, components) -> dict:
     """Delta_a^p and Delta_h of the posterior mean vs the chosen component's prior mean."""
     from tacpromp_app.config import build_model
@@ -344,6 +393,8 @@ def measure_scene(scene_name: str, args) -> dict:
         out["phantom"]["seconds"] = round(time.perf_counter() - t0, 1)
     if "info" in args.measures:
         out["information"] = information(load_dataset(paths["train"]))
+    if "variation" in args.measures:
+        out["variation"] = variation(scene, load_dataset(paths["train"]))
     if "cond" in args.measures:
         t0 = time.perf_counter()
         with warnings.catch_warnings():

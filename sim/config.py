@@ -43,12 +43,24 @@ class HandConfig:
     servo_gain: float = 0.2             # position gain of the finger joints' motors
     pad_stiffness: Optional[float] = None     # [N/m] contact stiffness of the pads; None: rigid
     pad_damping: Optional[float] = None       # [N s/m] with pad_stiffness
+    servo_stiffness: Optional[float] = None   # [Nm/rad] each actuator's stiffness below stall:
+                                              # its motors push with at most stiffness x the
+                                              # position error (shared over the coupled joints;
+                                              # updated every physics step), up to their torque
+                                              # limits; None: stiff position motors
+    servo_floor: float = 0.1            # with servo_stiffness: the share of the torque limit
+                                        # the motors may always push with (holds the fingers
+                                        # against their own weight)
 
     def __post_init__(self):
         if self.pad_stiffness is not None and self.pad_damping is None:
             raise ValueError("hand: a pad_stiffness needs a pad_damping")
         if self.actuator_torque is not None and self.actuator_torque <= 0:
             raise ValueError(f"hand.actuator_torque must be > 0, got {self.actuator_torque}")
+        if self.servo_stiffness is not None and self.servo_stiffness <= 0:
+            raise ValueError(f"hand.servo_stiffness must be > 0, got {self.servo_stiffness}")
+        if not 0.0 <= self.servo_floor <= 1.0:
+            raise ValueError(f"hand.servo_floor must be in [0, 1], got {self.servo_floor}")
         if not 0.0 < self.servo_gain <= 1.0:
             raise ValueError(f"hand.servo_gain must be in (0, 1], got {self.servo_gain}")
 

@@ -96,6 +96,7 @@ def rollout(world: World, arm_q: np.ndarray, hand: np.ndarray, sensors: TactileS
         raise ValueError(f"unknown controller {controller!r}: position or inverse_dynamics")
     prev = np.asarray(arm_q[0], dtype=float)
     prev_v = np.zeros(7)
+    spring = r.servo_stiffness is not None      # finger servos of finite stiffness (sim.robot)
     for t in range(T):
         target = np.asarray(arm_q[t], dtype=float)
         v = (target - prev) / rec_dt
@@ -113,6 +114,8 @@ def rollout(world: World, arm_q: np.ndarray, hand: np.ndarray, sensors: TactileS
                 v_k = prev_v + s * (v - prev_v)
                 tau = inverse_dynamics_torque(world, q_k, v_k, (v - prev_v) / rec_dt)
                 r.command_arm_torque(np.clip(tau, -r.arm_effort * 3, r.arm_effort * 3))
+            if spring and k > 1:
+                r.servo_step()
             p.stepSimulation()
             sensors.accumulate()
         prev, prev_v = target, v
@@ -162,7 +165,8 @@ class TouchClosure:
     Every other actuator (thumb abduction, fingers anticipated without contact) follows
     ``hand``. After a rollout ``held_at`` (5,) is the step at which each actuator reached its
     set point (-1: it did not; -2: not force-driven), ``set_point`` (5,) its set point [N] (nan
-    where not force-driven) and ``effort_scale`` (5,) its final share of its torque limit.
+    where not force-driven), ``effort_scale`` (5,) its share of its torque limit after the last
+    reading and ``commanded_scale`` the share its motors had in the last step.
     """
 
     HOLDS = ("force", "torque", "command")
@@ -190,6 +194,7 @@ class TouchClosure:
         self.held_at = np.full(5, -2)
         self.hold_value = np.zeros(5)
         self.effort_scale = np.ones(5)
+        self.commanded_scale = np.ones(5)
         for a, fingers in enumerate(ACTUATOR_FINGERS):
             wanted = [k for k in fingers if force[k] >= min_force]
             u = self.hand[:, a]
@@ -217,6 +222,7 @@ class TouchClosure:
                 on = self.hand[self.end[a], a] + self.rate[a] * (t - self.end[a])
                 cmd[a] = min(max(cmd[a], on), self.upper[a])
         self._last = cmd
+        self.commanded_scale = self.effort_scale.copy()
         robot.command_hand(cmd, None if (self.effort_scale == 1.0).all() else self.effort_scale)
         return cmd
 
@@ -393,7 +399,8 @@ def execute(scene: SceneConfig | dict, arm, hand, arm_kind: str = "pose", sensor
             extra["closure"] = {"set_point": closure.set_point.tolist(),
                                 "held_at": closure.held_at.tolist(),
                                 "start": closure.start.tolist(),
-                                "effort_scale": closure.effort_scale.tolist()}
+                                "effort_scale": closure.effort_scale.tolist(),
+                                "last_step_effort_scale": closure.commanded_scale.tolist()}
         if failure is None:
             failure = check_grasp(world, rec["tactile"][-1] if world.scene.check_noisy
                                   else noise_free_reading(world.robot))

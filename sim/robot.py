@@ -299,6 +299,8 @@ class Robot:
     thumb_factor: float = 1.0
     actuator_torque: float | None = None   # [Nm] servo stall torque; None: per-joint limits
     servo_gain: float = 0.2                # position gain of the finger joints' motors
+    servo_stiffness: float | None = None   # [Nm/rad] actuator stiffness below stall (None: stiff)
+    servo_floor: float = 0.1
 
     @classmethod
     def load(cls, p, finger_effort: float, thumb_factor: float, hand=None) -> "Robot":
@@ -335,7 +337,9 @@ class Robot:
                    np.array([upper[n] for n in ARM_JOINTS]),
                    np.array([effort[n] for n in ARM_JOINTS]), finger_effort, thumb_factor,
                    actuator_torque=getattr(hand, "actuator_torque", None),
-                   servo_gain=float(getattr(hand, "servo_gain", 0.2)))
+                   servo_gain=float(getattr(hand, "servo_gain", 0.2)),
+                   servo_stiffness=getattr(hand, "servo_stiffness", None),
+                   servo_floor=float(getattr(hand, "servo_floor", 0.1)))
 
     # ---- state ----------------------------------------------------------------------------
     def finger_targets(self, hand) -> dict[int, float]:
@@ -430,8 +434,35 @@ class Robot:
         if effort_scale is not None:
             scale = np.asarray(effort_scale, dtype=float)[self._actuator_of]
             forces = [float(f * s) for f, s in zip(self._efforts, scale)]
+        self._hand_goal = (js, [t[j] for j in js], np.asarray(forces, dtype=float))
+        if self.servo_stiffness is not None:
+            self.servo_step()
+            return
         self.p.setJointMotorControlArray(self.body, js, self.p.POSITION_CONTROL,
                                          targetPositions=[t[j] for j in js],
                                          forces=forces,
+                                         positionGains=[self.servo_gain] * len(js),
+                                         velocityGains=[1.0] * len(js))
+
+    def servo_step(self) -> None:
+        """With ``servo_stiffness``: the finger motors' force limits for the next physics step,
+        from the position errors now (call before every physics step). Each actuator acts as a
+        spring of stiffness K below its stall: a joint j of an actuator with multipliers m
+        pushes with at most K |q*_j - q_j| / sum_k m_k^2 (the actuator torque K (theta* - theta)
+        in the joint shares of :func:`servo_shares`, the joint error m_j (theta* - theta)), at
+        least ``servo_floor`` of its limit and at most its limit; PyBullet's position motor does
+        the pushing (it stops where it reaches the goal)."""
+        js, goal, limit = self._hand_goal
+        if not hasattr(self, "_servo_k"):
+            norm = {}
+            for a, joints in actuator_coupling().items():
+                for n in joints:
+                    norm[self.finger_joints[n]] = sum(m * m for m in joints.values())
+            self._servo_k = np.array([self.servo_stiffness / norm[j] for j in js])
+        q = np.array([s[0] for s in self.p.getJointStates(self.body, js)])
+        err = np.abs(np.asarray(goal) - q)
+        forces = np.clip(self._servo_k * err, self.servo_floor * limit, limit)
+        self.p.setJointMotorControlArray(self.body, js, self.p.POSITION_CONTROL,
+                                         targetPositions=goal, forces=forces.tolist(),
                                          positionGains=[self.servo_gain] * len(js),
                                          velocityGains=[1.0] * len(js))

@@ -165,7 +165,7 @@ def test_touch_closure_in_pybullet_presses_with_the_set_point(scene_world, first
     name = {j: n for n, j in r.finger_joints.items()}
     of = np.array([next(a for a, act in enumerate(ACTUATORS) if name[j] in actuator_coupling()[act])
                    for j in joints])
-    scale = np.array(cl["effort_scale"])
+    scale = np.array(cl["last_step_effort_scale"])      # what the motors had in the last step
     assert (scale[[0, 2, 3, 4]] < 1.0).all()
     assert (applied <= scale[of] * limits * 1.0001 + 1e-9).all()
     err_touch = [abs(f_touch[ks].sum() - set_point[a]) / set_point[a] for a, ks in fingers.items()]
@@ -175,3 +175,49 @@ def test_touch_closure_in_pybullet_presses_with_the_set_point(scene_world, first
     np.testing.assert_array_equal(nothing.tactile, open_loop.tactile)
     np.testing.assert_array_equal(nothing.arm_joints, open_loop.arm_joints)
     np.testing.assert_array_equal(nothing.hand, open_loop.hand)
+
+
+# ---- the optional finite-stiffness finger servos (scene.hand.servo_stiffness) ----------------
+def test_servo_stiffness_keys_are_checked():
+    from sim.config import HandConfig
+    HandConfig(max_torque=0.3, pad_friction=0.5, servo_stiffness=1.0, servo_floor=0.3)
+    with pytest.raises(ValueError, match="servo_stiffness"):
+        HandConfig(max_torque=0.3, pad_friction=0.5, servo_stiffness=0.0)
+    with pytest.raises(ValueError, match="servo_floor"):
+        HandConfig(max_torque=0.3, pad_friction=0.5, servo_stiffness=1.0, servo_floor=1.5)
+
+
+def test_finite_stiffness_servos_push_with_stiffness_times_error_in_pybullet(scene_dict):
+    """With ``servo_stiffness`` K, every finger motor pushes, in the next physics step, with at
+    most K |goal - angle| / sum m^2 of its actuator's multipliers (floor and limit apart):
+    PyBullet's applied motor torques against that bound from PyBullet's joint angles."""
+    from sim.config import SceneConfig
+    from sim.robot import ARM_PARK, actuator_coupling
+    from sim.scenes import World
+    d = scene_dict("hardness")
+    K, floor = 0.05, 0.1
+    d = {**d, "hand": {**d["hand"], "servo_stiffness": K, "servo_floor": floor}}
+    world = World.build(SceneConfig.from_dict(d))
+    try:
+        p, r = world.p, world.robot
+        r.reset(ARM_PARK, np.zeros(5))             # turned away from the table
+        goal = np.array([0.3, 0.2, 0.6, 0.4, 0.2])
+        names = {j: n for n, j in r.finger_joints.items()}
+        targets = r.finger_targets(goal)
+        js = list(targets)
+        limit = np.array(r.joint_torque_limits(js))
+        norm = np.array([sum(m * m for m in next(c for c in actuator_coupling().values()
+                                                if names[j] in c).values()) for j in js])
+        seen_below_limit = 0
+        for _ in range(20):
+            q = np.array([s[0] for s in p.getJointStates(r.body, js)])
+            r.command_hand(goal)
+            p.stepSimulation()
+            applied = np.abs([s[3] for s in p.getJointStates(r.body, js)])
+            bound = np.clip(K * np.abs(np.array([targets[j] for j in js]) - q) / norm,
+                            floor * limit, limit)
+            assert (applied <= bound * (1 + 1e-6) + 1e-12).all()
+            seen_below_limit += int((bound < limit * 0.999).any())
+        assert seen_below_limit > 0       # the spring, not the limit, bounded some motors
+    finally:
+        world.close()

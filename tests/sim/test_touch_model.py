@@ -75,6 +75,7 @@ def test_touch_model_script_on_a_tiny_recording(tmp_path):
     tm = _script()
     res = tm.main(["--scenes", "hardness", "--root", str(tmp_path), "--smooth-demos", "1",
                    "--directions", "1", "--replay-demos", "1", "--eps", "0", "--mm", "0",
+                   "--measures", "smooth", "replay", "info", "cond", "variation",
                    "--override", "data.demos_per_interaction=4", "scene.n_test=1",
                    "--json", str(tmp_path / "out.json")])["hardness"]
     # the same commands in a fresh world give the same touch, bit for bit
@@ -89,6 +90,12 @@ def test_touch_model_script_on_a_tiny_recording(tmp_path):
     assert c["n_components"] == 3 and c["n_test"] == 1
     assert np.isfinite(c["arm_position_cm"]["posterior"])
     assert (tmp_path / "out.json").is_file()
+    # the grasp re-drawn from each demo's seed is the one PyBullet's arm reached
+    v = res["variation"]
+    assert v["grasp_pose_vs_recorded_mm"]["n"] == 12 and v["grasp_pose_vs_recorded_mm"]["max"] < 1.0
+    assert set(v) - {"grasp_pose_vs_recorded_mm"} == {"left_hard", "right_hard", "top_soft"}
+    assert all(set(row["from_touch"]) == {"along", "shift", "depth", "yaw", "tilt_a", "tilt_b"}
+               for k, row in v.items() if k != "grasp_pose_vs_recorded_mm")
 
 
 # ---- readings that are not touch (sim.tactile) ---------------------------------------------

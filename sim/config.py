@@ -48,9 +48,9 @@ class HandConfig:
                                               # position error (shared over the coupled joints;
                                               # updated every physics step), up to their torque
                                               # limits; None: stiff position motors
-    servo_floor: float = 0.1            # with servo_stiffness: the share of the torque limit
-                                        # the motors may always push with (holds the fingers
-                                        # against their own weight)
+    servo_floor: Optional[float] = None       # with servo_stiffness: the share of the torque
+                                              # limit the motors may always push with (holds
+                                              # the fingers against their weight); None: 0.1
 
     def __post_init__(self):
         if self.pad_stiffness is not None and self.pad_damping is None:
@@ -59,7 +59,7 @@ class HandConfig:
             raise ValueError(f"hand.actuator_torque must be > 0, got {self.actuator_torque}")
         if self.servo_stiffness is not None and self.servo_stiffness <= 0:
             raise ValueError(f"hand.servo_stiffness must be > 0, got {self.servo_stiffness}")
-        if not 0.0 <= self.servo_floor <= 1.0:
+        if self.servo_floor is not None and not 0.0 <= self.servo_floor <= 1.0:
             raise ValueError(f"hand.servo_floor must be in [0, 1], got {self.servo_floor}")
         if not 0.0 < self.servo_gain <= 1.0:
             raise ValueError(f"hand.servo_gain must be in (0, 1], got {self.servo_gain}")

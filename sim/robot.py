@@ -339,7 +339,7 @@ class Robot:
                    actuator_torque=getattr(hand, "actuator_torque", None),
                    servo_gain=float(getattr(hand, "servo_gain", 0.2)),
                    servo_stiffness=getattr(hand, "servo_stiffness", None),
-                   servo_floor=float(getattr(hand, "servo_floor", 0.1)))
+                   servo_floor=float(getattr(hand, "servo_floor", None) or 0.1))
 
     # ---- state ----------------------------------------------------------------------------
     def finger_targets(self, hand) -> dict[int, float]:

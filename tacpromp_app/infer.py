@@ -170,7 +170,10 @@ def _infer(cfg, model, arm_kind: str, source: Path, ds, demos, run_dir: Path,
                           sensor_noise=cfg.data.sensor_noise, seed=int(record.seed),
                           controller=cfg.eval.controller, placement=placement or None,
                           start=((record.arrays["arm_joints"][0], record.arrays["hand"][0])
-                                 if start is not None else None))
+                                 if start is not None else None),
+                          # controller=touch: the final closure towards the anticipated touch
+                          touch_target=(out["mean"][-1, tac]
+                                        if cfg.eval.controller == "touch" else None))
             truth = robot_truth(model, ds, arm_kind)[i]   # robot states against robot states
             errors = score_execution(arm_kind, truth, s_star, res, model.layout)
             errors["grasped"] = bool(res.grasped)

@@ -47,3 +47,27 @@ def test_the_gif_plays_at_its_frame_rate(trained, make_cfg):
             gif.seek(i)
             delays.append(gif.info.get("duration", 0))
     assert all(50 <= d <= 80 for d in delays), delays
+
+
+def test_infer_with_the_touch_closure_aims_at_the_posteriors_final_touch(trained, make_cfg,
+                                                                         monkeypatch):
+    """eval.controller=touch: infer executes with the final closure driven towards the
+    anticipated touch, the posterior mean's final 15 tactile values (what it wrote)."""
+    import sim.executor
+    tmp, _, _, _ = trained
+    seen = {}
+    real = sim.executor.execute
+
+    def spy(*args, **kwargs):
+        seen.update(kwargs)
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(sim.executor, "execute", spy)
+    cfg = make_cfg(tmp, f"checkpoint={tmp / 'run' / 'tacpromp.ckpt'}", "target.index=0",
+                   "output=touch.npz", "execute=true", "eval.controller=touch",
+                   f"run_dir={tmp / 'touch'}", config="infer")
+    out = infer(cfg)
+    assert seen["controller"] == "touch"
+    with np.load(out["output"], allow_pickle=False) as z:
+        np.testing.assert_array_equal(np.asarray(seen["touch_target"]), z["mean"][-1, :15])
+    assert "arm_position_cm" in out["errors"] or out["errors"]["failure"]

@@ -182,7 +182,8 @@ def scene_config(cfg: DictConfig) -> SceneConfig:
 
 
 # the keys of the context model (the tacpromp_context rows); the paper's models get none of them
-CONTEXT_KEYS = ("context", "context_noise", "arm_frame", "frame_context")
+CONTEXT_KEYS = ("context", "context_noise", "arm_frame", "frame_context", "shared_marginal",
+                "independent")
 
 
 def context_noise(cfg: DictConfig) -> dict:
@@ -212,9 +213,12 @@ def model_kwargs(cfg: DictConfig, context: bool = False) -> dict:
         kw["context_noise"] = context_noise(cfg)
         frame = cfg.model.get("arm_frame") or "world"
         kw["arm_frame"] = frame
-        if frame == "object" and cfg.model.get("frame_context") is not None:
+        if frame != "world" and cfg.model.get("frame_context") is not None:
             fc = cfg.model.frame_context
             kw["frame_context"] = fc if isinstance(fc, str) else list(fc)
+        for key in ("shared_marginal", "independent"):
+            if cfg.model.get(key) is not None:
+                kw[key] = list(cfg.model[key])
     if cfg.data.arm == "joints":
         kw["orientation"] = None
     return kw

@@ -12,10 +12,14 @@ units^2 (a motion-capture noise).
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass, field
 from typing import Mapping
 
 import torch
 from torch import Tensor
+
+from .conditioning import cholesky
+from .em import GMM, EMSettings
 
 DEFAULT_CONTEXT_NOISE = 1e-6   # raw units^2: 1 mm for a position in metres
 
@@ -176,3 +180,48 @@ def standardiser(context: Tensor, eps: float = 1e-12) -> tuple[Tensor, Tensor]:
     std = context.std(0, correction=0) if context.shape[0] > 1 else torch.zeros_like(offset)
     scale = torch.where(std > eps * (1 + offset.abs()), std, torch.ones_like(std))
     return offset, scale
+
+
+# ---------------------------------------------------------------------- shared marginals
+def tie_marginal(means: Tensor, covs: Tensor, lin: Tensor, target_mean: Tensor,
+                 target_cov: Tensor) -> tuple[Tensor, Tensor]:
+    """Gaussians N(m_d, C_d) (means (..., r), covs (..., r, r)) moved so that the marginal of
+    the linear map x = L z (``lin`` (q, r)) is N(``target_mean`` (q,), ``target_cov`` (q, q))
+    in every one of them, while the conditional of z given L z stays as it was:
+
+        G = C L^T (L C L^T)^-1,   m' = m + G (m* - L m),   C' = C + G (S* - L C L^T) G^T.
+
+    For L selecting some coordinates this is the joint of a linear-Gaussian expert p(rest | x)
+    (the regression of the rest on x, unchanged) with the shared input density N(m*, S*). A
+    projection: applied twice it changes nothing. Cholesky solves, no inverse."""
+    lc = lin @ covs                                                     # (..., q, r)
+    lcl = lc @ lin.T                                                    # (..., q, q)
+    chol = cholesky(0.5 * (lcl + lcl.transpose(-1, -2)), "marginal covariance L C L^T")
+    gain_t = torch.cholesky_solve(lc, chol)                             # G^T (..., q, r)
+    shift = target_mean - means @ lin.T                                 # (..., q)
+    new_means = means + (shift[..., None, :] @ gain_t)[..., 0, :]
+    new_covs = covs + gain_t.transpose(-1, -2) @ (target_cov - lcl) @ gain_t
+    return new_means, 0.5 * (new_covs + new_covs.transpose(-1, -2))
+
+
+@dataclass(frozen=True)
+class SharedMarginalEM(EMSettings):
+    """EM settings whose M-step (eq. 9) is followed by :func:`tie_marginal`: every component
+    keeps its own conditional of the weights given x = L z, and x has one marginal
+    N(``target_mean``, ``target_cov``) for all components (fixed: that of the demos). The EM is
+    then that of a mixture of linear-Gaussian experts with a shared input density: the
+    responsibilities are those of p(z | L z, d) p(d), since p(L z) is common to all d."""
+
+    lin: Tensor | None = field(default=None, compare=False)
+    target_mean: Tensor | None = field(default=None, compare=False)
+    target_cov: Tensor | None = field(default=None, compare=False)
+
+    def m_step(self, nk: Tensor, sz: Tensor, szz: Tensor, n: Tensor,
+               symmetric: bool = True) -> GMM:
+        gmm = super().m_step(nk, sz, szz, n, symmetric=symmetric)
+        return self.tie(gmm)
+
+    def tie(self, gmm: GMM) -> GMM:
+        means, covs = tie_marginal(gmm.means, gmm.covs, self.lin, self.target_mean,
+                                   self.target_cov)
+        return GMM(gmm.log_weights, means, covs, gmm.log_likelihood, gmm.history, gmm.n_iter)

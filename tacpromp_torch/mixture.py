@@ -20,7 +20,7 @@ from torch import Tensor, nn
 from . import conditioning as cond
 from . import frames
 from .basis import fit_weights, gaussian_basis, phase, resample, trajectories_from_weights
-from .context import ContextSpec, standardiser
+from .context import ContextSpec, SharedMarginalEM, standardiser
 from .em import COV_MODELS, GMM, EMSettings, EMState, component_log_prob
 from .layout import ChannelLayout
 from .orientation import make_continuous, make_sign_consistent, normalize
@@ -282,6 +282,23 @@ class TacProMPMixture(nn.Module):
         frame_ramp: (start, end) phases over which the frame blends from world to object
             (a smoothstep; default (0, 0.4): the transit of the demonstrations ends at phase
             0.3-0.5, the approach and the grasp follow in the object frame).
+        shared_marginal: observations that do not depend on which interaction takes place,
+            e.g. the placements of the objects (context groups) or the robot's start state
+            (channel groups, meaning their values at the first step: ``["arm", "hand"]``).
+            Their joint marginal is then one Gaussian shared by all components (that of the
+            training demos, with ``reg``), while each component keeps its own conditional of
+            everything else given them: a mixture of linear-Gaussian experts on those inputs,
+            fitted by EM with the tie after every M-step (``context.SharedMarginalEM``). In
+            eq. (10) they cancel from the marginal likelihood, entering only through
+            p(other observations | them, d); they still condition the weights (eq. 7).
+            None (default): every component has its own marginal of everything.
+        independent: observations left out of the component choice (eq. 10) by default: the
+            context groups named, and the channel groups named where observed at the first
+            step (the start state). The component is then chosen by the marginal likelihood of
+            the other observations (p(d | y_rest), exact when the left-out ones are
+            independent of the interaction given the rest) and conditioned on everything.
+            ``condition(select=...)`` overrides it. None (default): everything observed
+            chooses.
 
     Every hyper-parameter is checked at construction (a ValueError naming it). Demonstrations
     may be float32 or float64 (the fit is computed in float64 and stored in the demos' dtype);
@@ -308,7 +325,9 @@ class TacProMPMixture(nn.Module):
                  scale_range: Sequence[float] = (0.0, 1.0),
                  context: Mapping[str, int] | None = None, context_noise: Mapping | None = None,
                  arm_frame: str = "world", frame_context: str | Sequence[str] | None = None,
-                 frame_ramp: Sequence[float] = (0.0, 0.4)):
+                 frame_ramp: Sequence[float] = (0.0, 0.4),
+                 shared_marginal: Sequence[str] | None = None,
+                 independent: Sequence[str] | None = None):
         super().__init__()
         for name, value, low in (("n_components", n_components, 1), ("num_basis", num_basis, 1),
                                  ("num_steps", num_steps, 2), ("n_init", n_init, 1),
@@ -363,6 +382,8 @@ class TacProMPMixture(nn.Module):
         self.orientation = orientation
         self._quat = self.layout.channels(orientation)[-4:] if orientation else []
         self._init_context(context, context_noise, arm_frame, frame_context, frame_ramp)
+        self.shared_marginal = self._group_names(shared_marginal, "shared_marginal")
+        self.independent = self._group_names(independent, "independent")
         self.register_buffer("basis", gaussian_basis(phase(num_steps), num_basis, basis_width),
                              persistent=False)
         self.register_buffer("noise_var", self.layout.noise_vector(), persistent=False)
@@ -438,6 +459,38 @@ class TacProMPMixture(nn.Module):
             fitted = fitted + ("start_mean",)
         self._fitted = fitted
 
+    def _group_names(self, names, what: str) -> tuple[str, ...]:
+        """Validated context / channel group names of ``shared_marginal`` or ``independent``."""
+        if names is None:
+            return ()
+        if isinstance(names, str) or not isinstance(names, (list, tuple)) or not names or \
+                not all(isinstance(g, str) for g in names) or len(set(names)) != len(names):
+            raise ValueError(f"{what} must be a non-empty list of distinct group names, got "
+                             f"{names!r}")
+        ctx = {} if self.context_spec is None else self.context_spec.sizes
+        for g in names:
+            if g in ctx and g in self.layout.sizes:
+                raise ValueError(f"{what} {g!r} names both a context group and a channel "
+                                 f"group; rename one")
+            if g not in ctx and g not in self.layout.sizes:
+                raise ValueError(f"{what} {g!r} is neither a context group ({list(ctx)}) nor a "
+                                 f"channel group ({list(self.layout.sizes)})")
+        return tuple(names)
+
+    def _shared_map(self, factor: Tensor) -> Tensor:
+        """L (q, r): the shared-marginal values as a linear map of the span coordinates z
+        (w = mu_0 + U z, U = ``factor`` (P + c, r)): context groups' standardised values, and
+        channel groups' normalised values at the first step (Psi_0 w)."""
+        k, p = self.num_basis, self.num_weights
+        rows = []
+        for g in self.shared_marginal:
+            if self.context_spec is not None and g in self.context_spec.sizes:
+                rows.append(factor[[p + i for i in self.context_spec.indices(g)]])
+            else:
+                u = factor[:p].reshape(self.num_channels, k, -1)[self.layout.channels(g)]
+                rows.append(torch.einsum("k,ckr->cr", self.basis[0].to(factor), u))
+        return torch.cat(rows)
+
     # ------------------------------------------------------------------ bookkeeping
     @property
     def num_channels(self) -> int:
@@ -471,6 +524,10 @@ class TacProMPMixture(nn.Module):
         if self.arm_frame != "world":
             cfg.update(arm_frame=self.arm_frame, frame_context=self.frame_context,
                        frame_ramp=list(self.frame_ramp))
+        if self.shared_marginal:
+            cfg["shared_marginal"] = list(self.shared_marginal)
+        if self.independent:
+            cfg["independent"] = list(self.independent)
         if type(self) is TacProMPMixture:
             cfg["n_components"] = self.n_components
         return cfg
@@ -845,8 +902,30 @@ class TacProMPMixture(nn.Module):
         if mask is not None:
             z = z.expand(mask.shape[0], -1, -1)
             feats = None if feats is None else feats.expand(mask.shape[0], -1, -1)
-        return EMState(self.em_settings(n_components)).start(
+        settings = self.em_settings(n_components)
+        if self.shared_marginal:
+            if mask is not None:
+                raise ValueError("a model with shared_marginal fits on all its demos (the "
+                                 "shared marginal is theirs): no mask")
+            settings = self.shared_settings(data, settings)
+        state = EMState(settings).start(
             z, mask, n_init=self.n_init, seed=self.seed, features=feats, init_resp=init_resp)
+        if self.shared_marginal:      # the first M-step of k-means starts bypasses settings
+            tied = settings.tie(GMM(state.log_weights, state.means, state.covs))
+            state.means, state.covs = tied.means, tied.covs
+        return state
+
+    def shared_settings(self, data: FitData, settings: EMSettings) -> SharedMarginalEM:
+        """``settings`` whose M-step ties the marginal of the ``shared_marginal`` values to that
+        of the demos: their mean and (population) covariance, plus the ``reg`` loading every
+        component's covariance has (so one component is fitted as without the tie)."""
+        lin = self._shared_map(data.span.factor)
+        x = data.span.z @ lin.T                                              # (N, q)
+        mean = x.mean(0)
+        cov = (x - mean).T @ (x - mean) / x.shape[0] + settings.reg * lin @ lin.T
+        return SharedMarginalEM(*(getattr(settings, f) for f in (
+            "n_components", "cov_model", "reg", "kappa", "tol", "max_iter")),
+            lin=lin, target_mean=mean, target_cov=0.5 * (cov + cov.T))
 
     def store_fit(self, data: FitData, gmm: GMM) -> "TacProMPMixture":
         """Keep the fitted mixture ``gmm`` (batch 1, in the span coordinates of ``data``) in the
@@ -1502,6 +1581,8 @@ class TacProMPMixture(nn.Module):
         cm = self._conditioning(obs, y.reshape(-1, y.shape[-1]))
         if select is not None:
             self._select_component(cm, select, observations, at, context, noise)
+        elif self.independent:
+            self._choose_without_independent(cm, observations, at, context, noise)
         # the mean now; the variance (var_of: a function) when the posterior's is first read
         if self._framed:
             w, traj, var_of = self._condition_object_frame(cm, seen, mixture)
@@ -1558,8 +1639,41 @@ class TacProMPMixture(nn.Module):
                 g: torch.as_tensor(context)[..., sl] for g, sl in self.context_spec.slices.items()}
             sub_ctx = {g: v for g, v in full.items() if g in select}
         sub_noise = None if noise is None else {g: v for g, v in noise.items() if g in sub_obs}
+        self._choose(cm, sub_obs, sub_at, sub_ctx, sub_noise, isinstance(at, Mapping))
+
+    def _choose_without_independent(self, cm: cond.MixtureConditioning, observations, at,
+                                    context, noise) -> None:
+        """Set ``cm``'s component probabilities and d* from the observations but those of
+        ``independent`` (context groups; channel groups at the first step). Nothing left: the
+        mixture weights choose."""
+        values, steps = self._step_lists(observations, at)
+        sub_obs, sub_at = {}, {}
+        for g, v in values.items():
+            keep = list(range(len(steps[g])))
+            if g in self.independent:
+                keep = [i for i, t in zip(keep, self._steps(steps[g])) if t != 0]
+            if keep:
+                sub_obs[g] = v[..., keep, :]
+                sub_at[g] = [steps[g][i] for i in keep]
+        sub_ctx = None
+        if context is not None:
+            full = context if isinstance(context, Mapping) else {
+                g: torch.as_tensor(context)[..., sl] for g, sl in self.context_spec.slices.items()}
+            sub_ctx = {g: v for g, v in full.items() if g not in self.independent} or None
+        if not sub_obs and sub_ctx is None:
+            n = cm.y.shape[0]
+            cm.probs = torch.softmax(self.log_weights, -1).expand(n, -1).clone()
+            cm.component = cm.probs.argmax(-1)
+            return
+        sub_noise = None if noise is None else {g: v for g, v in noise.items() if g in sub_obs}
+        self._choose(cm, sub_obs, sub_at, sub_ctx, sub_noise, True)
+
+    def _choose(self, cm: cond.MixtureConditioning, sub_obs, sub_at, sub_ctx, sub_noise,
+                mapped: bool) -> None:
+        """``cm``'s probabilities and d* from the marginal likelihood of a sub-observation."""
+        at = sub_at if mapped else next(iter(sub_at.values()), -1)
         if self.context_spec is None and not sub_noise:
-            obs, y, _ = self._observation_legacy(sub_obs, sub_at) if not isinstance(at, Mapping) \
+            obs, y, _ = self._observation_legacy(sub_obs, at) if not mapped \
                 else self._observe(sub_obs, sub_at, None)[:3]
         else:
             obs, y, _, _ = self._observe(sub_obs, sub_at, sub_ctx, sub_noise or None)

@@ -24,3 +24,7 @@ context: null               # {group: size}, e.g. {toy: 3}: the planar pose (x, 
 context_noise: null         # {group: variances}; null: from scene.mocap
 arm_frame: world            # world | object: the grasp part of the arm motion relative to the object
 frame_context: null         # arm_frame=object: the context group(s) holding the frame's (x, y, yaw)
+shared_marginal: null       # context / channel groups (channels: at step 0) whose marginal the
+                            # components share (a mixture of linear-Gaussian experts on them)
+independent: null           # context / channel groups (channels: at step 0) left out of eq. (10):
+                            # the interaction is chosen on the rest, the motion conditioned on all

@@ -16,4 +16,10 @@ scene:
   placement: {x: [-0.05, 0.05], y: [-0.05, 0.05], yaw_deg: [-20, 20]}
 model:
   context: {toy: 3}            # the toy's measured planar pose (x, y, yaw)
-  frame_context: toy           # arm_frame=object: the frame is the toy's
+  frame_context: toy           # arm_frame=object / start_object: the frame is the toy's
+  # Chosen on splits of the TRAIN demos (tests/benchmarks/context_split.py, README "Moved
+  # objects"): the placement and the start state are drawn independently of the interaction,
+  # so they do not choose it (eq. 10 on the touch), they only condition the motion; the arm
+  # is modelled in the frame blending from the robot's start to the toy.
+  arm_frame: start_object
+  independent: [toy, arm, hand]

@@ -101,3 +101,16 @@ def test_model_scale_range_sets_the_range_of_eq_13(compose_cfg):
     raw = default.preprocess(demos)[0][..., :15]
     lo, hi = raw.amin((0, 1)), raw.amax((0, 1))
     assert torch.equal(default.preprocess(demos)[1][..., :15], (raw - lo) / (hi - lo))
+
+
+def test_moved_experiments_give_only_the_context_model_their_choice_options(compose_cfg):
+    cfg = validate(compose_cfg("+exp=multi_object_moved"))
+    kw = model_kwargs(cfg, context=True)
+    assert kw["independent"] == ["bottle", "carton", "mug", "bar", "arm", "hand"]
+    assert "frame_context" not in kw and kw["arm_frame"] == "world"
+    plain = model_kwargs(cfg)
+    assert not {"independent", "shared_marginal", "context", "arm_frame"} & set(plain)
+    hard = validate(compose_cfg("+exp=hardness_moved"))
+    model = build_model(hard, 3, context=True)
+    assert model.independent == ("toy", "arm", "hand") and model.arm_frame == "start_object"
+    assert model.frame_context == "toy" and model.shared_marginal == ()

@@ -18,6 +18,7 @@ context) of the model fit without context, for reference.
 from __future__ import annotations
 
 import argparse
+import copy
 import json
 import statistics
 import time
@@ -61,6 +62,11 @@ def run(repeats: int, dataset: str | None = None) -> dict:
     out["em_iterations_context"] = world.n_iter_
     out["fit_object_frame_s"], obj = timed_fit(**ctx_kw, arm_frame="object")
     out["fit_start_object_frame_s"], sobj = timed_fit(**ctx_kw, arm_frame="start_object")
+    out["fit_shared_marginal_s"], _ = timed_fit(**ctx_kw, shared_marginal=["object", "arm",
+                                                                           "hand"])
+    out["fit_ratio_shared_marginal"] = out["fit_shared_marginal_s"] / out["fit_plain_s"]
+    indep = copy.copy(sobj)
+    indep.independent = ("object", "arm", "hand")
     out["fit_ratio_context"] = out["fit_context_s"] / out["fit_plain_s"]
     out["fit_ratio_object_frame"] = out["fit_object_frame_s"] / out["fit_plain_s"]
 
@@ -74,6 +80,9 @@ def run(repeats: int, dataset: str | None = None) -> dict:
             {"tactile": s, "arm": a0, "hand": h0}, at={"tactile": -1, "arm": 0, "hand": 0},
             context={"object": pose[0]})),
         "start_object_frame_touch_pose_start": (sobj, lambda m: m.condition(
+            {"tactile": s, "arm": a0, "hand": h0}, at={"tactile": -1, "arm": 0, "hand": 0},
+            context={"object": pose[0]})),
+        "start_object_frame_independent_touch_pose_start": (indep, lambda m: m.condition(
             {"tactile": s, "arm": a0, "hand": h0}, at={"tactile": -1, "arm": 0, "hand": 0},
             context={"object": pose[0]})),
     }
@@ -104,9 +113,11 @@ def main() -> None:
           f"{out['em_iterations_context']} context")
     print(f"fit: plain {out['fit_plain_s']:.2f} s, context {out['fit_context_s']:.2f} s "
           f"({out['fit_ratio_context']:.2f}x), object frame {out['fit_object_frame_s']:.2f} s "
-          f"({out['fit_ratio_object_frame']:.2f}x)")
+          f"({out['fit_ratio_object_frame']:.2f}x), shared marginal (object, arm, hand) "
+          f"{out['fit_shared_marginal_s']:.2f} s ({out['fit_ratio_shared_marginal']:.2f}x)")
     for name in ("plain_touch", "context_touch_pose_start", "object_frame_touch_pose_start",
-                 "start_object_frame_touch_pose_start"):
+                 "start_object_frame_touch_pose_start",
+                 "start_object_frame_independent_touch_pose_start"):
         print(f"condition {name}: median {out[f'condition_{name}_ms']:.2f} ms, min "
               f"{out[f'condition_{name}_min_ms']:.2f} ms, median CPU "
               f"{out[f'condition_{name}_cpu_ms']:.2f} ms")

@@ -29,6 +29,9 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--frames", nargs="+", default=["world"],
                     choices=["world", "object", "start_object"])
+    ap.add_argument("--outer", action="store_true",
+                    help="fit on the demos whose objects stand nearest their mean placement, "
+                         "predict the farthest (extrapolation; one split, --repeats ignored)")
     ap.add_argument("--marginals", nargs="+", default=["component", "shared", "shared_start"],
                     choices=["component", "shared", "shared_start"])
     args = ap.parse_args()
@@ -54,8 +57,13 @@ def main() -> None:
     print("| repeat | frame | marginal | conditioned on | recognised | grasp [cm] | whole [cm] |\n"
           "|---|---|---|---|---|---|---|")
     totals: dict = {}
-    for rep in range(args.repeats):
-        perm = torch.randperm(n, generator=g)
+    if args.outer:      # farthest placement (x, y) of any object from its mean, per demo
+        off = torch.stack([(v[:, :2] - v[:, :2].mean(0)).norm(dim=-1) for v in ctx.values()])
+        far = off.max(0).values
+        print(f"outer split: fit on offsets <= {float(far.sort().values[args.fit - 1]):.3f} m, "
+              f"predict {float(far.sort().values[args.fit]):.3f} .. {float(far.max()):.3f} m")
+    for rep in range(1 if args.outer else args.repeats):
+        perm = far.argsort() if args.outer else torch.randperm(n, generator=g)
         a, b = perm[:args.fit], perm[args.fit:]
         ca = {k: v[a] for k, v in ctx.items()}
         cb = {k: v[b] for k, v in ctx.items()}

@@ -17,7 +17,6 @@ model:
   frame_context: [bottle, carton, mug, bar]   # arm_frame=object: each component's own object
   # Chosen on splits of the TRAIN demos (tests/benchmarks/context_split.py, README "Moved
   # objects"): the placements and the start state do not choose the interaction (eq. 10 on
-  # the touch), they only condition the motion; the world frame (the object frame recognised
-  # worse with 7 components).
-  arm_frame: world
+  # the touch), they only condition the motion; each component's arm in its object's frame.
+  arm_frame: object
   independent: [bottle, carton, mug, bar, arm, hand]

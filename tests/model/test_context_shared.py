@@ -225,3 +225,18 @@ def test_independent_observations_do_not_choose_but_condition():
     assert type(model)(**model.config()).independent == ("object", "arm", "hand")
     with pytest.raises(ValueError, match="independent"):
         _model(independent=["nope"])
+
+
+def test_select_on_a_plain_model_with_one_step_for_all_groups():
+    """``select`` with an int ``at`` on a model without context: the touch alone chooses
+    (the probabilities of conditioning on the touch only), the hand still conditions."""
+    from small_data import SMALL, SMALL_NOISE, _small_demos
+    demos = _small_demos(n=12)
+    model = TacProMPMixture(2, SMALL, SMALL_NOISE, num_basis=8, num_steps=40, seed=0).fit(demos)
+    both = {"tactile": demos[:3, -1, :3], "hand": demos[:3, -1, 3:5] + 0.3}
+    post = model.condition(both, at=-1, select=["tactile"])
+    touch = model.condition({"tactile": demos[:3, -1, :3]}, at=-1)
+    torch.testing.assert_close(post.component_probs, touch.component_probs, atol=1e-12, rtol=0)
+    every = model.condition(both, at=-1)
+    same = post.component == every.component
+    torch.testing.assert_close(post.mean[same], every.mean[same])

@@ -16,11 +16,12 @@ model:
   context: {bottle: 3, carton: 3, mug: 3, bar: 3}
   frame_context: [bottle, carton, mug, bar]   # arm_frame=object: each component's own object
   # Chosen on splits of the TRAIN demos (tests/benchmarks/context_split.py, README "Moved
-  # objects"): the placements and the start state do not choose the interaction (eq. 10 on
-  # the touch), they only condition the motion; 8 components (8 interactions: with 7 one has
-  # no component), world frame (with 8 components it recognised best).
-  n_components: 8
-  arm_frame: world
+  # objects") before any test run: the placements and the start state do not choose the
+  # interaction (eq. 10 on the touch), they only condition the motion; each component's arm in
+  # its object's frame; 7 components, the fixed scene's LOOCV choice (8, tried after a test
+  # run, did worse on both seeds: README).
+  n_components: 7
+  arm_frame: object
   independent: [bottle, carton, mug, bar, arm, hand]
 eval:
   loocv: {enabled: false}      # the number of components is given (above)

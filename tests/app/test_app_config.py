@@ -107,8 +107,8 @@ def test_moved_experiments_give_only_the_context_model_their_choice_options(comp
     cfg = validate(compose_cfg("+exp=multi_object_moved"))
     kw = model_kwargs(cfg, context=True)
     assert kw["independent"] == ["bottle", "carton", "mug", "bar", "arm", "hand"]
-    assert "frame_context" not in kw and kw["arm_frame"] == "world"
-    assert cfg.model.n_components == 8
+    assert kw["frame_context"] == ["bottle", "carton", "mug", "bar"] and kw["arm_frame"] == "object"
+    assert cfg.model.n_components == 7
     plain = model_kwargs(cfg)
     assert not {"independent", "shared_marginal", "context", "arm_frame"} & set(plain)
     hard = validate(compose_cfg("+exp=hardness_moved"))

@@ -67,6 +67,8 @@ def run(repeats: int, dataset: str | None = None) -> dict:
     out["fit_ratio_shared_marginal"] = out["fit_shared_marginal_s"] / out["fit_plain_s"]
     indep = copy.copy(sobj)
     indep.independent = ("object", "arm", "hand")
+    indep_world = copy.copy(world)
+    indep_world.independent = ("object", "arm", "hand")
     out["fit_ratio_context"] = out["fit_context_s"] / out["fit_plain_s"]
     out["fit_ratio_object_frame"] = out["fit_object_frame_s"] / out["fit_plain_s"]
 
@@ -80,6 +82,9 @@ def run(repeats: int, dataset: str | None = None) -> dict:
             {"tactile": s, "arm": a0, "hand": h0}, at={"tactile": -1, "arm": 0, "hand": 0},
             context={"object": pose[0]})),
         "start_object_frame_touch_pose_start": (sobj, lambda m: m.condition(
+            {"tactile": s, "arm": a0, "hand": h0}, at={"tactile": -1, "arm": 0, "hand": 0},
+            context={"object": pose[0]})),
+        "context_independent_touch_pose_start": (indep_world, lambda m: m.condition(
             {"tactile": s, "arm": a0, "hand": h0}, at={"tactile": -1, "arm": 0, "hand": 0},
             context={"object": pose[0]})),
         "start_object_frame_independent_touch_pose_start": (indep, lambda m: m.condition(
@@ -116,7 +121,7 @@ def main() -> None:
           f"({out['fit_ratio_object_frame']:.2f}x), shared marginal (object, arm, hand) "
           f"{out['fit_shared_marginal_s']:.2f} s ({out['fit_ratio_shared_marginal']:.2f}x)")
     for name in ("plain_touch", "context_touch_pose_start", "object_frame_touch_pose_start",
-                 "start_object_frame_touch_pose_start",
+                 "start_object_frame_touch_pose_start", "context_independent_touch_pose_start",
                  "start_object_frame_independent_touch_pose_start"):
         print(f"condition {name}: median {out[f'condition_{name}_ms']:.2f} ms, min "
               f"{out[f'condition_{name}_min_ms']:.2f} ms, median CPU "

@@ -96,18 +96,32 @@ class Kinematics(Protocol):
 
 
 class PandaChain:
-    """The pytorch-kinematics chain as a backend: batched, in ``dtype`` on ``device``."""
+    """The pytorch-kinematics chain as a backend: batched, in ``dtype`` on ``device``.
+
+    The link transforms of the last configuration asked for are kept, so that the pose and the
+    Jacobian of one configuration (an IK iteration asks for both) share one forward pass: the
+    same numbers as two passes."""
 
     def __init__(self, dtype: torch.dtype = torch.float64, device: str | torch.device = "cpu"):
         self.chain = panda_chain(dtype, device)
         self.limits = joint_limits(dtype, device)
+        self._eef = self.chain._serial_eef_frame_idx
+        self._last = None           # (q, all link transforms) of the last configuration
+
+    def _transforms(self, q: Tensor) -> Tensor:
+        last = self._last
+        if last is not None and last[0].shape == q.shape and torch.equal(last[0], q):
+            return last[1]
+        transforms = self.chain.forward_kinematics_tensor(q)
+        self._last = (q.clone(), transforms)
+        return transforms
 
     def pose(self, q: Tensor) -> tuple[Tensor, Tensor]:
-        m = self.chain.forward_kinematics(q).get_matrix()
+        m = self._transforms(q)[self._eef]
         return m[:, :3, 3], m[:, :3, :3]
 
     def jacobian(self, q: Tensor) -> Tensor:
-        return self.chain.jacobian(q)
+        return self.chain.jacobian_tensor(q, all_transforms=self._transforms(q))
 
     def pose_error(self, q: Tensor, target_p: Tensor, target_R: Tensor) -> Tensor:
         p, R = self.pose(q)
@@ -123,7 +137,9 @@ class PyBulletArm:
     the last configuration asked for; the fingers are not touched. ``jacobian`` is PyBullet's
     calculateJacobian at the flange origin (finger joints at 0; they do not move the flange).
     ``pose_error`` is computed in numpy: on one configuration at a time torch's per-operation
-    cost would exceed PyBullet's.
+    cost would exceed PyBullet's. The flange pose of the last configuration is kept: asked for
+    again (the next waypoint's first iteration starts where the last one ended), the arm is set
+    there but its link state is not read a second time.
     """
 
     def __init__(self, robot):
@@ -132,14 +148,20 @@ class PyBulletArm:
                                    torch.as_tensor(robot.arm_upper, dtype=torch.float64)], dim=-1)
         self._fingers = [0.0] * len(robot.finger_joints)
         self._zeros = [0.0] * (len(self.arm) + len(self._fingers))
+        self._last = None           # (joints, (position, rotation)) of the last configuration
 
     def _flange(self, q: Tensor):
         """(position (3,), rotation (3, 3)) numpy arrays of each configuration in turn."""
         p, body = self.p, self.body
         for row in q.tolist():
             p.resetJointStatesMultiDof(body, self.arm, [[v] for v in row])
+            if self._last is not None and self._last[0] == row:
+                yield self._last[1]
+                continue
             s = p.getLinkState(body, self.flange, computeForwardKinematics=True)
-            yield np.array(s[4]), np.array(p.getMatrixFromQuaternion(s[5])).reshape(3, 3)
+            out = np.array(s[4]), np.array(p.getMatrixFromQuaternion(s[5])).reshape(3, 3)
+            self._last = (row, out)
+            yield out
 
     def pose(self, q: Tensor) -> tuple[Tensor, Tensor]:
         pos, rot = zip(*self._flange(q))
@@ -184,7 +206,7 @@ def _dls(kin: Kinematics, q: Tensor, target_p, target_R, limits, iters: int, dam
         err = kin.pose_error(q, target_p, target_R)
         done = (err[:, :3].norm(dim=-1) < tol_p) & (err[:, 3:].norm(dim=-1) < tol_r)
         if bool(done.all()):
-            break
+            return q, err                   # the errors of these very joints
         J = kin.jacobian(q)                                     # (B, 6, 7), base frame
         JJt = J @ J.transpose(-1, -2) + (damping ** 2) * eye
         dq = (J.transpose(-1, -2) @ torch.linalg.solve(JJt, err.unsqueeze(-1))).squeeze(-1)

@@ -51,6 +51,7 @@ class LOOCVConfig:
     max_components: int = 20
     tolerance: float = 0.02
     method: str = "exact"
+    workers: int = 2                   # LOOCV batches fitted at once (threads; same numbers)
 
 
 @dataclass
@@ -60,6 +61,7 @@ class EvalConfig:
     execute: Optional[bool] = None     # None: execute when the test demos are the scene's own
     figures: bool = True
     rows: Optional[list] = None        # rows of the results table to run (None: every one)
+    workers: int = 2                   # execution processes (same numbers whatever the count)
 
 
 @dataclass
@@ -107,6 +109,8 @@ def validate(cfg: DictConfig, schema: type = TrainConfig) -> DictConfig:
     except OmegaConfBaseException as e:
         raise ConfigError(f"{e.full_key}: {str(e).splitlines()[0]}") from None
     for key, value in (("threads", typed.threads), ("data.workers", typed.data.workers),
+                       ("eval.workers", typed.eval.workers),
+                       ("eval.loocv.workers", typed.eval.loocv.workers),
                        ("data.batch_size", typed.data.batch_size),
                        ("data.demos_per_interaction", typed.data.demos_per_interaction)):
         if value < 1:

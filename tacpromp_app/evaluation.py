@@ -5,6 +5,7 @@ eq. (11), interaction recognition and failures.
 """
 from __future__ import annotations
 
+import multiprocessing as mp
 import warnings
 
 import numpy as np
@@ -171,6 +172,36 @@ def summarise(values: list[float]) -> list[float] | None:
     return [float(t.mean()), 2 * sd]
 
 
+_SCENE = None      # per execution worker process: the scene
+
+
+def _init_executor(scene, threads: int) -> None:
+    global _SCENE
+    torch.set_num_threads(threads)
+    _SCENE = scene
+
+
+def _execute_job(job: dict):
+    from sim.executor import execute
+    return execute(_SCENE, **job)
+
+
+def execute_all(scene, jobs: list[dict], workers: int = 1, threads: int = 1):
+    """``sim.executor.execute(scene, **job)`` of every job, yielded in the order of ``jobs``:
+    in this process (``workers=1``) or in ``workers`` processes (``threads`` torch threads
+    each). Every execution builds its own world and draws from its own seed, so the results
+    are the same whatever ``workers``."""
+    workers = max(1, min(int(workers), len(jobs)))
+    if workers == 1:
+        from sim.executor import execute  # PyBullet is loaded only when something is executed
+        for job in jobs:
+            yield execute(scene, **job)
+        return
+    method = "fork" if "fork" in mp.get_all_start_methods() else "spawn"
+    with mp.get_context(method).Pool(workers, _init_executor, (scene, int(threads))) as pool:
+        yield from pool.imap(_execute_job, jobs)
+
+
 def evaluate(cfg: DictConfig, models: dict, train_demos, train_labels, test_ds, test_demos,
              console: Console, train_ds=None) -> dict:
     """The paper's protocol: condition on the final tactile state only, pick the most probable
@@ -189,8 +220,7 @@ def evaluate(cfg: DictConfig, models: dict, train_demos, train_labels, test_ds, 
     tac, hand, arm = (layout.slices[g] for g in ("tactile", "hand", "arm"))
     scene = scene_config(cfg) if cfg.eval.execute else None
     if scene is not None:
-        from sim.executor import execute  # PyBullet is loaded only when something is executed
-        from sim.placement import demo_placement
+        from sim.placement import demo_placement  # PyBullet: only when something is executed
     rows_run = [r for r, (m, _, _) in ROWS.items() if m in models]
     if cfg.eval.get("rows"):                  # a subset, e.g. the context rows of a model option
         unknown = set(cfg.eval.rows) - set(rows_run)
@@ -209,10 +239,13 @@ def evaluate(cfg: DictConfig, models: dict, train_demos, train_labels, test_ds, 
     table, per_demo = {}, []
     bar = console.bar(total=len(rows_run) * len(test_demos), unit="run",
                       desc="executing in simulation" if scene else "scoring predictions")
+    # conditioning (in this process, in row and demo order), then the executions of every row
+    # at once (independent, seeded: ``eval.workers`` processes give the same numbers as one)
+    per_row, jobs = {}, []
     for name in rows_run:
         model_name, use_start, use_context = ROWS[name]
         model = models[model_name]
-        rows, failures, recognised = [], [], []
+        per_row[name] = entries = []
         for i, demo in enumerate(test_demos):
             s_star = demo[-1, tac].to(model.mean)
             record = test_ds.demos[i]
@@ -222,34 +255,43 @@ def evaluate(cfg: DictConfig, models: dict, train_demos, train_labels, test_ds, 
             label = int(record.label)
             interaction = (maps[model_name].get(int(post.component), -1)
                            if model_name != "promp" else None)
-            if interaction is not None and label >= 0:
-                recognised.append(interaction == label)
             row = {"demo": i, "label": label, "model": name,
                    "component": int(post.component), "interaction": interaction,
                    "mahalanobis": float(post.mahalanobis),
                    "extrapolating": bool(post.extrapolating)}
+            entries.append((row, s_star))
             if scene is None:  # score the prediction itself against the test demo
                 row.update(robot_errors(cfg.data.arm, truth[i],
                                         post.mean.detach().double().cpu(), layout))
                 row["failure"] = None
-                rows.append(row)
-            else:
-                # the object the test demo grasped: holding another one is a failure
-                target = (scene.interactions[label].object
-                          if 0 <= label < len(scene.interactions) else None)
-                placement = demo_placement(record.arrays, scene)
-                at_start = None
-                # where the robot stood in the test demo; a demo without recorded joints starts
-                # at the motion's own first state (as the paper's rows), its start being a pose
-                if (use_start or scene.moved) and "arm_joints" in record.arrays:
-                    at_start = (record.arrays["arm_joints"][0], record.arrays["hand"][0])
-                res = execute(scene, post.mean[:, arm].detach().cpu().numpy(),
-                              post.mean[:, hand].detach().cpu().numpy(), arm_kind=cfg.data.arm,
-                              sensor_noise=cfg.data.sensor_noise,
-                              seed=int(record.seed), controller=cfg.eval.controller,
-                              target=target, placement=placement, start=at_start)
+                continue
+            # the object the test demo grasped: holding another one is a failure
+            target = (scene.interactions[label].object
+                      if 0 <= label < len(scene.interactions) else None)
+            at_start = None
+            # where the robot stood in the test demo; a demo without recorded joints starts
+            # at the motion's own first state (as the paper's rows), its start being a pose
+            if (use_start or scene.moved) and "arm_joints" in record.arrays:
+                at_start = (record.arrays["arm_joints"][0], record.arrays["hand"][0])
+            jobs.append(dict(arm=post.mean[:, arm].detach().cpu().numpy(),
+                             hand=post.mean[:, hand].detach().cpu().numpy(),
+                             arm_kind=cfg.data.arm, sensor_noise=cfg.data.sensor_noise,
+                             seed=int(record.seed), controller=cfg.eval.controller,
+                             target=target, placement=demo_placement(record.arrays, scene),
+                             start=at_start))
+    results = iter(execute_all(scene, jobs, workers=int(cfg.eval.get("workers") or 1),
+                               threads=int(cfg.get("threads") or 1)) if scene else ())
+    for name in rows_run:
+        model_name = ROWS[name][0]
+        rows, failures, recognised = [], [], []
+        for row, s_star in per_row[name]:
+            i, interaction = row["demo"], row["interaction"]
+            if interaction is not None and row["label"] >= 0:
+                recognised.append(interaction == row["label"])
+            if scene is not None:
+                res = next(results)
                 row.update(score_execution(cfg.data.arm, measured[i], s_star, res, layout))
-                (failures if row["failure"] else rows).append(row)
+            (failures if row["failure"] else rows).append(row)
             per_demo.append(row)
             bar.update()
             console.detail(

@@ -160,7 +160,8 @@ def select_components(cfg: DictConfig, demos):
     if cfg.eval.loocv.enabled or n_cfg == "auto":
         top = min(cfg.eval.loocv.max_components, len(demos) - 1)
         lo = loocv(demos, range(1, top + 1), progress=cfg.progress_bar,
-                   method=cfg.eval.loocv.method, **model_kwargs(cfg))
+                   method=cfg.eval.loocv.method, workers=int(cfg.eval.loocv.get("workers") or 1),
+                   **model_kwargs(cfg))
     if n_cfg == "auto":
         n = choose_components(lo.summary(), cfg.eval.loocv.tolerance)
         rule = f"LOOCV, smallest n within {100 * cfg.eval.loocv.tolerance:g}% of the best RMSE"

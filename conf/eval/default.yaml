@@ -4,6 +4,8 @@ loocv:
   tolerance: 0.02           # auto rule: the smallest n within 2% of the best LOOCV RMSE
   method: exact             # exact: true leave-one-out (each fold fit on its N-1 demos only);
                             # warm | update: faster approximations that reuse the full-data fit
+  workers: ${data.workers}  # LOOCV batches fitted at once, in threads (the same numbers whatever the count)
+workers: ${data.workers}    # execution processes (every execution is seeded: the same numbers whatever the count)
 controller: position        # position | inverse_dynamics (sim/executor.py)
 execute: null               # run the inferred motions in simulation (else score the predictions);
                             # null: when the test demos are the scene's own (not with data.path)

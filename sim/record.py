@@ -63,11 +63,26 @@ def _init_worker(scene: SceneConfig) -> None:
     _SCENE, _NOMINAL = scene, {}
 
 
-def _run_job(args) -> dict:
-    index, label, seed, split, noise = args
-    from . import placement
-    from .demonstrator import demonstrate, nominal_pre_grasp_joints
+def _nominal_job(label: int) -> tuple[int, np.ndarray]:
+    """The IK warm start of interaction ``label``'s pre-grasp (a function of the scene alone),
+    computed on the nominal scene's world."""
+    from .demonstrator import nominal_pre_grasp_joints
     from .scenes import World
+    world = World.build(_SCENE)
+    try:
+        return label, nominal_pre_grasp_joints(world, label)
+    finally:
+        world.close()
+
+
+def _run_job(args) -> dict:
+    index, label, seed, split, noise, *nominal = args
+    from . import placement
+    from .demonstrator import demonstrate
+    from .scenes import World
+    _NOMINAL.update(*nominal)
+    if label not in _NOMINAL:
+        _NOMINAL.update([_nominal_job(label)])
     failures = []
     for attempt in range(MAX_ATTEMPTS):
         s = demo_seed(seed, split, index, attempt)
@@ -79,16 +94,10 @@ def _run_job(args) -> dict:
             poses = (placement.draw(_SCENE, cfg, np.random.default_rng([s, 3])) if cfg
                      else placement.nominal(_SCENE))
             scene = placement.placed_scene(_SCENE, poses)
-            if label not in _NOMINAL:   # the warm start: from the nominal scene, not this one
-                nominal = World.build(_SCENE)
-                nominal.extra["nominal_pre_grasp"] = _NOMINAL
-                try:
-                    nominal_pre_grasp_joints(nominal, label)
-                finally:
-                    nominal.close()
         # A fresh world for every attempt (0.1 s): restoreState leaves solver state behind, and
         # grasps are chaotic enough that a client's history would change the demo. The nominal
-        # pre-grasp IK (a function of the scene alone) is shared between the worlds of a worker.
+        # pre-grasp IK (a function of the scene alone, from the nominal scene when the objects
+        # move) is computed once per interaction before the demos and shared by every world.
         world = World.build(scene)
         world.extra["nominal_pre_grasp"] = _NOMINAL
         try:
@@ -128,21 +137,26 @@ def generate(scene: SceneConfig | dict, split: str, *, seed: int, demos_per_inte
     from tqdm import tqdm
 
     scene = SceneConfig.coerce(scene)
-    todo = [(i, l, int(seed), split, str(sensor_noise))
-            for i, l in jobs(scene, split, seed=seed, demos_per_interaction=demos_per_interaction)]
+    todo = jobs(scene, split, seed=seed, demos_per_interaction=demos_per_interaction)
+    labels = sorted({l for _, l in todo})
     workers = max(1, min(int(workers), len(todo)))
     t0 = time.perf_counter()
     results = []
     bar = tqdm(total=len(todo), desc=f"{scene.name} {split}", disable=not progress, unit="demo")
+
+    def run(i, l, nominal):
+        return (i, l, int(seed), split, str(sensor_noise), nominal)
     if workers == 1:
         _init_worker(scene)
-        for job in todo:
-            results.append(_run_job(job))
+        nominal = dict(map(_nominal_job, labels))
+        for i, l in todo:
+            results.append(_run_job(run(i, l, nominal)))
             bar.update()
     else:
         method = "fork" if "fork" in mp.get_all_start_methods() else "spawn"
         with mp.get_context(method).Pool(workers, _init_worker, (scene,)) as pool:
-            for r in pool.imap_unordered(_run_job, todo):
+            nominal = dict(pool.map(_nominal_job, labels, chunksize=1))
+            for r in pool.imap_unordered(_run_job, [run(i, l, nominal) for i, l in todo]):
                 results.append(r)
                 bar.update()
                 bar.set_postfix(failed=sum(len(x["failures"]) for x in results))

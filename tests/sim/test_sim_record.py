@@ -21,13 +21,16 @@ def test_train_and_test_seeds_never_meet(scene_config):
 
 
 def test_datasets_do_not_depend_on_the_number_of_workers(scene_dict):
-    """Each attempt runs in a fresh world: which worker ran what before cannot change a demo."""
+    """Each attempt runs in a fresh world and the IK warm starts are computed once, before the
+    demos: which worker ran what before cannot change a demo, nor the failures counted."""
     scene = scene_dict("multi_object")
     runs = [generate(scene, "train", seed=0, demos_per_interaction=2, workers=workers,
                      progress=False) for workers in (2, 1)]
     (a, info_a), (b, info_b) = runs
     assert len(a) == len(b) == 16 and info_a["workers"] == 2 and info_b["workers"] == 1
     for x, y in zip(a, b):
-        assert x.seed == y.seed
-        for key in ("tactile", "arm_joints", "hand"):
+        assert x.seed == y.seed and x.label == y.label and sorted(x.arrays) == sorted(y.arrays)
+        for key in x.arrays:
             np.testing.assert_array_equal(x.arrays[key], y.arrays[key])
+    assert {k: v for k, v in info_a.items() if k not in ("seconds", "workers")} == \
+        {k: v for k, v in info_b.items() if k not in ("seconds", "workers")}

@@ -198,6 +198,9 @@ def execute_all(scene, jobs: list[dict], workers: int = 1, threads: int = 1):
             yield execute(scene, **job)
         return
     method = "fork" if "fork" in mp.get_all_start_methods() else "spawn"
+    if method == "fork":     # the IK's kinematic chain (~1 s to read) read once, here, for all
+        from sim.kinematics import panda_chain
+        panda_chain()
     with mp.get_context(method).Pool(workers, _init_executor, (scene, int(threads))) as pool:
         yield from pool.imap(_execute_job, jobs)
 

@@ -50,8 +50,9 @@ def loocv(demos, n_components: Iterable[int], layout: Mapping[str, int] | None =
     and run as one batch of EM fits (``fold_chunk`` folds at a time; default: as many as keep the
     covariances below ``BUDGET`` elements); folds whose spans differ in rank run in separate
     batches. Equal to separate fits to rounding (tested at 1e-8). ``workers > 1`` runs that many
-    batches at once in threads (torch releases the GIL in its kernels; each batch is the same
-    computation as with one worker, so the result is the same bit for bit).
+    batches at once in threads, the batches of every candidate queued together (torch releases
+    the GIL in its kernels; each batch is the same computation as with one worker, so the result
+    is the same bit for bit).
 
     Two faster approximations reuse the full-data fit, so the held-out demo shapes its own
     fold's model (its scaler, span, quaternion reference and, through the starting point or the
@@ -139,9 +140,13 @@ def loocv(demos, n_components: Iterable[int], layout: Mapping[str, int] | None =
     pool = ThreadPoolExecutor(workers) if workers > 1 else None
     try:
         errors, preds, comps = {}, {}, {}
+        # with workers, the batches of every candidate are queued at once (a candidate often is
+        # one batch: its folds fit in one), so that the candidates' batches run side by side
+        queued = {k: [pool.submit(predict, k, idx) for idx in batches(k)]
+                  for k in candidates} if pool else {}
         for k in it:
             jobs = batches(k)
-            run = pool.map(lambda idx: predict(k, idx), jobs) if pool else \
+            run = (f.result() for f in queued[k]) if pool else \
                 (predict(k, idx) for idx in jobs)
             traj_k = truth.new_empty(truth.shape)
             comp_k = torch.empty(n, dtype=torch.long, device=truth.device)

@@ -73,23 +73,18 @@ def run(repeats: int, dataset: str | None = None) -> dict:
     out["fit_ratio_object_frame"] = out["fit_object_frame_s"] / out["fit_plain_s"]
 
     s, a0, h0 = demos[0, -1, :15], demos[0, 0, 20:], demos[0, 0, 15:20]
+
+    def touch_pose_start(m):
+        return m.condition({"tactile": s, "arm": a0, "hand": h0},
+                           at={"tactile": -1, "arm": 0, "hand": 0}, context={"object": pose[0]})
+
     cases = {
         "plain_touch": (plain, lambda m: m.condition({"tactile": s})),
-        "context_touch_pose_start": (world, lambda m: m.condition(
-            {"tactile": s, "arm": a0, "hand": h0}, at={"tactile": -1, "arm": 0, "hand": 0},
-            context={"object": pose[0]})),
-        "object_frame_touch_pose_start": (obj, lambda m: m.condition(
-            {"tactile": s, "arm": a0, "hand": h0}, at={"tactile": -1, "arm": 0, "hand": 0},
-            context={"object": pose[0]})),
-        "start_object_frame_touch_pose_start": (sobj, lambda m: m.condition(
-            {"tactile": s, "arm": a0, "hand": h0}, at={"tactile": -1, "arm": 0, "hand": 0},
-            context={"object": pose[0]})),
-        "context_independent_touch_pose_start": (indep_world, lambda m: m.condition(
-            {"tactile": s, "arm": a0, "hand": h0}, at={"tactile": -1, "arm": 0, "hand": 0},
-            context={"object": pose[0]})),
-        "start_object_frame_independent_touch_pose_start": (indep, lambda m: m.condition(
-            {"tactile": s, "arm": a0, "hand": h0}, at={"tactile": -1, "arm": 0, "hand": 0},
-            context={"object": pose[0]})),
+        "context_touch_pose_start": (world, touch_pose_start),
+        "object_frame_touch_pose_start": (obj, touch_pose_start),
+        "start_object_frame_touch_pose_start": (sobj, touch_pose_start),
+        "context_independent_touch_pose_start": (indep_world, touch_pose_start),
+        "start_object_frame_independent_touch_pose_start": (indep, touch_pose_start),
     }
     warnings.simplefilter("ignore")
     for name, (model, call) in cases.items():

@@ -63,9 +63,10 @@ def fit_weights(trajectories: Tensor, basis: Tensor, ridge: float) -> Tensor:
     k = basis.shape[1]
     gram = basis.T @ basis + ridge * torch.eye(k, device=basis.device, dtype=basis.dtype)
     chol = torch.linalg.cholesky(gram)
-    rhs = torch.einsum("tk,ntd->kdn", basis, trajectories)  # (K, D, N)
-    sol = torch.cholesky_solve(rhs.reshape(k, -1), chol).reshape(rhs.shape)
-    return sol.permute(2, 1, 0).contiguous()
+    rhs = torch.matmul(trajectories.transpose(-1, -2), basis)              # (N, D, K)
+    n, d, _ = rhs.shape
+    sol = torch.cholesky_solve(rhs.reshape(-1, k).T, chol)                  # (K, N D)
+    return sol.T.reshape(n, d, k)
 
 
 def trajectories_from_weights(weights: Tensor, basis: Tensor) -> Tensor:

@@ -339,12 +339,13 @@ def posterior_covariance(U: Tensor, C: Tensor, sigma2: Tensor | float,
 
 
 def trajectory_prior_variance(basis: Tensor, U: Tensor, C: Tensor, sigma2: Tensor | float,
-                              num_channels: int) -> Tensor:
+                              num_channels: int, traj_factor: Tensor | None = None) -> Tensor:
     """Per-step variance diag(Psi_t Sigma Psi_t^T) of every channel (eq. 3, without Sigma_y).
 
-    basis (T, K), U (P, r), C (..., r, r) -> (..., T, D).
+    basis (T, K), U (P, r), C (..., r, r) -> (..., T, D). ``traj_factor``: Psi U (D, T, r) of
+    :func:`trajectory_factor` when the caller already has it (the same values).
     """
-    a = trajectory_factor(basis, U, num_channels)                            # (D, T, r)
+    a = trajectory_factor(basis, U, num_channels) if traj_factor is None else traj_factor
     d, t, r = a.shape
     rows = a.reshape(d * t, r)
     eye = torch.eye(C.shape[-1], device=C.device, dtype=C.dtype)

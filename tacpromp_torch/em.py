@@ -558,7 +558,9 @@ class EMState(nn.Module):
         self.history[int(self.n_iter)] = current
         self.n_iter += 1
         if self.settings.n_components == 1:
+            # closed form: the parameters stay those this E-step ran under (no final E-step)
             done = torch.ones_like(idx, dtype=torch.bool)
+            self.final[idx] = mean_ll
         else:
             nk, sz = stats.nk, stats.sz
             empty = (nk < EMPTY).any(-1)

@@ -21,8 +21,12 @@ def fit_minmax(trajectories: Tensor, channels: list[int], eps: float = 1e-9,
     offset = torch.zeros(d, device=trajectories.device, dtype=trajectories.dtype)
     scale = torch.ones_like(offset)
     if channels:
-        flat = trajectories[..., channels].reshape(-1, len(channels))
-        lo, hi = flat.min(0).values, flat.max(0).values
+        first = channels[0]
+        if list(channels) == list(range(first, first + len(channels))):   # a view, no copy
+            picked = trajectories[..., first:first + len(channels)]
+        else:
+            picked = trajectories[..., channels]
+        lo, hi = torch.aminmax(picked.reshape(-1, len(channels)), dim=0)
         span = hi - lo
         width = torch.where(span > eps * (1 + hi.abs()), span, torch.ones_like(span))
         scale[channels] = width / (b - a)          # exact for [0, 1]: width / 1, lo - 0

@@ -130,7 +130,10 @@ def _infer(cfg, model, arm_kind: str, source: Path, ds, demos, run_dir: Path,
     context = object_poses(cfg, model, ds.demos[i])
     start = None
     if cfg.target.start == "demo":
-        first = model.preprocess([demos[i]])[0][0, 0]
+        # raw units, resampled, the model's quaternion signs (a framed model's preprocess also
+        # needs the placement; its first output stays in the world frame)
+        ctx = None if context is None else {g: v[None] for g, v in context.items()}
+        first = model.preprocess([demos[i]], context=ctx)[0][0, 0]
         start = (first[arm], first[hand])
     post = condition_final(model, s_star, start, context)
     out = {"mean": post.mean.detach().cpu().numpy(), "variance": post.variance.cpu().numpy(),

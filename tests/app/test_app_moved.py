@@ -116,3 +116,23 @@ def test_a_tiny_simulated_moved_experiment(tmp_path, compose_cfg):
         assert entry["n_test"] == 2
         for m in ("arm_position_cm", "tactile_N", "arm_position_cm_traj"):
             assert all(math.isfinite(v) for v in entry["all"][m]), (name, m)
+
+
+def test_infer_with_the_start_state_on_a_framed_model(moved_run, compose_cfg):
+    """A model in the start-object frame (the hardness_moved default) takes the demo's start
+    state in infer.py: the inferred motion starts where the test demo started."""
+    from tacpromp_torch import load_dataset
+    tmp, _, _, over = moved_run
+    framed = [*over, f"run_dir={tmp / 'framed'}", "model.arm_frame=start_object",
+              "model.frame_context=obj", "eval.rows=[tacpromp_context]"]
+    train(compose_cfg(*framed))
+    ckpt = tmp / "framed" / "tacpromp_context.ckpt"
+    test_path = next(o.split("=", 1)[1] for o in over if o.startswith("data.test_path="))
+    first = load_dataset(test_path).demos[2].arrays["arm_pose"][0, :3]
+    miss = {}
+    for start in ("demo", "none"):
+        out = infer(compose_cfg(*framed, f"checkpoint={ckpt}", f"run_dir={tmp / start}",
+                                "target.index=2", f"target.start={start}", config="infer"))
+        miss[start] = float(np.linalg.norm(out["mean"][0, 20:23] - first))
+    # the arm's measurement noise is 1e-4 (1 cm sd): the start is pinned to well within it
+    assert miss["demo"] < 5e-3 and miss["demo"] < 0.2 * miss["none"], miss

@@ -187,11 +187,7 @@ def weight_span(centred: Tensor, max_rank: int | None = None) -> tuple[Tensor, T
         s, vh = s[:r], vh[:r]
         extra = ((centred ** 2).sum() - (s ** 2).sum()).clamp_min(0) / (n * max(p - r, 1))
         return vh.T.contiguous(), extra
-    if n < p:   # the tall (P, N) problem: LAPACK's QR-first path, ~30 % faster than (N, P)
-        v, s, _ = torch.linalg.svd(centred.T, full_matrices=False)              # v (P, N)
-    else:
-        _, s, vh = torch.linalg.svd(centred, full_matrices=False)
-        v = vh.T
+    _, s, vh = torch.linalg.svd(centred, full_matrices=False)
     tol = s.max().clamp_min(1e-300) * max(centred.shape) * torch.finfo(centred.dtype).eps
     rank = int((s > tol).sum())
     r = rank if max_rank is None else min(rank, max_rank)
@@ -200,7 +196,7 @@ def weight_span(centred: Tensor, max_rank: int | None = None) -> tuple[Tensor, T
         u = torch.zeros(p, 1, dtype=centred.dtype, device=centred.device)
         u[0, 0] = 1.0
         return u, extra
-    return v[:, :r].contiguous(), extra
+    return vh[:r].T.contiguous(), extra
 
 
 @dataclass

@@ -450,6 +450,7 @@ class MixtureConditioning:
         self._ht = None
         self._moments: dict[int, Conditioned] = {}
         self._reductions: dict[int, Tensor] = {}
+        self._shared: dict = {}
         if y is not None:
             self._targets(y)
 
@@ -476,6 +477,14 @@ class MixtureConditioning:
             0.5 * y.shape[-1] * math.log(2 * math.pi)
         self.probs = torch.softmax(self.log_marginal + self.log_weights, -1)
         self.component = self.probs.argmax(-1)
+
+    def shared(self, key, make):
+        """``make()`` kept with this prepared conditioning under ``key``: for a caller's
+        quantities that do not depend on the targets y (shared by :meth:`with_targets`, like
+        the variance reductions)."""
+        if key not in self._shared:
+            self._shared[key] = make()
+        return self._shared[key]
 
     @property
     def ht(self) -> Tensor:

@@ -1126,6 +1126,43 @@ class TacProMPMixture(nn.Module):
         cross = self._arm_prior_cross()[c] - (q[:, first] * q[:, second]).sum(0).T
         return var, cross
 
+    def _frame_moments(self, cm: cond.MixtureConditioning, c: int) -> tuple[Tensor, Tensor]:
+        """:meth:`_posterior_moments` of component c in raw units (variance (T, D), pair
+        covariances (T, 3)), still in the model frame: independent of the targets, so formed
+        once per prepared observation layout and kept with ``cm`` (a new target then costs
+        the frame transform of :meth:`_world_variance` only)."""
+        def make():
+            var, cross = self._posterior_moments(cm, c)
+            first, second, _ = self._arm_pairs()
+            return var * self.scale ** 2, cross * self.scale[first] * self.scale[second]
+        return cm.shared(("frame_moments", c), make)
+
+    def _world_mean(self, traj: Tensor, pose: Tensor, linear: bool = False) -> Tensor:
+        """The mean part of :meth:`_to_world`: trajectories (n, T, D) -> raw world units."""
+        chans = self.layout.channels(self.orientation)
+        alpha = self.frame_alpha.to(traj)
+        lin = traj * self.scale + self.offset
+        lin = lin.clone()
+        lin[..., chans] = frames.from_frame(lin[..., chans], pose[..., None, :], alpha)
+        return lin if linear else self.to_raw(lin, offset=torch.zeros_like(self.offset),
+                                              scale=torch.ones_like(self.scale))
+
+    def _world_variance(self, var: Tensor, cross: Tensor, pose: Tensor) -> Tensor:
+        """The variance part of :meth:`_to_world`: raw-unit model-frame variances
+        (n | 1, T, D) and pair covariances (n | 1, T, 3) -> world variances (n, T, D) for
+        frame poses ``pose`` (n, 3 | 6), diag(J Sigma J^T)."""
+        first, second, factor = self._arm_pairs()
+        alpha = self.frame_alpha.to(var)
+        angle = alpha[:, None] * pose[..., None, 2:3] * factor                # (n, T, 3)
+        c, s = angle.cos(), angle.sin()
+        cc, ss = c * c, s * s
+        va, vb = var[..., first], var[..., second]
+        mixed = 2 * c * s * cross
+        var = var.expand(pose.shape[0], *var.shape[-2:]).clone()
+        var[..., first] = (cc * va - mixed + ss * vb).clamp_min(0)
+        var[..., second] = (ss * va + mixed + cc * vb).clamp_min(0)
+        return var
+
     def _to_world(self, traj: Tensor, var: Tensor | None, pose: Tensor,
                   cross: Tensor | None = None, linear: bool = False):
         """Normalised model-frame trajectories (n, T, D) (and variances (n | 1, T, D) with the
@@ -1134,26 +1171,13 @@ class TacProMPMixture(nn.Module):
         :func:`frames.from_frame`, its variance diag(J Sigma J^T) with J
         :func:`frames.frame_jacobian` (the frame taken as known; J only mixes those pairs),
         quaternions normalised (not with ``linear``)."""
-        chans = self.layout.channels(self.orientation)
-        alpha = self.frame_alpha.to(traj)
-        lin = traj * self.scale + self.offset
-        lin = lin.clone()
-        lin[..., chans] = frames.from_frame(lin[..., chans], pose[..., None, :], alpha)
-        out = lin if linear else self.to_raw(lin, offset=torch.zeros_like(self.offset),
-                                             scale=torch.ones_like(self.scale))
+        out = self._world_mean(traj, pose, linear)
         if var is None:
             return out
-        var = var * self.scale ** 2
-        first, second, factor = self._arm_pairs()
-        cross = cross * self.scale[first] * self.scale[second]                # (n | 1, T, 3)
-        angle = alpha[:, None] * pose[..., None, 2:3] * factor                # (n, T, 3)
-        c, s = angle.cos(), angle.sin()
-        va, vb = var[..., first], var[..., second]
-        mixed = 2 * c * s * cross
-        var = var.expand(*out.shape).clone()
-        var[..., first] = (c * c * va - mixed + s * s * vb).clamp_min(0)
-        var[..., second] = (s * s * va + mixed + c * c * vb).clamp_min(0)
-        return out, var
+        first, second, _ = self._arm_pairs()
+        var = self._world_variance(var * self.scale ** 2,
+                                   cross * self.scale[first] * self.scale[second], pose)
+        return out, var.expand(*out.shape)
 
     @property
     def mixture_weights(self) -> Tensor:
@@ -1704,17 +1728,16 @@ class TacProMPMixture(nn.Module):
             def variance() -> Tensor:
                 comps = sorted(set(cm.component.tolist()))
                 if len(comps) == 1:
-                    var, cross = self._posterior_moments(cm, comps[0])
+                    var, cross = self._frame_moments(cm, comps[0])
                     var, cross = var[None], cross[None]
                 else:
-                    var = torch.empty_like(traj)
-                    cross = torch.empty(*traj.shape[:2], 3, dtype=traj.dtype,
-                                        device=traj.device)
-                    for c in comps:
-                        sel = cm.component == c
-                        var[sel], cross[sel] = self._posterior_moments(cm, c)
-                return self._to_world(traj, var, pose, cross)[1]
-            return w, self._to_world(traj, None, pose), variance
+                    moments = [self._frame_moments(cm, c) for c in comps]
+                    which = torch.searchsorted(torch.tensor(comps, device=cm.y.device),
+                                               cm.component)
+                    var = torch.stack([v for v, _ in moments])[which]
+                    cross = torch.stack([a for _, a in moments])[which]
+                return self._world_variance(var, cross, pose)
+            return w, self._world_mean(traj, pose), variance
         ws, trajs, poses = [], [], []
         for c in range(self.n_components):
             comp = torch.full((n,), c, device=cm.y.device, dtype=torch.long)
@@ -1730,11 +1753,8 @@ class TacProMPMixture(nn.Module):
         traj[..., self._quat] = normalize(traj[..., self._quat])
 
         def variance() -> Tensor:
-            varis = []
-            for c in range(self.n_components):
-                v_c, a_c = self._posterior_moments(cm, c)
-                varis.append(self._to_world(self.mean_trajectory(ws[c]), v_c, poses[c], a_c,
-                                            linear=True)[1])
+            varis = [self._world_variance(*self._frame_moments(cm, c), poses[c])
+                     for c in range(self.n_components)]
             var_all = torch.stack(varis, 1)
             return ((pw * (var_all + traj_all ** 2)).sum(1) - traj_lin ** 2).clamp_min(0)
         return (cm.probs[..., None] * torch.stack(ws, 1)).sum(1), traj, variance

@@ -1137,24 +1137,39 @@ class TacProMPMixture(nn.Module):
             return var * self.scale ** 2, cross * self.scale[first] * self.scale[second]
         return cm.shared(("frame_moments", c), make)
 
-    def _world_mean(self, traj: Tensor, pose: Tensor, linear: bool = False) -> Tensor:
-        """The mean part of :meth:`_to_world`: trajectories (n, T, D) -> raw world units."""
-        chans = self.layout.channels(self.orientation)
-        alpha = self.frame_alpha.to(traj)
-        lin = traj * self.scale + self.offset
-        lin = lin.clone()
-        lin[..., chans] = frames.from_frame(lin[..., chans], pose[..., None, :], alpha)
-        return lin if linear else self.to_raw(lin, offset=torch.zeros_like(self.offset),
-                                              scale=torch.ones_like(self.scale))
+    def _pair_rotation(self, pose: Tensor) -> tuple[Tensor, Tensor]:
+        """cos and sin (n, T, 3) of the rotation F(alpha) -> world of each pair of
+        :meth:`_arm_pairs` at every step, for frame poses ``pose`` (n, 3 | 6): the position's
+        (x, y) by alpha yaw, the quaternion's (w, z) and (x, y) by half of it."""
+        _, _, factor = self._arm_pairs()
+        angle = self.frame_alpha.to(pose)[:, None] * pose[..., None, 2:3] * factor
+        return angle.cos(), angle.sin()
 
-    def _world_variance(self, var: Tensor, cross: Tensor, pose: Tensor) -> Tensor:
+    def _world_mean(self, traj: Tensor, pose: Tensor, linear: bool = False,
+                    rotation: tuple[Tensor, Tensor] | None = None) -> Tensor:
+        """The mean part of :meth:`_to_world`: trajectories (n, T, D) -> raw world units.
+        :func:`frames.from_frame` written on the pairs of :meth:`_arm_pairs` (the same
+        arithmetic: qz(alpha yaw) * q only mixes (w, z) and (x, y)), with the rotation
+        ``rotation`` (:meth:`_pair_rotation`) shared with the variance."""
+        first, second, _ = self._arm_pairs()
+        c, s = self._pair_rotation(pose) if rotation is None else rotation
+        lin = traj * self.scale + self.offset
+        a, b = lin[..., first], lin[..., second]
+        lin[..., first] = c * a - s * b
+        lin[..., second] = s * a + c * b
+        pos = first[:1] + second[:1] + [self.layout.channels(self.orientation)[2]]
+        lin[..., pos] += frames._origin(pose[..., None, :], self.frame_alpha.to(traj))
+        if not linear and self._quat:
+            lin[..., self._quat] = normalize(lin[..., self._quat])
+        return lin
+
+    def _world_variance(self, var: Tensor, cross: Tensor, pose: Tensor,
+                        rotation: tuple[Tensor, Tensor] | None = None) -> Tensor:
         """The variance part of :meth:`_to_world`: raw-unit model-frame variances
         (n | 1, T, D) and pair covariances (n | 1, T, 3) -> world variances (n, T, D) for
         frame poses ``pose`` (n, 3 | 6), diag(J Sigma J^T)."""
-        first, second, factor = self._arm_pairs()
-        alpha = self.frame_alpha.to(var)
-        angle = alpha[:, None] * pose[..., None, 2:3] * factor                # (n, T, 3)
-        c, s = angle.cos(), angle.sin()
+        first, second, _ = self._arm_pairs()
+        c, s = self._pair_rotation(pose) if rotation is None else rotation
         cc, ss = c * c, s * s
         va, vb = var[..., first], var[..., second]
         mixed = 2 * c * s * cross
@@ -1428,9 +1443,12 @@ class TacProMPMixture(nn.Module):
         if self.arm_frame == "start_object":        # relative to the start from step 0 on
             alpha = self.frame_alpha.to(v)[idx]
             start = None if seen is None else seen[2]
-            pose = self._frame_pose_observed(seen) if bool((alpha > 0).any()) else \
-                torch.zeros(*v.shape[:-2], 3, dtype=v.dtype, device=v.device)
-            v = frames.to_frame(v, self._with_start(pose, start)[..., None, :], alpha)
+            if bool((alpha > 0).any()):
+                pose = self._frame_pose_observed(seen)
+                v = frames.to_frame(v, self._with_start(pose, start)[..., None, :], alpha)
+            else:   # F(0) is the start point, unrotated: what to_frame gives, exactly
+                start = self._with_start(v.new_zeros(*v.shape[:-2], 3), start)[..., 3:]
+                v = torch.cat([v[..., :3] - start[..., None, :], v[..., 3:]], -1)
         elif self.arm_frame == "object":
             alpha = self.frame_alpha.to(v)[idx]                               # (n_t,)
             if bool((alpha > 0).any()):
@@ -1736,8 +1754,9 @@ class TacProMPMixture(nn.Module):
                                                cm.component)
                     var = torch.stack([v for v, _ in moments])[which]
                     cross = torch.stack([a for _, a in moments])[which]
-                return self._world_variance(var, cross, pose)
-            return w, self._world_mean(traj, pose), variance
+                return self._world_variance(var, cross, pose, rotation)
+            rotation = self._pair_rotation(pose)
+            return w, self._world_mean(traj, pose, rotation=rotation), variance
         ws, trajs, poses = [], [], []
         for c in range(self.n_components):
             comp = torch.full((n,), c, device=cm.y.device, dtype=torch.long)

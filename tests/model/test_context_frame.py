@@ -264,6 +264,34 @@ def test_object_frame_variance_is_the_rotated_dense_covariance(trained, block_ba
             torch.testing.assert_close(post.variance[i, t, 5:], ref, atol=1e-12, rtol=1e-9)
 
 
+@pytest.mark.parametrize("frame", ["object", "start_object"])
+def test_framed_variance_kept_per_layout_is_the_dense_covariance_for_new_targets(
+        trained, block_basis, frame):
+    """The model-frame posterior variance is kept with the prepared observation layout: a later
+    call on that layout with other targets and poses still gives diag(J Sigma_t J^T)."""
+    model = trained[frame]
+    poses = placements(3, 0.0, 0.05, seed=23)
+    test = rigid_demos(poses, seed=24)
+    at = {"tactile": -1, "arm": 0}
+    model.condition({"tactile": test[:1, -1, :3], "arm": test[:1, 0, 5:]}, at=at,
+                    context={"object": poses[:1]}).variance       # forms what is kept
+    post = model.condition({"tactile": test[1:, -1, :3], "arm": test[1:, 0, 5:]}, at=at,
+                           context={"object": poses[1:]})
+    psi = torch.as_tensor(block_basis(model))
+    d, p = model.num_channels, model.num_weights
+    arm = list(range(5, 12))
+    for i in range(2):
+        cov = post.weight_covariance()[i][:p, :p]
+        for t in (0, 12, 30, T - 1):
+            rows = psi[[t * d + c for c in arm]]
+            jac = frames.frame_jacobian(model.frame_alpha[t] * poses[1 + i, 2])
+            ref = (jac @ (rows @ cov @ rows.T) @ jac.T).diagonal()
+            torch.testing.assert_close(post.variance[i, t, 5:], ref, atol=1e-12, rtol=1e-9)
+            rest = psi[t * d:t * d + 5]                                 # touch and hand
+            torch.testing.assert_close(post.variance[i, t, :5], (rest @ cov @ rest.T).diagonal()
+                                       * model.scale[:5] ** 2, atol=1e-12, rtol=1e-9)
+
+
 def test_object_frame_gradients_reach_the_pose_and_float32_works(trained):
     model = trained["object"]
     poses = placements(2, 0.0, 0.04, seed=19)

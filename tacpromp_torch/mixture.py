@@ -1145,22 +1145,32 @@ class TacProMPMixture(nn.Module):
         angle = self.frame_alpha.to(pose)[:, None] * pose[..., None, 2:3] * factor
         return angle.cos(), angle.sin()
 
+    def _pair_index(self) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        """The channels of :meth:`_arm_pairs` (first, second), the arm's position and the
+        quaternion as index tensors (index_select / index_copy_ with these is the cheapest
+        way to read and write them), formed once per fitted state."""
+        def make():
+            first, second, _ = self._arm_pairs()
+            pos = self.layout.channels(self.orientation)[:3]
+            return tuple(torch.tensor(i, dtype=torch.long, device=self.mean.device)
+                         for i in (first, second, pos, self._quat))
+        return self._cached("pair_index", make)
+
     def _world_mean(self, traj: Tensor, pose: Tensor, linear: bool = False,
                     rotation: tuple[Tensor, Tensor] | None = None) -> Tensor:
         """The mean part of :meth:`_to_world`: trajectories (n, T, D) -> raw world units.
         :func:`frames.from_frame` written on the pairs of :meth:`_arm_pairs` (the same
         arithmetic: qz(alpha yaw) * q only mixes (w, z) and (x, y)), with the rotation
         ``rotation`` (:meth:`_pair_rotation`) shared with the variance."""
-        first, second, _ = self._arm_pairs()
+        first, second, pos, quat = self._pair_index()
         c, s = self._pair_rotation(pose) if rotation is None else rotation
         lin = traj * self.scale + self.offset
-        a, b = lin[..., first], lin[..., second]
-        lin[..., first] = c * a - s * b
-        lin[..., second] = s * a + c * b
-        pos = first[:1] + second[:1] + [self.layout.channels(self.orientation)[2]]
-        lin[..., pos] += frames._origin(pose[..., None, :], self.frame_alpha.to(traj))
+        a, b = lin.index_select(-1, first), lin.index_select(-1, second)
+        lin.index_copy_(-1, first, c * a - s * b)
+        lin.index_copy_(-1, second, s * a + c * b)
+        lin.index_add_(-1, pos, frames._origin(pose[..., None, :], self.frame_alpha.to(traj)))
         if not linear and self._quat:
-            lin[..., self._quat] = normalize(lin[..., self._quat])
+            lin.index_copy_(-1, quat, normalize(lin.index_select(-1, quat)))
         return lin
 
     def _world_variance(self, var: Tensor, cross: Tensor, pose: Tensor,
@@ -1168,14 +1178,14 @@ class TacProMPMixture(nn.Module):
         """The variance part of :meth:`_to_world`: raw-unit model-frame variances
         (n | 1, T, D) and pair covariances (n | 1, T, 3) -> world variances (n, T, D) for
         frame poses ``pose`` (n, 3 | 6), diag(J Sigma J^T)."""
-        first, second, _ = self._arm_pairs()
+        first, second, _, _ = self._pair_index()
         c, s = self._pair_rotation(pose) if rotation is None else rotation
         cc, ss = c * c, s * s
-        va, vb = var[..., first], var[..., second]
+        va, vb = var.index_select(-1, first), var.index_select(-1, second)
         mixed = 2 * c * s * cross
         var = var.expand(pose.shape[0], *var.shape[-2:]).clone()
-        var[..., first] = (cc * va - mixed + ss * vb).clamp_min(0)
-        var[..., second] = (ss * va + mixed + cc * vb).clamp_min(0)
+        var.index_copy_(-1, first, (cc * va - mixed + ss * vb).clamp_min(0))
+        var.index_copy_(-1, second, (ss * va + mixed + cc * vb).clamp_min(0))
         return var
 
     def _to_world(self, traj: Tensor, var: Tensor | None, pose: Tensor,

@@ -1064,7 +1064,12 @@ class TacProMPMixture(nn.Module):
     def _cached(self, name: str, make):
         """``make()``, formed once per fitted state (a fit, a load or a move replaces the
         buffers, and with them the cache)."""
-        state = (self.mean, self.factor, self.core, self.offset, self.scale)
+        buffers = self._buffers          # not five nn.Module.__getattr__ calls: on every call
+        try:
+            state = (buffers["mean"], buffers["factor"], buffers["core"], buffers["offset"],
+                     buffers["scale"])
+        except KeyError:
+            state = (self.mean, self.factor, self.core, self.offset, self.scale)
         versions = tuple(t._version for t in state)
         cache = self.__dict__.get("_state_cache")
         if cache is None or cache[2] != versions or any(a is not b for a, b in zip(cache[0], state)):

@@ -1050,7 +1050,9 @@ class TacProMPMixture(nn.Module):
     def _frame_pose(self, raw_ctx: Tensor, comp: Tensor) -> Tensor:
         """The planar frame pose (..., 3) of component(s) ``comp`` (...) given raw context
         (..., c): the pose of the component's frame object."""
-        poses = raw_ctx[..., self._frame_idx].reshape(*raw_ctx.shape[:-1], -1, 3)  # (..., M, 3)
+        idx = self._cached("frame_index", lambda: torch.tensor(
+            self._frame_idx, dtype=torch.long, device=self.mean.device))
+        poses = raw_ctx.index_select(-1, idx).reshape(*raw_ctx.shape[:-1], -1, 3)  # (..., M, 3)
         j = self.frame_object[comp].long()
         return poses.gather(-2, j[..., None, None].expand(*j.shape, 1, 3))[..., 0, :]
 
@@ -1145,10 +1147,30 @@ class TacProMPMixture(nn.Module):
     def _pair_rotation(self, pose: Tensor) -> tuple[Tensor, Tensor]:
         """cos and sin (n, T, 3) of the rotation F(alpha) -> world of each pair of
         :meth:`_arm_pairs` at every step, for frame poses ``pose`` (n, 3 | 6): the position's
-        (x, y) by alpha yaw, the quaternion's (w, z) and (x, y) by half of it."""
-        _, _, factor = self._arm_pairs()
-        angle = self.frame_alpha.to(pose)[:, None] * pose[..., None, 2:3] * factor
+        (x, y) by alpha yaw, the quaternion's (w, z) and (x, y) by half of it. (alpha yaw)
+        times the factor 1 or 1/2 is (alpha times the factor) yaw, exactly: a power of two."""
+        angle = self._frame_columns()[0].to(pose) * pose[..., None, 2:3]
         return angle.cos(), angle.sin()
+
+    def _frame_columns(self) -> tuple[Tensor, Tensor, Tensor]:
+        """alpha times the pair factors of :meth:`_arm_pairs` (T, 3), alpha and 1 - alpha as
+        columns (T, 1), formed once per fitted state."""
+        def make():
+            _, _, factor = self._arm_pairs()
+            alpha = self.frame_alpha.to(self.mean)[:, None]
+            return alpha * factor, alpha, 1 - alpha
+        return self._cached("frame_columns", make)
+
+    def _frame_origin(self, pose: Tensor) -> Tensor:
+        """:func:`frames._origin` of frame poses ``pose`` (n, 3 | 6) at every step, (n, T, 3),
+        from the cached columns (x, y, yaw * 0 = 0 for the origin's z)."""
+        _, alpha, rest = self._frame_columns()
+        mask = self._cached("origin_mask", lambda: torch.tensor(
+            [1.0, 1.0, 0.0], dtype=self.mean.dtype, device=self.mean.device))
+        origin = alpha.to(pose) * (pose[..., None, :3] * mask.to(pose))
+        if pose.shape[-1] == 6:
+            origin = origin + rest.to(pose) * pose[..., None, 3:6]
+        return origin
 
     def _pair_index(self) -> tuple[Tensor, Tensor, Tensor, Tensor]:
         """The channels of :meth:`_arm_pairs` (first, second), the arm's position and the
@@ -1173,7 +1195,7 @@ class TacProMPMixture(nn.Module):
         a, b = lin.index_select(-1, first), lin.index_select(-1, second)
         lin.index_copy_(-1, first, c * a - s * b)
         lin.index_copy_(-1, second, s * a + c * b)
-        lin.index_add_(-1, pos, frames._origin(pose[..., None, :], self.frame_alpha.to(traj)))
+        lin.index_add_(-1, pos, self._frame_origin(pose))
         if not linear and self._quat:
             lin.index_copy_(-1, quat, normalize(lin.index_select(-1, quat)))
         return lin

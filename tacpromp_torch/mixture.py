@@ -1049,7 +1049,9 @@ class TacProMPMixture(nn.Module):
     def _frame_pose(self, raw_ctx: Tensor, comp: Tensor) -> Tensor:
         """The planar frame pose (..., 3) of component(s) ``comp`` (...) given raw context
         (..., c): the pose of the component's frame object."""
-        poses = raw_ctx[..., self._frame_idx].reshape(*raw_ctx.shape[:-1], -1, 3)  # (..., M, 3)
+        idx = self._cached("frame_index", lambda: torch.tensor(
+            self._frame_idx, dtype=torch.long, device=self.mean.device))
+        poses = raw_ctx.index_select(-1, idx).reshape(*raw_ctx.shape[:-1], -1, 3)  # (..., M, 3)
         j = self.frame_object[comp].long()
         return poses.gather(-2, j[..., None, None].expand(*j.shape, 1, 3))[..., 0, :]
 
@@ -1063,7 +1065,12 @@ class TacProMPMixture(nn.Module):
     def _cached(self, name: str, make):
         """``make()``, formed once per fitted state (a fit, a load or a move replaces the
         buffers, and with them the cache)."""
-        state = (self.mean, self.factor, self.core, self.offset, self.scale)
+        buffers = self._buffers          # not five nn.Module.__getattr__ calls: on every call
+        try:
+            state = (buffers["mean"], buffers["factor"], buffers["core"], buffers["offset"],
+                     buffers["scale"])
+        except KeyError:
+            state = (self.mean, self.factor, self.core, self.offset, self.scale)
         versions = tuple(t._version for t in state)
         cache = self.__dict__.get("_state_cache")
         if cache is None or cache[2] != versions or any(a is not b for a, b in zip(cache[0], state)):
@@ -1125,6 +1132,88 @@ class TacProMPMixture(nn.Module):
         cross = self._arm_prior_cross()[c] - (q[:, first] * q[:, second]).sum(0).T
         return var, cross
 
+    def _frame_moments(self, cm: cond.MixtureConditioning, c: int) -> tuple[Tensor, Tensor]:
+        """:meth:`_posterior_moments` of component c in raw units (variance (T, D), pair
+        covariances (T, 3)), still in the model frame: independent of the targets, so formed
+        once per prepared observation layout and kept with ``cm`` (a new target then costs
+        the frame transform of :meth:`_world_variance` only)."""
+        def make():
+            var, cross = self._posterior_moments(cm, c)
+            first, second, _ = self._arm_pairs()
+            return var * self.scale ** 2, cross * self.scale[first] * self.scale[second]
+        return cm.shared(("frame_moments", c), make)
+
+    def _pair_rotation(self, pose: Tensor) -> tuple[Tensor, Tensor]:
+        """cos and sin (n, T, 3) of the rotation F(alpha) -> world of each pair of
+        :meth:`_arm_pairs` at every step, for frame poses ``pose`` (n, 3 | 6): the position's
+        (x, y) by alpha yaw, the quaternion's (w, z) and (x, y) by half of it. (alpha yaw)
+        times the factor 1 or 1/2 is (alpha times the factor) yaw, exactly: a power of two."""
+        angle = self._frame_columns()[0].to(pose) * pose[..., None, 2:3]
+        return angle.cos(), angle.sin()
+
+    def _frame_columns(self) -> tuple[Tensor, Tensor, Tensor]:
+        """alpha times the pair factors of :meth:`_arm_pairs` (T, 3), alpha and 1 - alpha as
+        columns (T, 1), formed once per fitted state."""
+        def make():
+            _, _, factor = self._arm_pairs()
+            alpha = self.frame_alpha.to(self.mean)[:, None]
+            return alpha * factor, alpha, 1 - alpha
+        return self._cached("frame_columns", make)
+
+    def _frame_origin(self, pose: Tensor) -> Tensor:
+        """:func:`frames._origin` of frame poses ``pose`` (n, 3 | 6) at every step, (n, T, 3),
+        from the cached columns (x, y, yaw * 0 = 0 for the origin's z)."""
+        _, alpha, rest = self._frame_columns()
+        mask = self._cached("origin_mask", lambda: torch.tensor(
+            [1.0, 1.0, 0.0], dtype=self.mean.dtype, device=self.mean.device))
+        origin = alpha.to(pose) * (pose[..., None, :3] * mask.to(pose))
+        if pose.shape[-1] == 6:
+            origin = origin + rest.to(pose) * pose[..., None, 3:6]
+        return origin
+
+    def _pair_index(self) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        """The channels of :meth:`_arm_pairs` (first, second), the arm's position and the
+        quaternion as index tensors (index_select / index_copy_ with these is the cheapest
+        way to read and write them), formed once per fitted state."""
+        def make():
+            first, second, _ = self._arm_pairs()
+            pos = self.layout.channels(self.orientation)[:3]
+            return tuple(torch.tensor(i, dtype=torch.long, device=self.mean.device)
+                         for i in (first, second, pos, self._quat))
+        return self._cached("pair_index", make)
+
+    def _world_mean(self, traj: Tensor, pose: Tensor, linear: bool = False,
+                    rotation: tuple[Tensor, Tensor] | None = None) -> Tensor:
+        """The mean part of :meth:`_to_world`: trajectories (n, T, D) -> raw world units.
+        :func:`frames.from_frame` written on the pairs of :meth:`_arm_pairs` (the same
+        arithmetic: qz(alpha yaw) * q only mixes (w, z) and (x, y)), with the rotation
+        ``rotation`` (:meth:`_pair_rotation`) shared with the variance."""
+        first, second, pos, quat = self._pair_index()
+        c, s = self._pair_rotation(pose) if rotation is None else rotation
+        lin = traj * self.scale + self.offset
+        a, b = lin.index_select(-1, first), lin.index_select(-1, second)
+        lin.index_copy_(-1, first, c * a - s * b)
+        lin.index_copy_(-1, second, s * a + c * b)
+        lin.index_add_(-1, pos, self._frame_origin(pose))
+        if not linear and self._quat:
+            lin.index_copy_(-1, quat, normalize(lin.index_select(-1, quat)))
+        return lin
+
+    def _world_variance(self, var: Tensor, cross: Tensor, pose: Tensor,
+                        rotation: tuple[Tensor, Tensor] | None = None) -> Tensor:
+        """The variance part of :meth:`_to_world`: raw-unit model-frame variances
+        (n | 1, T, D) and pair covariances (n | 1, T, 3) -> world variances (n, T, D) for
+        frame poses ``pose`` (n, 3 | 6), diag(J Sigma J^T)."""
+        first, second, _, _ = self._pair_index()
+        c, s = self._pair_rotation(pose) if rotation is None else rotation
+        cc, ss = c * c, s * s
+        va, vb = var.index_select(-1, first), var.index_select(-1, second)
+        mixed = 2 * c * s * cross
+        var = var.expand(pose.shape[0], *var.shape[-2:]).clone()
+        var.index_copy_(-1, first, (cc * va - mixed + ss * vb).clamp_min(0))
+        var.index_copy_(-1, second, (ss * va + mixed + cc * vb).clamp_min(0))
+        return var
+
     def _to_world(self, traj: Tensor, var: Tensor | None, pose: Tensor,
                   cross: Tensor | None = None, linear: bool = False):
         """Normalised model-frame trajectories (n, T, D) (and variances (n | 1, T, D) with the
@@ -1133,26 +1222,13 @@ class TacProMPMixture(nn.Module):
         :func:`frames.from_frame`, its variance diag(J Sigma J^T) with J
         :func:`frames.frame_jacobian` (the frame taken as known; J only mixes those pairs),
         quaternions normalised (not with ``linear``)."""
-        chans = self.layout.channels(self.orientation)
-        alpha = self.frame_alpha.to(traj)
-        lin = traj * self.scale + self.offset
-        lin = lin.clone()
-        lin[..., chans] = frames.from_frame(lin[..., chans], pose[..., None, :], alpha)
-        out = lin if linear else self.to_raw(lin, offset=torch.zeros_like(self.offset),
-                                             scale=torch.ones_like(self.scale))
+        out = self._world_mean(traj, pose, linear)
         if var is None:
             return out
-        var = var * self.scale ** 2
-        first, second, factor = self._arm_pairs()
-        cross = cross * self.scale[first] * self.scale[second]                # (n | 1, T, 3)
-        angle = alpha[:, None] * pose[..., None, 2:3] * factor                # (n, T, 3)
-        c, s = angle.cos(), angle.sin()
-        va, vb = var[..., first], var[..., second]
-        mixed = 2 * c * s * cross
-        var = var.expand(*out.shape).clone()
-        var[..., first] = (c * c * va - mixed + s * s * vb).clamp_min(0)
-        var[..., second] = (s * s * va + mixed + c * c * vb).clamp_min(0)
-        return out, var
+        first, second, _ = self._arm_pairs()
+        var = self._world_variance(var * self.scale ** 2,
+                                   cross * self.scale[first] * self.scale[second], pose)
+        return out, var.expand(*out.shape)
 
     @property
     def mixture_weights(self) -> Tensor:
@@ -1403,9 +1479,12 @@ class TacProMPMixture(nn.Module):
         if self.arm_frame == "start_object":        # relative to the start from step 0 on
             alpha = self.frame_alpha.to(v)[idx]
             start = None if seen is None else seen[2]
-            pose = self._frame_pose_observed(seen) if bool((alpha > 0).any()) else \
-                torch.zeros(*v.shape[:-2], 3, dtype=v.dtype, device=v.device)
-            v = frames.to_frame(v, self._with_start(pose, start)[..., None, :], alpha)
+            if bool((alpha > 0).any()):
+                pose = self._frame_pose_observed(seen)
+                v = frames.to_frame(v, self._with_start(pose, start)[..., None, :], alpha)
+            else:   # F(0) is the start point, unrotated: what to_frame gives, exactly
+                start = self._with_start(v.new_zeros(*v.shape[:-2], 3), start)[..., 3:]
+                v = torch.cat([v[..., :3] - start[..., None, :], v[..., 3:]], -1)
         elif self.arm_frame == "object":
             alpha = self.frame_alpha.to(v)[idx]                               # (n_t,)
             if bool((alpha > 0).any()):
@@ -1703,17 +1782,17 @@ class TacProMPMixture(nn.Module):
             def variance() -> Tensor:
                 comps = sorted(set(cm.component.tolist()))
                 if len(comps) == 1:
-                    var, cross = self._posterior_moments(cm, comps[0])
+                    var, cross = self._frame_moments(cm, comps[0])
                     var, cross = var[None], cross[None]
                 else:
-                    var = torch.empty_like(traj)
-                    cross = torch.empty(*traj.shape[:2], 3, dtype=traj.dtype,
-                                        device=traj.device)
-                    for c in comps:
-                        sel = cm.component == c
-                        var[sel], cross[sel] = self._posterior_moments(cm, c)
-                return self._to_world(traj, var, pose, cross)[1]
-            return w, self._to_world(traj, None, pose), variance
+                    moments = [self._frame_moments(cm, c) for c in comps]
+                    which = torch.searchsorted(torch.tensor(comps, device=cm.y.device),
+                                               cm.component)
+                    var = torch.stack([v for v, _ in moments])[which]
+                    cross = torch.stack([a for _, a in moments])[which]
+                return self._world_variance(var, cross, pose, rotation)
+            rotation = self._pair_rotation(pose)
+            return w, self._world_mean(traj, pose, rotation=rotation), variance
         ws, trajs, poses = [], [], []
         for c in range(self.n_components):
             comp = torch.full((n,), c, device=cm.y.device, dtype=torch.long)
@@ -1729,11 +1808,8 @@ class TacProMPMixture(nn.Module):
         traj[..., self._quat] = normalize(traj[..., self._quat])
 
         def variance() -> Tensor:
-            varis = []
-            for c in range(self.n_components):
-                v_c, a_c = self._posterior_moments(cm, c)
-                varis.append(self._to_world(self.mean_trajectory(ws[c]), v_c, poses[c], a_c,
-                                            linear=True)[1])
+            varis = [self._world_variance(*self._frame_moments(cm, c), poses[c])
+                     for c in range(self.n_components)]
             var_all = torch.stack(varis, 1)
             return ((pw * (var_all + traj_all ** 2)).sum(1) - traj_lin ** 2).clamp_min(0)
         return (cm.probs[..., None] * torch.stack(ws, 1)).sum(1), traj, variance

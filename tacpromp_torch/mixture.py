@@ -1044,7 +1044,8 @@ class TacProMPMixture(nn.Module):
             return pose
         if start is None:
             start = self.start_mean.expand(*pose.shape[:-1], 3)
-        return torch.cat([pose, start.to(pose).expand(*pose.shape[:-1], 3)], -1)
+        pose, start = torch.broadcast_tensors(pose, start.to(pose))   # (B, 3) with (3,): batched
+        return torch.cat([pose, start], -1)
 
     def _frame_pose(self, raw_ctx: Tensor, comp: Tensor) -> Tensor:
         """The planar frame pose (..., 3) of component(s) ``comp`` (...) given raw context
@@ -1333,10 +1334,12 @@ class TacProMPMixture(nn.Module):
         y = (y - offset) / scale
         return obs, y.reshape(*batch, -1), batch
 
-    def _observe(self, observations: Mapping, at, context, noise: Mapping | None = None):
+    def _observe(self, observations: Mapping, at, context, noise: Mapping | None = None,
+                 frame_poses=None):
         """The general observation model (:class:`conditioning.StackedObservation`): every group
         at its own steps, and context. Returns (H, y (*b, m), *b, observed raw frame context
-        (*b, 3 M) or None)."""
+        (*b, 3 M) or None). ``frame_poses``: context that only places the frame of arm
+        observations past the start, not observed itself (default: ``context``)."""
         opts = dict(device=self.offset.device, dtype=self.offset.dtype)
         if noise is not None:
             if not isinstance(noise, Mapping):
@@ -1384,18 +1387,19 @@ class TacProMPMixture(nn.Module):
             bad = next(g for g, _, _, v in parsed if not bool(torch.isfinite(v).all()))
             raise ValueError(f"observation of {bad!r} holds NaN or inf")
         ctx = [] if context is None else self.context_spec.observed(context, **opts)
-        batches += [tuple(v.shape[:-1]) for _, _, v in ctx]
+        fctx = ctx if frame_poses is None else self.context_spec.observed(frame_poses, **opts)
+        batches += [tuple(v.shape[:-1]) for _, _, v in ctx + fctx]
         batch = max(batches, key=len)
         if any(b and b != batch for b in batches):      # each is () or (B,)
             raise ValueError(f"observations disagree in batch shape: {batches}")
-        # what frames need: observed context (indices (n_x,), raw values (*b, n_x)) and the
-        # observed start position (*b, 3) (arm_frame="start_object")
-        seen = None
-        if ctx:
-            cidx = torch.tensor([i for _, ii, _ in ctx for i in ii], device=opts["device"],
-                                dtype=torch.long)
-            seen = (cidx, torch.cat([v.expand(*batch, v.shape[-1]) for _, _, v in ctx], -1),
-                    None)
+
+        def entries(items):       # context entries: indices (n_x,), raw values (*b, n_x)
+            return (torch.tensor([i for _, ii, _ in items for i in ii], device=opts["device"],
+                                 dtype=torch.long),
+                    torch.cat([v.expand(*batch, v.shape[-1]) for _, _, v in items], -1))
+        # what frames need: the frame context and the observed start position (*b, 3)
+        # (arm_frame="start_object")
+        seen = (*entries(fctx), None) if fctx else None
         if self.arm_frame == "start_object":
             start = next((v[..., idx.index(0), :3] for g, _, idx, v in parsed
                           if g == self.orientation and 0 in idx), None)
@@ -1411,8 +1415,8 @@ class TacProMPMixture(nn.Module):
             y = (v - offset) / scale
             values.append(y.expand(*batch, *y.shape[-2:]).reshape(*batch, -1))
         cidx = None
-        if seen is not None and seen[0] is not None:
-            cidx, raw = seen[:2]
+        if ctx:
+            cidx, raw = seen[:2] if frame_poses is None else entries(ctx)
             values.append(self.standardise_context_at(raw, cidx))
 
         def make():
@@ -1484,6 +1488,7 @@ class TacProMPMixture(nn.Module):
                 v = frames.to_frame(v, self._with_start(pose, start)[..., None, :], alpha)
             else:   # F(0) is the start point, unrotated: what to_frame gives, exactly
                 start = self._with_start(v.new_zeros(*v.shape[:-2], 3), start)[..., 3:]
+                v = v.expand(*start.shape[:-1], *v.shape[-2:])    # a batched start: (B, n_t, 7)
                 v = torch.cat([v[..., :3] - start[..., None, :], v[..., 3:]], -1)
         elif self.arm_frame == "object":
             alpha = self.frame_alpha.to(v)[idx]                               # (n_t,)
@@ -1717,7 +1722,8 @@ class TacProMPMixture(nn.Module):
                 g: torch.as_tensor(context)[..., sl] for g, sl in self.context_spec.slices.items()}
             sub_ctx = {g: v for g, v in full.items() if g in select}
         sub_noise = None if noise is None else {g: v for g, v in noise.items() if g in sub_obs}
-        self._choose(cm, sub_obs, sub_at, sub_ctx, sub_noise, isinstance(at, Mapping))
+        self._choose(cm, sub_obs, sub_at, sub_ctx, sub_noise, isinstance(at, Mapping),
+                     context)
 
     def _choose_without_independent(self, cm: cond.MixtureConditioning, observations, at,
                                     context, noise) -> None:
@@ -1744,17 +1750,22 @@ class TacProMPMixture(nn.Module):
             cm.component = cm.probs.argmax(-1)
             return
         sub_noise = None if noise is None else {g: v for g, v in noise.items() if g in sub_obs}
-        self._choose(cm, sub_obs, sub_at, sub_ctx, sub_noise, True)
+        self._choose(cm, sub_obs, sub_at, sub_ctx, sub_noise, True, context)
 
     def _choose(self, cm: cond.MixtureConditioning, sub_obs, sub_at, sub_ctx, sub_noise,
-                mapped: bool) -> None:
-        """``cm``'s probabilities and d* from the marginal likelihood of a sub-observation."""
+                mapped: bool, context=None) -> None:
+        """``cm``'s probabilities and d* from the marginal likelihood of a sub-observation;
+        ``context`` (all of the call's) still places the frame of arm observations past the
+        start where the frame object's pose is not part of the sub-observation."""
         at = sub_at if mapped else next(iter(sub_at.values()), -1)
         if self.context_spec is None and not sub_noise:
             obs, y, _ = self._observation_legacy(sub_obs, at) if not mapped \
                 else self._observe(sub_obs, sub_at, None)[:3]
         else:
-            obs, y, _, _ = self._observe(sub_obs, sub_at, sub_ctx, sub_noise or None)
+            frame = context if self._framed and context is not None and \
+                self.orientation in sub_obs else None
+            obs, y, _, _ = self._observe(sub_obs, sub_at, sub_ctx, sub_noise or None,
+                                         frame_poses=frame)
         y = y.reshape(-1, y.shape[-1]).expand(cm.y.shape[0], -1)
         sel = self._conditioning(obs, y)
         cm.probs, cm.component = sel.probs, sel.component

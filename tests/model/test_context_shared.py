@@ -240,3 +240,41 @@ def test_select_on_a_plain_model_with_one_step_for_all_groups():
     every = model.condition(both, at=-1)
     same = post.component == every.component
     torch.testing.assert_close(post.mean[same], every.mean[same])
+
+
+def test_framed_independent_choice_and_batched_start():
+    """A start_object model with the placement ``independent``: the arm seen past the start is
+    mapped into the frame of the observed placement to choose the component (eq. 10 on touch
+    and that mapped pose only: dense likelihoods, scipy), and a batch of touch targets with one
+    unbatched start state conditions each target as alone."""
+    from tacpromp_torch import frames
+    demos, ctx = _context_demos()
+    model = _model(independent=["object", "arm", "hand"], arm_frame="start_object",
+                   frame_context="object").fit(demos, context={"object": ctx})
+    raw, _ = model.preprocess(demos[:2], context={"object": ctx[:2]})
+    s = raw[0, -1, :3] + 40.0
+    arm = raw[1, [0, 30], 5:]
+    pose = ctx[1] + torch.tensor([0.01, -0.01, 0.05], dtype=torch.float64)
+    post = model.condition({"tactile": s, "arm": arm}, at={"tactile": -1, "arm": [0, 30]},
+                           context={"object": pose})
+    alpha = model.frame_alpha[30]
+    assert 0 < float(alpha)                          # past the start: the frame is needed
+    rel = frames.to_frame(arm[1], torch.cat([pose, arm[0, :3]]), alpha)
+    t_last = model.num_steps - 1
+    choose = [("tactile", [t_last]), ("arm", [30])]
+    h_c, n_c = _explicit_h(model, choose, [])
+    y_c = _normalised_targets(model, choose, [s[None], rel[None]], [], None)
+    ll = np.array([scipy.stats.multivariate_normal(h_c @ mu, h_c @ cov @ h_c.T + np.diag(n_c))
+                   .logpdf(y_c) for mu, cov in (_dense(model, k)
+                                                for k in range(model.n_components))])
+    probs = scipy.special.softmax(ll + model.log_weights.numpy())
+    np.testing.assert_allclose(post.component_probs.numpy(), probs, atol=1e-10)
+    targets = torch.stack([raw[0, -1, :3], raw[1, -1, :3] + 40.0])
+    both = model.condition({"tactile": targets, "arm": arm[0]}, at={"tactile": -1, "arm": 0},
+                           context={"object": pose})
+    for i in range(2):
+        one = model.condition({"tactile": targets[i], "arm": arm[0]},
+                              at={"tactile": -1, "arm": 0}, context={"object": pose})
+        torch.testing.assert_close(both.mean[i], one.mean, rtol=0, atol=1e-10)
+        torch.testing.assert_close(both.variance[i], one.variance, rtol=0, atol=1e-12)
+        assert int(both.component[i]) == int(one.component)

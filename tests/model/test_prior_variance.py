@@ -10,31 +10,30 @@ from tacpromp_torch import TacProMPMixture
 from tacpromp_torch.checkpoint import load_model, save_model
 from tacpromp_torch.synthetic import multimodal_demos
 
-from conftest import _block_basis, _dense_prior
-
 SMALL = dict(num_basis=8, num_steps=30, seed=0)
 
 
-def _dense_variance(model):
+def _dense_variance(model, dense_prior, block_basis):
     """diag(Psi Sigma_d Psi^T) of every component from the dense prior, (C, T, D)."""
-    psi = _block_basis(model)
+    psi = block_basis(model)
     t, d = model.num_steps, model.num_channels
-    return np.stack([np.diag(psi @ _dense_prior(model, c)[1] @ psi.T).reshape(t, d)
+    return np.stack([np.diag(psi @ dense_prior(model, c)[1] @ psi.T).reshape(t, d)
                      for c in range(model.n_components)])
 
 
-def test_prior_variance_equals_the_dense_one_and_follows_every_new_state(tmp_path):
+def test_prior_variance_equals_the_dense_one_and_follows_every_new_state(tmp_path, dense_prior,
+                                                                         block_basis):
     demos_a = multimodal_demos(4, 3, seed=1, length_range=(40, 60))[0]
     demos_b = multimodal_demos(5, 3, seed=2, length_range=(40, 60))[0]
     model = TacProMPMixture(2, **SMALL).fit(demos_a)
-    np.testing.assert_allclose(model.prior_var.numpy(), _dense_variance(model), rtol=1e-9,
+    np.testing.assert_allclose(model.prior_var.numpy(), _dense_variance(model, dense_prior, block_basis), rtol=1e-9,
                                atol=1e-12)
     first = model.prior_var
     model.fit(demos_b)                                   # a refit: a new state, a new variance
     fresh = TacProMPMixture(2, **SMALL).fit(demos_b)
     assert not torch.equal(model.prior_var, first)
     assert torch.equal(model.prior_var, fresh.prior_var)
-    np.testing.assert_allclose(model.prior_var.numpy(), _dense_variance(model), rtol=1e-9,
+    np.testing.assert_allclose(model.prior_var.numpy(), _dense_variance(model, dense_prior, block_basis), rtol=1e-9,
                                atol=1e-12)
     as32 = TacProMPMixture(2, **SMALL).fit(demos_b).float()   # a dtype change: recomputed
     assert as32.prior_var.dtype == torch.float32

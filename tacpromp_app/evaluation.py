@@ -160,7 +160,11 @@ def robot_truth(model: TacProMPMixture, ds, arm_kind: str) -> torch.Tensor:
     """The robot states the demos of ``ds`` reached, resampled (n, T, D): where the demos record
     measured hand angles besides the hand commands the model learns, those."""
     hand = "hand_measured" if all("hand_measured" in d.arrays for d in ds.demos) else "hand"
-    return model.preprocess(ds.trajectories(dict(model.layout.sizes), sources(arm_kind, hand)))[0]
+    # a framed context model (arm_frame object / start_object) reads the placements too; its
+    # first output stays in the world frame
+    context = dataset_context(model, ds) if getattr(model, "_framed", False) else None
+    return model.preprocess(ds.trajectories(dict(model.layout.sizes), sources(arm_kind, hand)),
+                            context=context)[0]
 
 
 def summarise(values: list[float]) -> list[float] | None:

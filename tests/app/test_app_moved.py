@@ -116,6 +116,17 @@ def test_a_tiny_simulated_moved_experiment(tmp_path, compose_cfg):
         assert entry["n_test"] == 2
         for m in ("arm_position_cm", "tactile_N", "arm_position_cm_traj"):
             assert all(math.isfinite(v) for v in entry["all"][m]), (name, m)
+    # infer.py executes the framed context model (start_object) from the demo's start state
+    # and scores it as the evaluation scored that row
+    out = infer(compose_cfg("+exp=hardness_moved", f"data.root={tmp / 'data'}",
+                            f"checkpoint={tmp / 'run' / 'tacpromp_context.ckpt'}",
+                            f"run_dir={tmp / 'infer'}", "data.demos_per_interaction=2",
+                            "scene.n_test=2", "target.index=1", "target.start=demo",
+                            "execute=true", "progress_bar=false", config="infer"))
+    row = next(r for r in results["per_demo"]
+               if r["model"] == "tacpromp_context_start" and r["demo"] == 1)
+    assert out["errors"]["failure"] == row["failure"]
+    assert out["errors"]["arm_position_cm"] == pytest.approx(row["arm_position_cm"], rel=1e-9)
 
 
 def test_infer_with_the_start_state_on_a_framed_model(moved_run, compose_cfg):

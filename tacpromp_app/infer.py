@@ -168,8 +168,14 @@ def _infer(cfg, model, arm_kind: str, source: Path, ds, demos, run_dir: Path,
         if cfg.target.object_pose is not None:
             placement.update({g: c.cpu().numpy() for g, c in context.items()
                               if g in {o.name for o in scene.objects}})
+        # the object the demo grasped (its touch is the target): holding another is a failure,
+        # as in the evaluation
+        label = int(record.label) if record.label is not None else -1
+        target = (scene.interactions[label].object
+                  if 0 <= label < len(scene.interactions) else None)
         with con.stage("execute") as say:
             res = execute(scene, out["mean"][:, arm], out["mean"][:, hand], arm_kind=arm_kind,
+                          target=target,
                           sensor_noise=cfg.data.sensor_noise, seed=int(record.seed),
                           controller=cfg.eval.controller, placement=placement or None,
                           start=((record.arrays["arm_joints"][0], record.arrays["hand"][0])

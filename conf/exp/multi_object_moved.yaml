@@ -16,11 +16,11 @@ model:
   context: {bottle: 3, carton: 3, mug: 3, bar: 3}
   frame_context: [bottle, carton, mug, bar]   # arm_frame=object: each component's own object
   # Chosen on splits of the TRAIN demos (tests/benchmarks/context_split.py, README "Moved
-  # objects") before any test run: the placements and the start state do not choose the
-  # interaction (eq. 10 on the touch), they only condition the motion; each component's arm in
-  # its object's frame; 7 components, the fixed scene's LOOCV choice (8, tried after a test
-  # run, did worse on both seeds: README).
-  n_components: 7
+  # objects"): the placements and the start state do not choose the interaction (eq. 10 on the
+  # touch), they only condition the motion; each component's arm in its object's frame (both
+  # before any test run); 12 components: the lowest grasp error on the train split among
+  # 7, 8, 10, 12, 14 and 16 (swept after the test runs of 7 and 8, which are in the README).
+  n_components: 12
   arm_frame: object
   independent: [bottle, carton, mug, bar, arm, hand]
 eval:

@@ -108,7 +108,7 @@ def test_moved_experiments_give_only_the_context_model_their_choice_options(comp
     kw = model_kwargs(cfg, context=True)
     assert kw["independent"] == ["bottle", "carton", "mug", "bar", "arm", "hand"]
     assert kw["frame_context"] == ["bottle", "carton", "mug", "bar"] and kw["arm_frame"] == "object"
-    assert cfg.model.n_components == 7
+    assert cfg.model.n_components == 12
     plain = model_kwargs(cfg)
     assert not {"independent", "shared_marginal", "context", "arm_frame"} & set(plain)
     hard = validate(compose_cfg("+exp=hardness_moved"))

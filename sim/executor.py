@@ -407,6 +407,10 @@ def execute(scene: SceneConfig | dict, arm, hand, arm_kind: str = "pose", sensor
         if failure is None and target is not None:
             failure = _check_target(world, target)
         extra["object_moved"] = _first_moved(world, rec["object_pose"])
+        # readings that are not touch (a pad reading force with nothing in contact, or above
+        # what the finger motors can press with): a failed demo when recording; in an execution
+        # reported beside the result, which they do not change
+        extra["touch_artefacts"] = [list(e) for e in sensors.events]
         pose = forward_kinematics(torch.as_tensor(rec["arm_joints"])).numpy()
         if arm_kind == "pose" and np.dot(pose[0, 3:], arm[0, 3:]) < 0:
             pose[:, 3:] *= -1

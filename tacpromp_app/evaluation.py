@@ -91,6 +91,10 @@ def score_execution(arm_kind: str, want: torch.Tensor, s_star: torch.Tensor, res
     # where a failure began: objects moved (first step), path stretches bridged, worst IK miss
     out["object_moved"] = res.extra.get("object_moved", {})
     out["bridged"] = [list(r) for r in res.extra.get("bridged", [])]
+    # readings that are not touch (sim.tactile): [step, fingertip, force N, why], the first
+    # three, and how many; reported, not a failure
+    events = res.extra.get("touch_artefacts", [])
+    out["touch_artefacts"] = {"count": len(events), "first": events[:3]}
     if "ik_error" in res.extra:
         finite = res.extra["ik_error"][np.isfinite(res.extra["ik_error"]).all(axis=1)]
         out["ik_miss_max"] = finite.max(axis=0).tolist() if len(finite) else None
@@ -317,6 +321,9 @@ def evaluate(cfg: DictConfig, models: dict, train_demos, train_labels, test_ds, 
         entry.update(failures=len(failures), n_test=len(test_demos),
                      extrapolating=sum(r["extrapolating"] for r in rows + failures),
                      not_moved=sum(r.get("executed_steps") == 0 for r in failures),
+                     # executions with a reading that is not touch (reported, not a failure)
+                     touch_artefacts=sum(bool(r.get("touch_artefacts", {}).get("count"))
+                                         for r in rows + failures),
                      recognition_rate=(sum(recognised) / len(recognised)) if recognised else None)
         table[name] = entry
     bar.close()

@@ -126,6 +126,10 @@ def results_markdown(results: dict) -> str:
         lines.append("| targets outside the training data (extrapolated) | | "
                      + " | ".join(extrapolated(t[k]) for k, _ in rows) + " |"
                      + (" | |" if paper else ""))
+        if any(t[k].get("touch_artefacts") for k, _ in rows):
+            lines.append("| executions reading force that is not touch | | "
+                         + " | ".join(f"{t[k].get('touch_artefacts', 0)}/{t[k]['n_test']}"
+                                      for k, _ in rows) + " |" + (" | |" if paper else ""))
         lines += ["", "A test target is outside the training data where its Mahalanobis distance "
                   "under the chosen component exceeds the chi-square threshold of the model "
                   "(``posterior.extrapolating``): its motion is an extrapolation of the "
@@ -210,6 +214,12 @@ def console_table(results: dict) -> list[str]:
     if any(far.values()):
         out.append("warning: test targets outside the training data (extrapolated): "
                    + ", ".join(f"{label} {extrapolated(t[k])}" for k, label in rows))
+    odd = {k: t[k].get("touch_artefacts", 0) for k, _ in rows}
+    if any(odd.values()):
+        out.append("note: executions reading force that is not touch (a pad with nothing in "
+                   "contact, or above the finger motors' ceiling; in the measures as read, not "
+                   "failures): " + ", ".join(f"{label} {odd[k]}/{t[k]['n_test']}"
+                                             for k, label in rows))
     return out
 
 

@@ -31,6 +31,25 @@ def tiny_config(tmp: Path, *extra, config: str = "config"):
                           *TINY, *extra, config=config)
 
 
+def synthetic_evaluation():
+    """Synthetic demos, a 3-demo test dataset of them and the two models the evaluation scores
+    (tacpromp, promp; 8 basis functions, 30 steps): (demos, labels, test, test_demos, models),
+    for evaluations whose executor a test replaces."""
+    from tacpromp_app.datasets import sources
+    from tacpromp_torch import Demonstration, TacProMPMixture
+    from tacpromp_torch.data import DemoDataset
+    from tacpromp_torch.synthetic import multimodal_demos
+    demos, labels, _ = multimodal_demos(4, 3, seed=0)
+    test = DemoDataset([Demonstration({"tactile": d[:, :15].numpy(), "hand": d[:, 15:20].numpy(),
+                                       "arm_pose": d[:, 20:].numpy()}, int(lab), 0)
+                        for d, lab in zip(demos[::4], labels[::4])], {})
+    test_demos = test.trajectories({"tactile": 15, "hand": 5, "arm": 7}, sources("pose"))
+    kw = dict(layout={"tactile": 15, "hand": 5, "arm": 7}, num_basis=8, num_steps=30, n_init=1)
+    models = {"tacpromp": TacProMPMixture(3, **kw).fit(demos),
+              "promp": TacProMPMixture(1, **kw).fit(demos)}
+    return demos, labels, test, test_demos, models
+
+
 @pytest.fixture
 def make_cfg():
     """:func:`tiny_config`: make_cfg(tmp, *overrides, config="config")."""

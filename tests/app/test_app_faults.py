@@ -405,10 +405,8 @@ def test_an_execution_refused_before_its_first_step_is_scored_as_standing_still(
     from sim.robot import ARM_HOME
     from tacpromp_app.config import validate
     from tacpromp_app.console import Console
-    from tacpromp_app.datasets import sources
     from tacpromp_app.evaluation import evaluate, score_execution
-    from tacpromp_torch import TacProMPMixture
-    from tacpromp_torch.data import DemoDataset
+    from tests.app.conftest import synthetic_evaluation
 
     def standing(t: int, failure=None) -> ExecutionResult:
         q = np.tile(ARM_HOME, (t, 1))
@@ -418,14 +416,7 @@ def test_an_execution_refused_before_its_first_step_is_scored_as_standing_still(
 
     never = ExecutionResult(np.zeros((0, 15)), np.zeros((0, 5)), np.zeros((0, 7)),
                             np.zeros((0, 7)), False, "unreachable pose at step 0", {})
-    demos, labels, _ = multimodal_demos(4, 3, seed=0)
-    test = DemoDataset([Demonstration({"tactile": d[:, :15].numpy(), "hand": d[:, 15:20].numpy(),
-                                       "arm_pose": d[:, 20:].numpy()}, int(lab), 0)
-                        for d, lab in zip(demos[::4], labels[::4])], {})
-    test_demos = test.trajectories({"tactile": 15, "hand": 5, "arm": 7}, sources("pose"))
-    kw = dict(layout={"tactile": 15, "hand": 5, "arm": 7}, num_basis=8, num_steps=30, n_init=1)
-    models = {"tacpromp": TacProMPMixture(3, **kw).fit(demos),
-              "promp": TacProMPMixture(1, **kw).fit(demos)}
+    demos, labels, test, test_demos, models = synthetic_evaluation()
     layout = models["tacpromp"].layout
     truth = models["tacpromp"].preprocess(test_demos)[0]
     s_star = test_demos[0][-1, :15]

@@ -3,11 +3,9 @@ per row and named in results.md and on the console, without changing a measure o
 from __future__ import annotations
 
 import numpy as np
-import pytest
 import torch
 
-from tacpromp_torch import Demonstration, TacProMPMixture
-from tacpromp_torch.synthetic import multimodal_demos
+from tests.app.conftest import synthetic_evaluation
 
 
 def test_touch_artefacts_are_counted_and_reported_not_failed(compose_cfg, tmp_path, monkeypatch):
@@ -17,10 +15,8 @@ def test_touch_artefacts_are_counted_and_reported_not_failed(compose_cfg, tmp_pa
     from sim.robot import ARM_HOME
     from tacpromp_app.config import validate
     from tacpromp_app.console import Console
-    from tacpromp_app.datasets import sources
     from tacpromp_app.evaluation import evaluate, score_execution
     from tacpromp_app.report import console_table, results_markdown
-    from tacpromp_torch.data import DemoDataset
 
     events = [[150, 1, 389.0, "above the motors' ceiling 30.0 N"], [151, 1, 390.0, "x"],
               [152, 1, 391.0, "x"], [153, 1, 392.0, "x"]]
@@ -31,14 +27,7 @@ def test_touch_artefacts_are_counted_and_reported_not_failed(compose_cfg, tmp_pa
         return ExecutionResult(np.zeros((t, 15)), np.zeros((t, 5)), q, pose, True, None,
                                {"touch_artefacts": events if odd else []})
 
-    demos, labels, _ = multimodal_demos(4, 3, seed=0)
-    test = DemoDataset([Demonstration({"tactile": d[:, :15].numpy(), "hand": d[:, 15:20].numpy(),
-                                       "arm_pose": d[:, 20:].numpy()}, int(lab), 0)
-                        for d, lab in zip(demos[::4], labels[::4])], {})
-    test_demos = test.trajectories({"tactile": 15, "hand": 5, "arm": 7}, sources("pose"))
-    kw = dict(layout={"tactile": 15, "hand": 5, "arm": 7}, num_basis=8, num_steps=30, n_init=1)
-    models = {"tacpromp": TacProMPMixture(3, **kw).fit(demos),
-              "promp": TacProMPMixture(1, **kw).fit(demos)}
+    demos, labels, test, test_demos, models = synthetic_evaluation()
     truth = models["tacpromp"].preprocess(test_demos)[0]
     s_star = test_demos[0][-1, :15]
     layout = models["tacpromp"].layout

@@ -170,7 +170,7 @@ def _infer(cfg, model, arm_kind: str, source: Path, ds, demos, run_dir: Path,
                               if g in {o.name for o in scene.objects}})
         # the object the demo grasped (its touch is the target): holding another is a failure,
         # as in the evaluation
-        label = int(record.label) if record.label is not None else -1
+        label = int(record.label)                      # -1: no interaction recorded
         target = (scene.interactions[label].object
                   if 0 <= label < len(scene.interactions) else None)
         with con.stage("execute") as say:

@@ -1388,7 +1388,7 @@ class TacProMPMixture(nn.Module):
             raise ValueError(f"observation of {bad!r} holds NaN or inf")
         ctx = [] if context is None else self.context_spec.observed(context, **opts)
         fctx = ctx if frame_poses is None else self.context_spec.observed(frame_poses, **opts)
-        batches += [tuple(v.shape[:-1]) for _, _, v in ctx + fctx]
+        batches += [tuple(v.shape[:-1]) for _, _, v in (ctx if fctx is ctx else ctx + fctx)]
         batch = max(batches, key=len)
         if any(b and b != batch for b in batches):      # each is () or (B,)
             raise ValueError(f"observations disagree in batch shape: {batches}")

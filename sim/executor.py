@@ -35,6 +35,15 @@ IK_GIVE_UP_ROT = 0.3    # rad
 # a robot started where it stands (``start``) blends into the motion over this share of it
 # (the demonstrations' transit from their random start ends at phase 0.3-0.5) ...
 START_BLEND = 0.4
+# execute(guard=True): the transit (the steps before the flange comes within GUARD_REACH of its
+# final position for good: the pre-grasp standoff is 10-14 cm) is checked every GUARD_EVERY
+# steps for the robot closer than GUARD_MARGIN to an object (the demonstrator's own transit
+# check), and lifted by the first of GUARD_LIFTS that clears it (ramps >= GUARD_RAMP steps)
+GUARD_REACH = 0.15      # m
+GUARD_MARGIN = 0.015    # m
+GUARD_EVERY = 2
+GUARD_LIFTS = (0.04, 0.08, 0.12, 0.16, 0.20)   # m
+GUARD_RAMP = 10
 
 _TOL = np.array([IK_TOL_POS, IK_TOL_ROT])
 _GIVE_UP = np.array([IK_GIVE_UP_POS, IK_GIVE_UP_ROT])
@@ -278,7 +287,8 @@ def execute(scene: SceneConfig | dict, arm, hand, arm_kind: str = "pose", sensor
             controller: str = "position", strict: bool = False, world: World | None = None,
             target: str | None = None, placement=None, start=None,
             start_blend: float = START_BLEND, touch_target=None,
-            touch_hold: str = "force") -> ExecutionResult:
+            touch_hold: str = "force", guard: bool = False,
+            max_joint_speed: float | None = None) -> ExecutionResult:
     """Execute arm trajectory ``arm`` (T, 7) and hand trajectory ``hand`` (T, 5) in ``scene``
     (a SceneConfig or its dict; ``world``: an already built world of it to reuse).
 
@@ -308,6 +318,25 @@ def execute(scene: SceneConfig | dict, arm, hand, arm_kind: str = "pose", sensor
     the trajectory, as a Cartesian transit, and is tracked forward from the start posture (on
     its IK branch) where that reaches every waypoint; a joint-space difference left at the
     start (another branch) and the hand's difference fade out over the same share.
+
+    ``guard`` (pose trajectories): before the rollout, the joint path is checked kinematically
+    against the objects (every object, closer than ``GUARD_MARGIN``, as the demonstrator checks
+    its transits) over the transit, the steps before the flange comes within ``GUARD_REACH`` of
+    its final position for good. A path that hits one is lifted there (a smooth vertical
+    offset of the poses over the transit, ``GUARD_LIFTS`` tried in turn, the approach and grasp
+    untouched) and tracked again; the first lift that clears every object is executed, else the
+    motion as inferred. ``extra["guard"]`` tells the transit's end, the steps that hit, the lift
+    used [m] and whether the path was cleared. The guard knows the objects where the world
+    holds them (the measured placement of a real cell), never which one is the target.
+
+    ``max_joint_speed`` [rad/s] (None: as inferred): the arm is never commanded faster than
+    this on any joint. The joint path and the hand commands are followed in order along the
+    same path (:func:`retime`), slowed where a step would be faster, so the execution may take
+    more steps than the motion; the result's arrays are then read at the executed step that
+    reached each step of the motion (its last row is the execution's last step), and
+    ``extra["retimed"]`` tells the executed steps and each motion step's executed step
+    (``extra``'s own arrays and ``touch_artefacts`` stay in executed steps; ``object_moved``
+    is given in the motion's steps).
     """
     arm = np.asarray(arm.detach().cpu() if hasattr(arm, "detach") else arm, dtype=float)
     hand = np.asarray(hand.detach().cpu() if hasattr(hand, "detach") else hand, dtype=float)
@@ -349,44 +378,45 @@ def execute(scene: SceneConfig | dict, arm, hand, arm_kind: str = "pose", sensor
             if start is not None:
                 poses = blend_from(poses, forward_kinematics(torch.as_tensor(start[0]))
                                    .numpy(), start_blend)
-            q_arm, ik_err = _track(poses, seed, start=None if start is None else start[0])
+            q_arm, ik_err, runs, failure, message = _joint_path(poses, seed, start, start_blend,
+                                                                world)
             extra["ik_error"] = ik_err
             missed = (ik_err > _TOL).any(axis=1)
             if strict and missed.any():
                 t = int(np.flatnonzero(missed)[0])
                 raise ValueError(f"unreachable pose at step {t}: position {poses[t, :3].tolist()}, "
                                  f"{_miss_text(ik_err[t])}")
-            runs = _runs(np.flatnonzero((ik_err > _GIVE_UP).any(axis=1)))
-            if runs and runs[-1][1] == len(poses):
-                # the grasp end is out of reach: held at the last waypoint reached before it
-                step = runs[-1][0]
-                failure = f"unreachable pose at step {step}"
-                extra["message"] = f"{failure}: {_miss_text(ik_err[step])}"
-                if step == 0:
-                    return ExecutionResult(np.zeros((0, 15)), np.zeros((0, 5)), np.zeros((0, 7)),
-                                           np.zeros((0, 7)), False, failure, extra)
-                q_arm[step:] = q_arm[step - 1]
-                runs = runs[:-1]
-            # a stretch of the path out of reach on the way: bridged in joint space between the
-            # waypoints reached on either side (from the first one reached, if it is the start)
-            for a, b in runs:
-                if a == 0:
-                    q_arm[:b] = q_arm[b]
-                else:
-                    s_ = np.linspace(0.0, 1.0, b - a + 2)[1:-1, None]
-                    q_arm[a:b] = (1 - s_) * q_arm[a - 1] + s_ * q_arm[b]
+            if message is not None:
+                extra["message"] = message
+            if q_arm is None:           # unreachable from the first waypoint on
+                return ExecutionResult(np.zeros((0, 15)), np.zeros((0, 5)), np.zeros((0, 7)),
+                                       np.zeros((0, 7)), False, failure, extra)
             extra["bridged"] = runs
         elif arm_kind == "joints":
             q_arm = arm
+            if start is not None:
+                q_arm = _fade_in(q_arm, start[0], start_blend, world.robot)
         else:
             raise ValueError(f"arm_kind must be 'pose' or 'joints', not {arm_kind!r}")
         if start is not None:       # from where the robot stands into the motion
             fade = 1.0 - min_jerk_profile(len(q_arm), max(1, round(start_blend *
                                                                  (len(q_arm) - 1))))[:, None]
-            q_arm = np.clip(q_arm + fade * (start[0] - q_arm[0]), world.robot.arm_lower,
-                            world.robot.arm_upper)
             hand = hand + fade * (start[1] - hand[0])
             q_arm[0], hand[0] = start
+        if guard and arm_kind == "pose" and failure is None:
+            # steer clear of the objects on the way (before the rollout, kinematically)
+            guarded = _guard_transit(world, poses, q_arm, hand, seed, start, start_blend)
+            extra["guard"] = guarded.pop("info")
+            if guarded:
+                q_arm = guarded["q_arm"]
+                extra["ik_error"], extra["bridged"] = guarded["ik_error"], guarded["bridged"]
+        path_of = None               # with max_joint_speed: each executed step's place on the path
+        if max_joint_speed is not None:
+            if controller == "touch":
+                raise ValueError("execute: max_joint_speed with controller 'touch' is not "
+                                 "supported (the closure runs on the motion's own steps)")
+            q_arm, hand, path_of = retime(q_arm, hand, max_joint_speed,
+                                          world.dt * world.substeps)
         world.reset(q_arm[0], hand[0])
         sensors = TactileSensors(world.robot, sensor_noise, np.random.default_rng(seed))
         closure = None
@@ -407,6 +437,15 @@ def execute(scene: SceneConfig | dict, arm, hand, arm_kind: str = "pose", sensor
         if failure is None and target is not None:
             failure = _check_target(world, target)
         extra["object_moved"] = _first_moved(world, rec["object_pose"])
+        if path_of is not None:
+            # back onto the motion's steps: the executed step that reached each of them
+            at = np.searchsorted(path_of, np.arange(len(arm)) - 1e-9)
+            extra["retimed"] = {"executed_steps": len(path_of), "step_of": at.tolist(),
+                                "max_joint_speed": float(max_joint_speed)}
+            extra["object_moved"] = {k: int(np.floor(path_of[t] + 1e-9))
+                                     for k, t in extra["object_moved"].items()}
+            for key in ("tactile", "hand_measured", "arm_joints"):
+                rec[key] = rec[key][at]
         # readings that are not touch (a pad reading force with nothing in contact, or above
         # what the finger motors can press with): a failed demo when recording; in an execution
         # reported beside the result, which they do not change
@@ -416,12 +455,158 @@ def execute(scene: SceneConfig | dict, arm, hand, arm_kind: str = "pose", sensor
             pose[:, 3:] *= -1
         return ExecutionResult(rec["tactile"], rec["hand_measured"], rec["arm_joints"], pose,
                                failure is None, failure,
-                               {**extra, "hand_command": rec["hand"],
+                               {**extra, "hand_command": rec["hand"], "arm_command": q_arm,
                                 "object_pose": rec["object_pose"],
                                 "pybullet_pose": rec["arm_pose"], "time": rec["time"]})
     finally:
         if own:
             world.close()
+
+
+def retime(q: np.ndarray, hand: np.ndarray, max_speed: float, dt: float
+           ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The joint path ``q`` (T, 7) and hand commands ``hand`` (T, 5) followed in order, one
+    executed step of ``dt`` [s] at a time, never faster than ``max_speed`` [rad/s] on any
+    joint and never ahead of the motion's own timing (at most one of its steps per step).
+
+    The path is the polyline through ``q``; each executed step advances along it as far as the
+    limit allows (bisection), the hand at the same place on its own polyline. Returns
+    (q (T', 7), hand (T', 5), place (T',): each executed step's place on the path, 0 .. T-1),
+    T' >= T; a motion within the limit comes back unchanged (T' = T)."""
+    if not (np.isfinite(max_speed) and max_speed > 0):
+        raise ValueError(f"max_joint_speed must be a positive number [rad/s], got {max_speed!r}")
+    q = np.asarray(q, dtype=float)
+    hand = np.asarray(hand, dtype=float)
+    T, lim = len(q), max_speed * dt
+    if T < 2 or (np.abs(np.diff(q, axis=0)) <= lim).all():
+        return q, hand, np.arange(T, dtype=float)
+
+    def at(x: np.ndarray, s: float) -> np.ndarray:
+        i = min(int(np.floor(s)), T - 2)
+        return x[i] + (s - i) * (x[i + 1] - x[i])
+
+    places, cur = [0.0], 0.0
+    while cur < T - 1:
+        here, nxt = at(q, cur), min(cur + 1.0, T - 1.0)
+        if np.abs(at(q, nxt) - here).max() > lim:
+            lo, hi = cur, nxt                 # lo within the limit, hi beyond it
+            for _ in range(40):
+                mid = 0.5 * (lo + hi)
+                if np.abs(at(q, mid) - here).max() > lim:
+                    hi = mid
+                else:
+                    lo = mid
+            nxt = lo
+            if nxt - cur < 1e-9:              # cannot happen for a finite path; never loop forever
+                raise RuntimeError("retime: no progress along the path")
+        places.append(nxt)
+        cur = nxt
+    places = np.array(places)
+    q2 = np.stack([at(q, s) for s in places])
+    h2 = np.stack([at(hand, s) for s in places])
+    q2[-1], h2[-1] = q[-1], hand[-1]
+    return q2, h2, places
+
+
+def _fade_in(q: np.ndarray, start: np.ndarray, share: float, robot) -> np.ndarray:
+    """Joint path ``q`` (T, 7) moved to begin at ``start`` (7,): the difference fades out by
+    minimum jerk over ``share`` of the steps, within the joint limits."""
+    fade = 1.0 - min_jerk_profile(len(q), max(1, round(share * (len(q) - 1))))[:, None]
+    return np.clip(q + fade * (start - q[0]), robot.arm_lower, robot.arm_upper)
+
+
+def _joint_path(poses: np.ndarray, seed: int, start, start_blend: float, world: World):
+    """The joints that track ``poses`` (T, 7) in ``execute``: (q_arm (T, 7) or None when the
+    first waypoint is already out of reach, ik_err (T, 2), bridged runs, failure, message).
+
+    A stretch out of reach on the way is bridged in joint space between the waypoints reached
+    on either side; a stretch that reaches the end (the grasp) is a failure, the arm held at
+    the last waypoint reached; with ``start`` the path fades in from the start joints."""
+    q_arm, ik_err = _track(poses, seed, start=None if start is None else start[0])
+    failure = message = None
+    runs = _runs(np.flatnonzero((ik_err > _GIVE_UP).any(axis=1)))
+    if runs and runs[-1][1] == len(poses):
+        # the grasp end is out of reach: held at the last waypoint reached before it
+        step = runs[-1][0]
+        failure = f"unreachable pose at step {step}"
+        message = f"{failure}: {_miss_text(ik_err[step])}"
+        if step == 0:
+            return None, ik_err, runs, failure, message
+        q_arm[step:] = q_arm[step - 1]
+        runs = runs[:-1]
+    # a stretch of the path out of reach on the way: bridged in joint space between the
+    # waypoints reached on either side (from the first one reached, if it is the start)
+    for a, b in runs:
+        if a == 0:
+            q_arm[:b] = q_arm[b]
+        else:
+            s_ = np.linspace(0.0, 1.0, b - a + 2)[1:-1, None]
+            q_arm[a:b] = (1 - s_) * q_arm[a - 1] + s_ * q_arm[b]
+    if start is not None:
+        q_arm = _fade_in(q_arm, start[0], start_blend, world.robot)
+    return q_arm, ik_err, runs, failure, message
+
+
+def transit_end(positions: np.ndarray, reach: float = None) -> int:
+    """The step after which the flange positions (T, 3) stay within ``reach`` [m] of the last
+    one (the approach and grasp follow): the length of the transit."""
+    reach = GUARD_REACH if reach is None else reach
+    far = np.flatnonzero(np.linalg.norm(positions - positions[-1], axis=1) > reach)
+    return int(far[-1]) + 1 if len(far) else 0
+
+
+def path_hits(world: World, q_arm: np.ndarray, hand: np.ndarray, steps: range,
+              margin: float = None) -> list[int]:
+    """The steps of ``steps`` at which the robot, put at ``q_arm[t]`` / ``hand[t]``, comes
+    closer than ``margin`` to any object (PyBullet's closest points; nothing is simulated; the
+    robot is left wherever the last check put it)."""
+    margin = GUARD_MARGIN if margin is None else margin
+    r, bodies = world.robot, [o.body for o in world.objects.values()]
+    out = []
+    for t in steps:
+        r.reset(q_arm[t], hand[t])
+        if any(world.p.getClosestPoints(r.body, b, margin) for b in bodies):
+            out.append(int(t))
+    return out
+
+
+def lift_profile(T: int, first: int, last: int, end: int, ramp: int = None) -> np.ndarray:
+    """(T,) 0 at step 0, rising by minimum jerk to 1 by step ``first`` (or ``ramp`` steps,
+    whichever is later), 1 to step ``last``, falling by minimum jerk to 0 at step ``end`` (at
+    least ``ramp`` steps after ``last``), 0 after."""
+    ramp = GUARD_RAMP if ramp is None else ramp
+    t = np.arange(T, dtype=float)
+    mj = lambda s: 10 * s ** 3 - 15 * s ** 4 + 6 * s ** 5       # noqa: E731
+    up = mj(np.clip(t / max(first, ramp, 1), 0.0, 1.0))
+    down = mj(np.clip((end - t) / max(end - last, ramp, 1), 0.0, 1.0))
+    return np.minimum(up, down)
+
+
+def _guard_transit(world: World, poses, q_arm, hand, seed, start, start_blend) -> dict:
+    """``execute(guard=True)``: {"info": ...} and, where a lift cleared the path, its q_arm,
+    ik_error and bridged runs."""
+    end = transit_end(poses[:, :3])
+    steps = range(1, end, GUARD_EVERY)
+    world.p.restoreState(world.state_id)        # the objects where the world placed them
+    hits = path_hits(world, q_arm, hand, steps)
+    info = {"transit_end": end, "hits": hits[:3], "n_hits": len(hits), "lift_m": 0.0,
+            "cleared": not hits}
+    out = {"info": info}
+    if not hits:
+        return out
+    for h in GUARD_LIFTS:
+        lifted = poses.copy()
+        lifted[:, 2] += h * lift_profile(len(poses), hits[0], hits[-1], end)
+        q2, err2, runs2, failure, _ = _joint_path(lifted, seed, start, start_blend, world)
+        if q2 is None or failure is not None:
+            continue
+        if start is not None:
+            q2[0] = start[0]
+        if not path_hits(world, q2, hand, steps):
+            info.update(lift_m=h, cleared=True)
+            out.update(q_arm=q2, ik_error=err2, bridged=runs2)
+            break
+    return out
 
 
 def blend_from(poses: np.ndarray, start: np.ndarray, share: float) -> np.ndarray:

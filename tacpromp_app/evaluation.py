@@ -95,6 +95,10 @@ def score_execution(arm_kind: str, want: torch.Tensor, s_star: torch.Tensor, res
     # three, and how many; reported, not a failure
     events = res.extra.get("touch_artefacts", [])
     out["touch_artefacts"] = {"count": len(events), "first": events[:3]}
+    if "guard" in res.extra:                  # eval.transit_guard: what the guard found and did
+        out["guard"] = res.extra["guard"]
+    if "retimed" in res.extra:                # eval.max_joint_speed: how many steps it took
+        out["executed_steps_retimed"] = res.extra["retimed"]["executed_steps"]
     if "ik_error" in res.extra:
         finite = res.extra["ik_error"][np.isfinite(res.extra["ik_error"]).all(axis=1)]
         out["ik_miss_max"] = finite.max(axis=0).tolist() if len(finite) else None
@@ -289,7 +293,8 @@ def evaluate(cfg: DictConfig, models: dict, train_demos, train_labels, test_ds, 
                              arm_kind=cfg.data.arm, sensor_noise=cfg.data.sensor_noise,
                              seed=int(record.seed), controller=cfg.eval.controller,
                              target=target, placement=demo_placement(record.arrays, scene),
-                             start=at_start,
+                             start=at_start, guard=bool(cfg.eval.get("transit_guard")),
+                             max_joint_speed=cfg.eval.get("max_joint_speed"),
                              # controller=touch: the final closure towards the anticipated touch
                              touch_target=(post.mean[-1, tac].detach().cpu().numpy()
                                            if cfg.eval.controller == "touch" else None)))

@@ -6,6 +6,10 @@ loocv:
                             # warm | update: faster approximations that reuse the full-data fit
   workers: ${data.workers}  # LOOCV batches fitted at once, in threads (the same numbers whatever the count)
 workers: ${data.workers}    # execution processes (every execution is seeded: the same numbers whatever the count)
+transit_guard: false        # check the executed transit against the objects before the rollout and lift
+                            # it clear where it hits one (sim.executor.execute(guard=...)); every row alike
+max_joint_speed: null       # rad/s: never command the arm faster on any joint, the motion slowed along its own
+                            # path where it would be (sim.executor.retime); null: as inferred; every row alike
 controller: position        # position | inverse_dynamics (sim/executor.py) | touch (beyond the paper:
                             # the final closure driven by the anticipated touch)
 execute: null               # run the inferred motions in simulation (else score the predictions);

@@ -411,10 +411,7 @@ def execute(scene: SceneConfig | dict, arm, hand, arm_kind: str = "pose", sensor
                 q_arm = guarded["q_arm"]
                 extra["ik_error"], extra["bridged"] = guarded["ik_error"], guarded["bridged"]
         path_of = None               # with max_joint_speed: each executed step's place on the path
-        if max_joint_speed is not None:
-            if controller == "touch":
-                raise ValueError("execute: max_joint_speed with controller 'touch' is not "
-                                 "supported (the closure runs on the motion's own steps)")
+        if max_joint_speed is not None:      # (a touch closure then runs on the slowed hand)
             q_arm, hand, path_of = retime(q_arm, hand, max_joint_speed,
                                           world.dt * world.substeps)
         world.reset(q_arm[0], hand[0])
@@ -441,7 +438,8 @@ def execute(scene: SceneConfig | dict, arm, hand, arm_kind: str = "pose", sensor
             # back onto the motion's steps: the executed step that reached each of them
             at = np.searchsorted(path_of, np.arange(len(arm)) - 1e-9)
             extra["retimed"] = {"executed_steps": len(path_of), "step_of": at.tolist(),
-                                "max_joint_speed": float(max_joint_speed)}
+                                "max_joint_speed": float(max_joint_speed),
+                                "arm_joints": rec["arm_joints"], "tactile": rec["tactile"]}
             extra["object_moved"] = {k: int(np.floor(path_of[t] + 1e-9))
                                      for k, t in extra["object_moved"].items()}
             for key in ("tactile", "hand_measured", "arm_joints"):

@@ -59,7 +59,7 @@ class EvalConfig:
     loocv: LOOCVConfig = field(default_factory=LOOCVConfig)
     controller: str = "position"
     transit_guard: bool = False        # lift an executed transit clear of the objects (every row)
-    max_joint_speed: Optional[float] = None   # rad/s: the arm never commanded faster (every row)
+    max_joint_speed: Optional[float] = 6.0    # rad/s: the arm never commanded faster (every row)
     execute: Optional[bool] = None     # None: execute when the test demos are the scene's own
     figures: bool = True
     rows: Optional[list] = None        # rows of the results table to run (None: every one)

@@ -329,6 +329,9 @@ def evaluate(cfg: DictConfig, models: dict, train_demos, train_labels, test_ds, 
                      # executions with a reading that is not touch (reported, not a failure)
                      touch_artefacts=sum(bool(r.get("touch_artefacts", {}).get("count"))
                                          for r in rows + failures),
+                     # executions the joint speed limit slowed (more steps than the motion)
+                     slowed=sum(r.get("executed_steps_retimed", 0) > r.get("executed_steps", 0)
+                                for r in rows + failures),
                      recognition_rate=(sum(recognised) / len(recognised)) if recognised else None)
         table[name] = entry
     bar.close()

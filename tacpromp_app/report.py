@@ -130,6 +130,10 @@ def results_markdown(results: dict) -> str:
             lines.append("| executions reading force that is not touch | | "
                          + " | ".join(f"{t[k].get('touch_artefacts', 0)}/{t[k]['n_test']}"
                                       for k, _ in rows) + " |" + (" | |" if paper else ""))
+        if any(t[k].get("slowed") for k, _ in rows):
+            lines.append("| executions slowed by the joint speed limit (eval.max_joint_speed) | | "
+                         + " | ".join(f"{t[k].get('slowed', 0)}/{t[k]['n_test']}"
+                                      for k, _ in rows) + " |" + (" | |" if paper else ""))
         lines += ["", "A test target is outside the training data where its Mahalanobis distance "
                   "under the chosen component exceeds the chi-square threshold of the model "
                   "(``posterior.extrapolating``): its motion is an extrapolation of the "

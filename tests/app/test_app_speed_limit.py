@@ -1,0 +1,59 @@
+"""The evaluation passes the joint speed limit (eval.max_joint_speed) and the transit guard to
+every execution of every row, and counts the executions the limit slowed."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from tests.app.conftest import synthetic_evaluation
+
+
+@pytest.mark.parametrize("limit", [None, 2.5])
+def test_every_execution_gets_the_limit_and_slowed_ones_are_counted(compose_cfg, tmp_path,
+                                                                    monkeypatch, limit):
+    import sim.executor
+    from sim.executor import ExecutionResult
+    from sim.kinematics import forward_kinematics
+    from sim.robot import ARM_HOME
+    from tacpromp_app.config import validate
+    from tacpromp_app.console import Console
+    from tacpromp_app.evaluation import evaluate
+    from tacpromp_app.report import results_markdown
+
+    seen = []
+
+    def fake_execute(scene, arm, hand, **kw):         # every second execution is slowed
+        seen.append((kw.get("max_joint_speed"), kw.get("guard")))
+        t = len(arm)
+        q = np.tile(ARM_HOME, (t, 1))
+        extra = {}
+        if kw.get("max_joint_speed") is not None:
+            extra["retimed"] = {"executed_steps": t + (7 if len(seen) % 2 == 0 else 0)}
+        return ExecutionResult(np.zeros((t, 15)), np.zeros((t, 5)), q,
+                               forward_kinematics(torch.as_tensor(q)).numpy(), True, None, extra)
+    monkeypatch.setattr(sim.executor, "execute", fake_execute)
+    demos, labels, test, test_demos, models = synthetic_evaluation()
+    over = ["+exp=hardness", "model.num_steps=30", "progress_bar=false", "eval.workers=1",
+            "eval.transit_guard=true"]
+    over += [f"eval.max_joint_speed={'null' if limit is None else limit}"]
+    cfg = validate(compose_cfg(*over))
+    with Console(tmp_path / "eval.log", verbose=False, progress=False) as con:
+        ev = evaluate(cfg, models, demos, labels, test, test_demos, con)
+    assert seen and all(s == (limit, True) for s in seen)
+    slowed = sum(e["slowed"] for e in ev["table"].values())
+    assert slowed == (len(seen) // 2 if limit is not None else 0)
+    for name, entry in ev["table"].items():
+        rows = [r for r in ev["per_demo"] if r["model"] == name]
+        assert entry["slowed"] == sum(r.get("executed_steps_retimed", 0) > r["executed_steps"]
+                                      for r in rows)
+    results = {"experiment": "x", "n_components": 3, "n_components_rule": "given",
+               "table": ev["table"], "per_demo": ev["per_demo"], "scored": ev["scored"],
+               "paper": None, "loocv": {"n_components": []}}
+    assert ("slowed by the joint speed limit" in results_markdown(results)) == bool(slowed)
+
+
+def test_the_default_limit_is_the_configs(compose_cfg):
+    from tacpromp_app.config import validate
+    cfg = validate(compose_cfg("+exp=hardness"))
+    assert cfg.eval.max_joint_speed == 6.0 and cfg.eval.transit_guard is False

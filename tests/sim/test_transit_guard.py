@@ -36,6 +36,7 @@ def world(scene_world):
         yield w
 
 
+@pytest.mark.slow               # ~9 s: the guard is opt-in
 def test_a_transit_through_another_object_is_lifted_clear(world, first_demo):
     """A demo's own motion bent so that mid-transit the palm passes through another object:
     without the guard that object is pushed; with it the guard finds the hits, lifts the

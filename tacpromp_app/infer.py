@@ -188,7 +188,11 @@ def _infer(cfg, model, arm_kind: str, source: Path, ds, demos, run_dir: Path,
             truth = robot_truth(model, ds, arm_kind)[i]   # robot states against robot states
             errors = score_execution(arm_kind, truth, s_star, res, model.layout)
             errors["grasped"] = bool(res.grasped)
-            say.append(f"{len(res.arm_joints)} steps in simulation")
+            slowed = res.extra.get("retimed", {}).get("executed_steps", len(res.arm_joints))
+            say.append(f"{len(res.arm_joints)} steps in simulation"
+                       + (f", slowed to {slowed} by the joint speed limit "
+                          f"({cfg.eval.max_joint_speed:g} rad/s)"
+                          if slowed > len(res.arm_joints) else ""))
         if len(res.arm_joints):
             out["executed_tactile_mN"] = res.tactile
             out["executed_arm_joints"] = res.arm_joints

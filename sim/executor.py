@@ -399,9 +399,7 @@ def execute(scene: SceneConfig | dict, arm, hand, arm_kind: str = "pose", sensor
         else:
             raise ValueError(f"arm_kind must be 'pose' or 'joints', not {arm_kind!r}")
         if start is not None:       # from where the robot stands into the motion
-            fade = 1.0 - min_jerk_profile(len(q_arm), max(1, round(start_blend *
-                                                                 (len(q_arm) - 1))))[:, None]
-            hand = hand + fade * (start[1] - hand[0])
+            hand = hand + start_fade(len(hand), start_blend)[:, None] * (start[1] - hand[0])
             q_arm[0], hand[0] = start
         if guard and arm_kind == "pose" and failure is None:
             # steer clear of the objects on the way (before the rollout, kinematically)
@@ -509,8 +507,8 @@ def retime(q: np.ndarray, hand: np.ndarray, max_speed: float, dt: float
 def _fade_in(q: np.ndarray, start: np.ndarray, share: float, robot) -> np.ndarray:
     """Joint path ``q`` (T, 7) moved to begin at ``start`` (7,): the difference fades out by
     minimum jerk over ``share`` of the steps, within the joint limits."""
-    fade = 1.0 - min_jerk_profile(len(q), max(1, round(share * (len(q) - 1))))[:, None]
-    return np.clip(q + fade * (start - q[0]), robot.arm_lower, robot.arm_upper)
+    return np.clip(q + start_fade(len(q), share)[:, None] * (start - q[0]), robot.arm_lower,
+                   robot.arm_upper)
 
 
 def _joint_path(poses: np.ndarray, seed: int, start, start_blend: float, world: World):
@@ -574,9 +572,8 @@ def lift_profile(T: int, first: int, last: int, end: int, ramp: int = None) -> n
     least ``ramp`` steps after ``last``), 0 after."""
     ramp = GUARD_RAMP if ramp is None else ramp
     t = np.arange(T, dtype=float)
-    mj = lambda s: 10 * s ** 3 - 15 * s ** 4 + 6 * s ** 5       # noqa: E731
-    up = mj(np.clip(t / max(first, ramp, 1), 0.0, 1.0))
-    down = mj(np.clip((end - t) / max(end - last, ramp, 1), 0.0, 1.0))
+    up = _min_jerk(np.clip(t / max(first, ramp, 1), 0.0, 1.0))
+    down = _min_jerk(np.clip((end - t) / max(end - last, ramp, 1), 0.0, 1.0))
     return np.minimum(up, down)
 
 
@@ -615,7 +612,7 @@ def blend_from(poses: np.ndarray, start: np.ndarray, share: float) -> np.ndarray
                                             matrix_to_quaternion, matrix_to_rotation_vector,
                                             quaternion_to_matrix)
     T = len(poses)
-    fade = 1.0 - min_jerk_profile(T, max(1, round(share * (T - 1))))
+    fade = start_fade(T, share)
     R = quaternion_to_matrix(torch.as_tensor(poses[:, 3:], dtype=torch.float64)).numpy()
     R0 = quaternion_to_matrix(torch.as_tensor(start[3:], dtype=torch.float64)).numpy()
     rv = matrix_to_rotation_vector(torch.as_tensor(R0 @ R[0].T)).numpy()
@@ -631,10 +628,20 @@ def blend_from(poses: np.ndarray, start: np.ndarray, share: float) -> np.ndarray
     return out
 
 
+def _min_jerk(s: np.ndarray) -> np.ndarray:
+    """The minimum-jerk profile of the phase ``s`` in [0, 1]."""
+    return 10 * s ** 3 - 15 * s ** 4 + 6 * s ** 5
+
+
 def min_jerk_profile(T: int, n: int) -> np.ndarray:
     """(T,) 0 at step 0 rising by minimum jerk to 1 at step ``n`` (and after)."""
-    s = np.clip(np.arange(T) / max(int(n), 1), 0.0, 1.0)
-    return 10 * s ** 3 - 15 * s ** 4 + 6 * s ** 5
+    return _min_jerk(np.clip(np.arange(T) / max(int(n), 1), 0.0, 1.0))
+
+
+def start_fade(T: int, share: float) -> np.ndarray:
+    """(T,) 1 at step 0 falling by minimum jerk to 0 after ``share`` of the steps: how much of
+    the difference to the robot's start is left at each step."""
+    return 1.0 - min_jerk_profile(T, max(1, round(share * (T - 1))))
 
 
 def _miss_text(err: np.ndarray) -> str:

@@ -51,16 +51,33 @@ class HandConfig:
     servo_floor: Optional[float] = None       # with servo_stiffness: the share of the torque
                                               # limit the motors may always push with (holds
                                               # the fingers against their weight); None: 0.1
+    servo_damping: Optional[float] = None     # [Nm s/rad] with servo_stiffness: the servos are
+                                              # torque-controlled PD springs (every physics step
+                                              # tau = K e - D e', up to the stall torque; no
+                                              # PyBullet motor); None: the force-limit spring
+    phalanx_stiffness: Optional[float] = None  # [N/m] contact stiffness of the other finger
+                                              # links (a rubber skin); None: rigid
+    phalanx_damping: Optional[float] = None   # [N s/m] with phalanx_stiffness
+    finger_armature: Optional[float] = None   # [kg m^2] the gear train's reflected inertia,
+                                              # added to every finger link's inertia; None: 0
 
     def __post_init__(self):
         if self.pad_stiffness is not None and self.pad_damping is None:
             raise ValueError("hand: a pad_stiffness needs a pad_damping")
+        if self.phalanx_stiffness is not None and self.phalanx_damping is None:
+            raise ValueError("hand: a phalanx_stiffness needs a phalanx_damping")
         if self.actuator_torque is not None and self.actuator_torque <= 0:
             raise ValueError(f"hand.actuator_torque must be > 0, got {self.actuator_torque}")
         if self.servo_stiffness is not None and self.servo_stiffness <= 0:
             raise ValueError(f"hand.servo_stiffness must be > 0, got {self.servo_stiffness}")
         if self.servo_floor is not None and not 0.0 <= self.servo_floor <= 1.0:
             raise ValueError(f"hand.servo_floor must be in [0, 1], got {self.servo_floor}")
+        if self.servo_damping is not None and (self.servo_stiffness is None
+                                               or self.servo_damping < 0):
+            raise ValueError("hand.servo_damping needs a servo_stiffness and must be >= 0, "
+                             f"got {self.servo_damping}")
+        if self.finger_armature is not None and self.finger_armature < 0:
+            raise ValueError(f"hand.finger_armature must be >= 0, got {self.finger_armature}")
         if not 0.0 < self.servo_gain <= 1.0:
             raise ValueError(f"hand.servo_gain must be in (0, 1], got {self.servo_gain}")
 

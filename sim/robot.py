@@ -301,6 +301,7 @@ class Robot:
     servo_gain: float = 0.2                # position gain of the finger joints' motors
     servo_stiffness: float | None = None   # [Nm/rad] actuator stiffness below stall (None: stiff)
     servo_floor: float = 0.1
+    servo_damping: float | None = None     # [Nm s/rad] torque-controlled PD servos (None: motors)
 
     @classmethod
     def load(cls, p, finger_effort: float, thumb_factor: float, hand=None) -> "Robot":
@@ -332,6 +333,23 @@ class Robot:
                 if getattr(hand, "pad_stiffness", None) is not None:
                     kw.update(contactStiffness=hand.pad_stiffness, contactDamping=hand.pad_damping)
                 p.changeDynamics(body, j, **kw)
+            if getattr(hand, "phalanx_stiffness", None) is not None:
+                # the phalanges' rubber skin: soft contacts, so that a finger touching with
+                # several links shares its force by their stiffness, not by the solver's choice
+                for j in finger.values():
+                    p.changeDynamics(body, j, contactStiffness=hand.phalanx_stiffness,
+                                     contactDamping=hand.phalanx_damping)
+            armature = getattr(hand, "finger_armature", None)
+            if armature:
+                # the gear train's reflected inertia, added about every axis of each finger link
+                for j in finger.values():
+                    info = p.getDynamicsInfo(body, j)
+                    p.changeDynamics(body, j, localInertiaDiagonal=[float(x) + armature
+                                                                    for x in info[2]])
+            if getattr(hand, "servo_damping", None) is not None:
+                # torque-controlled servos: the joints' own velocity motors off for good
+                p.setJointMotorControlArray(body, list(finger.values()), p.VELOCITY_CONTROL,
+                                            forces=[0.0] * len(finger))
         return cls(p, body, arm, flange, finger, pads,
                    np.array([lower[n] for n in ARM_JOINTS]),
                    np.array([upper[n] for n in ARM_JOINTS]),
@@ -339,7 +357,8 @@ class Robot:
                    actuator_torque=getattr(hand, "actuator_torque", None),
                    servo_gain=float(getattr(hand, "servo_gain", 0.2)),
                    servo_stiffness=getattr(hand, "servo_stiffness", None),
-                   servo_floor=float(getattr(hand, "servo_floor", None) or 0.1))
+                   servo_floor=float(getattr(hand, "servo_floor", None) or 0.1),
+                   servo_damping=getattr(hand, "servo_damping", None))
 
     # ---- state ----------------------------------------------------------------------------
     def finger_targets(self, hand) -> dict[int, float]:
@@ -459,7 +478,19 @@ class Robot:
                 for n in joints:
                     norm[self.finger_joints[n]] = sum(m * m for m in joints.values())
             self._servo_k = np.array([self.servo_stiffness / norm[j] for j in js])
-        q = np.array([s[0] for s in self.p.getJointStates(self.body, js)])
+            if self.servo_damping is not None:
+                self._servo_d = np.array([self.servo_damping / norm[j] for j in js])
+        states = self.p.getJointStates(self.body, js)
+        q = np.array([s[0] for s in states])
+        if self.servo_damping is not None:
+            # a PD servo as torque: tau_j = K_j (q*_j - q_j) - D_j q'_j, within the stall torque
+            # (K_j = K / sum m^2: an actuator torque K (theta* - theta) on the coupled motion)
+            qd = np.array([s[1] for s in states])
+            tau = self._servo_k * (np.asarray(goal) - q) - self._servo_d * qd
+            tau = np.clip(tau, -limit, limit)
+            self.p.setJointMotorControlArray(self.body, js, self.p.TORQUE_CONTROL,
+                                             forces=tau.tolist())
+            return
         err = np.abs(np.asarray(goal) - q)
         forces = np.clip(self._servo_k * err, self.servo_floor * limit, limit)
         self.p.setJointMotorControlArray(self.body, js, self.p.POSITION_CONTROL,

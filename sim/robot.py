@@ -440,7 +440,8 @@ class Robot:
         over its joints, so that a stalled finger presses with the work of one servo at its stall
         torque, sum_j m_j tau_j = stall torque. ``effort_scale`` (5,) in :data:`ACTUATORS` order:
         each actuator's joints push with up to that share of their torque limits (a servo's
-        current limit; None: the full limits).
+        current limit; None: the full limits). With ``servo_damping`` there are no motors: the
+        goal is kept and :meth:`servo_step` applies the PD torques.
         """
         t = self.finger_targets(hand)
         js = list(t)

@@ -47,6 +47,25 @@ def test_phalanx_skin_and_pads_are_soft_contacts_in_pybullet(scene_dict):
         world.close()
 
 
+def test_the_pd_servos_config_group_sets_the_hand_of_any_experiment():
+    """``+hand=pd_servos`` composes into the scene's hand of the main config (the candidate of
+    docs/sim.md) and leaves the rest of the scene as the experiment has it."""
+    from pathlib import Path
+    from hydra import compose, initialize_config_dir
+    from tacpromp_app.config import scene_config
+    conf = Path(__file__).resolve().parents[2] / "conf"
+    with initialize_config_dir(version_base="1.3", config_dir=str(conf)):
+        plain = compose("config", overrides=["+exp=multi_object"])
+        cfg = compose("config", overrides=["+exp=multi_object", "+hand=pd_servos"])
+    hand = scene_config(cfg).hand
+    assert (hand.servo_damping, hand.servo_stiffness, hand.actuator_torque) == (0.03, 1.0, 1.0)
+    assert (hand.phalanx_stiffness, hand.pad_stiffness, hand.finger_armature) == \
+        (2e4, 3000.0, 1e-4)
+    assert hand.max_torque == plain.scene.hand.max_torque
+    assert cfg.scene.objects == plain.scene.objects
+    assert scene_config(plain).hand.servo_damping is None
+
+
 def test_armature_is_added_to_every_finger_links_inertia(scene_dict):
     plain, heavy = _world(scene_dict, finger_armature=None), _world(scene_dict)
     try:

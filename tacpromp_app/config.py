@@ -52,6 +52,9 @@ class LOOCVConfig:
     tolerance: float = 0.02
     method: str = "exact"
     workers: int = 2                   # LOOCV batches fitted at once (threads; same numbers)
+    score: str = "trajectory"          # what the auto rule compares: the paper's RMSE over the
+                                       # whole trajectory, or "grasp" (the robot at the step
+                                       # conditioned on)
 
 
 @dataclass
@@ -124,6 +127,10 @@ def validate(cfg: DictConfig, schema: type = TrainConfig) -> DictConfig:
                           f"{typed.eval.loocv.max_components}")
     if not 0 <= typed.eval.loocv.tolerance < 1:
         raise ConfigError(f"eval.loocv.tolerance must be in [0, 1), got {typed.eval.loocv.tolerance}")
+    from tacpromp_torch.selection import SCORES
+    if typed.eval.loocv.score not in SCORES:
+        raise ConfigError(f"eval.loocv.score must be one of {', '.join(SCORES)}, got "
+                          f"{typed.eval.loocv.score!r}")
     scene = scene_config(typed)
     if typed.experiment is None:
         typed.experiment = Path(typed.data.path).name if typed.data.path else typed.scene.name

@@ -170,6 +170,11 @@ def results_markdown(results: dict) -> str:
                   "| n | " + " | ".join(map(str, lo["n_components"])) + " |",
                   "|---|" + "---|" * len(lo["n_components"]),
                   "| RMSE | " + " | ".join(f"{v:.4f}" for v in lo["rmse_mean"]) + " |"]
+        if lo.get("grasp_mean"):
+            lines.append("| grasp | " + " | ".join(f"{v:.4f}" for v in lo["grasp_mean"]) + " |")
+            lines += ["", "grasp: the error of the predicted hand + arm state at the step "
+                      "conditioned on (`eval.loocv.score=grasp` chooses by it; this run: "
+                      f"{lo.get('score', 'trajectory')})."]
     return "\n".join(lines) + "\n"
 
 
@@ -261,6 +266,9 @@ def make_figures(models: dict, demos, lo, n_components: int, run_dir: Path,
             for n, (m, s) in scores.items():
                 writer.add_scalar("loocv/rmse_mean", m, n)
                 writer.add_scalar("loocv/rmse_std", s, n)
+            if lo.robot is not None:
+                for n, (m, _) in lo.summary("grasp").items():
+                    writer.add_scalar("loocv/grasp_mean", m, n)
         arm0 = models["tacpromp"].layout.slices["arm"].start
         if 1 in lo.predictions and n_components in lo.predictions:
             # Fig. 6 on the position coordinate where the grasps differ most

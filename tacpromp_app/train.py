@@ -163,8 +163,10 @@ def select_components(cfg: DictConfig, demos):
                    method=cfg.eval.loocv.method, workers=int(cfg.eval.loocv.get("workers") or 1),
                    **model_kwargs(cfg))
     if n_cfg == "auto":
-        n = choose_components(lo.summary(), cfg.eval.loocv.tolerance)
-        rule = f"LOOCV, smallest n within {100 * cfg.eval.loocv.tolerance:g}% of the best RMSE"
+        score = cfg.eval.loocv.get("score") or "trajectory"
+        n = choose_components(lo.summary(score), cfg.eval.loocv.tolerance)
+        what = "RMSE" if score == "trajectory" else "grasp error"
+        rule = f"LOOCV, smallest n within {100 * cfg.eval.loocv.tolerance:g}% of the best {what}"
     else:
         n, rule = int(n_cfg), "given"
     if n > len(demos):
@@ -221,6 +223,7 @@ def experiment(cfg: DictConfig, run_dir: Path, con: Console) -> dict:
         n_components, rule, lo = select_components(cfg, demos)
         say.append(f"{n_components} ({rule})")
     scores = lo.summary() if lo is not None else {}
+    grasp = lo.summary("grasp") if lo is not None else {}
     timings["loocv_s"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()   # the two models, same data, same noise
@@ -281,7 +284,10 @@ def experiment(cfg: DictConfig, run_dir: Path, con: Console) -> dict:
         if ev["table"] else None,
         "loocv": {"n_components": sorted(scores),
                   "rmse_mean": [scores[n][0] for n in sorted(scores)],
-                  "rmse_std": [scores[n][1] for n in sorted(scores)]},
+                  "rmse_std": [scores[n][1] for n in sorted(scores)],
+                  "grasp_mean": [grasp[n][0] for n in sorted(grasp)],
+                  "grasp_std": [grasp[n][1] for n in sorted(grasp)],
+                  "score": cfg.eval.loocv.get("score") or "trajectory"},
         "table": ev["table"], "scored": ev["scored"], "per_demo": ev["per_demo"],
         "component_interactions": {str(k): v for k, v in ev["component_interactions"].items()},
         "n_train": len(demos), "train_dataset": str(train_path),

@@ -18,18 +18,36 @@ from .mixture import FitData, TacProMPMixture, WeightSpan, as_demo_list
 @dataclass
 class LOOCVResult:
     """Per candidate: RMSE of every held-out demo (N,), its predicted trajectory (N, T, D) in
-    raw units, and the component it was assigned to (N,)."""
+    raw units, and the component it was assigned to (N,); ``robot`` the scored channels and
+    ``at`` the step conditioned on."""
 
     errors: dict[int, Tensor]
     predictions: dict[int, Tensor]
     components: dict[int, Tensor]
     ground_truth: Tensor
+    robot: list[int] | None = None
+    at: int = -1
 
-    def summary(self) -> dict[int, tuple[float, float]]:
-        return {n: (float(e.mean()), float(e.std())) for n, e in self.errors.items()}
+    def grasp_errors(self) -> dict[int, Tensor]:
+        """Per candidate (N,): the error of the predicted robot state (hand and arm, raw units)
+        at the step conditioned on, ||q_pred(at) - q_true(at)||: where the touch is, the grasp."""
+        if self.robot is None:
+            raise ValueError("this LOOCVResult does not name its robot channels")
+        truth = self.ground_truth[:, self.at, self.robot]
+        return {n: (p[:, self.at, self.robot] - truth).norm(dim=-1)
+                for n, p in self.predictions.items()}
+
+    def summary(self, score: str = "trajectory") -> dict[int, tuple[float, float]]:
+        """{n: (mean, std)} over the held-out demos of ``score``: ``"trajectory"`` (the paper's
+        LOOCV RMSE over every step) or ``"grasp"`` (:meth:`grasp_errors`)."""
+        if score not in SCORES:
+            raise ValueError(f"score must be one of {SCORES}, got {score!r}")
+        errors = self.errors if score == "trajectory" else self.grasp_errors()
+        return {n: (float(e.mean()), float(e.std())) for n, e in errors.items()}
 
 
 METHODS = ("exact", "warm", "update")
+SCORES = ("trajectory", "grasp")
 BUDGET = 1 << 22   # largest batch of component covariances (fits x D x r x r) per EM chunk
 
 
@@ -157,7 +175,7 @@ def loocv(demos, n_components: Iterable[int], layout: Mapping[str, int] | None =
     finally:
         if pool is not None:
             pool.shutdown()
-    return LOOCVResult(errors, preds, comps, truth)
+    return LOOCVResult(errors, preds, comps, truth, robot, at)
 
 
 @dataclass
@@ -222,7 +240,7 @@ def _approximate_loocv(demos, n_components: Iterable[int], layout, noise, condit
         comp = torch.cat([p[1] for p in parts])
         errors[k] = ((traj[..., robot] - raw[..., robot]) ** 2).sum(-1).mean(-1).sqrt()
         preds[k], comps[k] = traj, comp
-    return LOOCVResult(errors, preds, comps, raw)
+    return LOOCVResult(errors, preds, comps, raw, robot, at)
 
 
 def _full_data_responsibilities(template: TacProMPMixture, data: FitData, k: int, method: str

@@ -5,6 +5,8 @@ loocv:
   method: exact             # exact: true leave-one-out (each fold fit on its N-1 demos only);
                             # warm | update: faster approximations that reuse the full-data fit
   workers: ${data.workers}  # LOOCV batches fitted at once, in threads (the same numbers whatever the count)
+  score: trajectory         # what the auto rule compares: trajectory (the paper's RMSE over every step) |
+                            # grasp (the error of the robot state at the step conditioned on)
 workers: ${data.workers}    # execution processes (every execution is seeded: the same numbers whatever the count)
 transit_guard: false        # check the executed transit against the objects before the rollout and lift
                             # it clear where it hits one (sim.executor.execute(guard=...)); every row alike

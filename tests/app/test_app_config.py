@@ -27,6 +27,7 @@ def test_bad_configs_and_files_give_clear_errors(tmp_path, make_cfg):
 @pytest.mark.parametrize("override, key", [
     ("seed=abc", "^seed: "), ("+sede=1", "^sede: "), ("data.batch_size=x", "^data.batch_size: "),
     ("eval.execute=maybe", "^eval.execute: "), ("eval.loocv.tolerance=2", "^eval.loocv.tolerance"),
+    ("eval.loocv.score=final", "^eval.loocv.score must be one of trajectory, grasp"),
     ("eval.loocv.max_components=0", "^eval.loocv.max_components"),
     ("scene.hand.max_torque=abc", "^scene.hand.max_torque: "),
     ("model.num_basis=0", "^model.num_basis "), ("model.covariance=diag", "^model.covariance "),

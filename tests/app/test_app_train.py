@@ -25,6 +25,8 @@ def test_train_writes_results_checkpoints_and_tensorboard(trained):
     assert saved["experiment"] == "hardness"
     assert saved["loocv"]["n_components"] == [1, 2]
     assert len(saved["loocv"]["rmse_mean"]) == 2 == len(saved["loocv"]["rmse_std"])
+    assert len(saved["loocv"]["grasp_mean"]) == 2 and saved["loocv"]["score"] == "trajectory"
+    assert all(g > 0 for g in saved["loocv"]["grasp_mean"])
     for name in ("promp", "tacpromp"):
         entry = saved["table"][name]
         assert entry["n_test"] == 2

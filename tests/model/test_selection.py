@@ -42,6 +42,29 @@ def test_exact_loocv_equals_independent_fits_on_the_other_demos(demos, k):
         assert float(res.errors[k][i]) == pytest.approx(float(err), abs=1e-8)
 
 
+@pytest.mark.parametrize("method", ["exact", "update"])
+def test_grasp_score_is_the_robot_error_at_the_conditioned_step(demos, method):
+    """``summary("grasp")``: per held-out demo the norm of the predicted hand + arm state's
+    error at the step conditioned on (here the last), recomputed here from a separate fit."""
+    res = loocv(demos, [2], method=method, **KW)
+    robot = list(range(15, 27))
+    assert res.robot == robot and res.at == -1
+    grasp = res.grasp_errors()[2]
+    for i in (0, 7) if method == "exact" else ():
+        model = TacProMPMixture(2, **KW).fit([d for j, d in enumerate(demos) if j != i])
+        post = model.condition({"tactile": demos[i][-1, :15]})
+        truth = model.preprocess([demos[i]])[0][0]
+        assert float(grasp[i]) == pytest.approx(float((post.mean[-1, 15:] - truth[-1, 15:]).norm()),
+                                                abs=1e-8)
+    direct = (res.predictions[2][:, -1, 15:] - res.ground_truth[:, -1, 15:]).norm(dim=-1)
+    assert torch.allclose(grasp, direct, rtol=0, atol=0)
+    mean, std = res.summary("grasp")[2]
+    assert mean == pytest.approx(float(direct.mean())) and std == pytest.approx(float(direct.std()))
+    assert res.summary("trajectory") == res.summary()
+    with pytest.raises(ValueError, match="score must be one of"):
+        res.summary("final")
+
+
 def test_held_out_prediction_ignores_everything_of_the_held_out_demo_but_its_target(demos):
     """Perturb the held-out demo everywhere except the conditioning target (its final tactile
     state): its prediction must not move. (With the shared full-data preprocessing of the

@@ -35,6 +35,9 @@ def test_train_writes_results_checkpoints_and_tensorboard(trained):
             assert m in entry
     md = (run / "results.md").read_text()
     assert md.startswith("# Results: hardness")
+    grasp_row = next(line for line in md.splitlines() if line.startswith("| grasp |"))
+    assert grasp_row.count("|") == 4              # n = 1, 2
+    assert float(grasp_row.split("|")[2]) == pytest.approx(saved["loocv"]["grasp_mean"][0], abs=1e-4)
     # the paper's two rows and tacpromp_start (touch + start state), each over the 2 test demos
     assert list(saved["table"]) == ["tacpromp", "promp", "tacpromp_start"]
     assert len(saved["per_demo"]) == 6

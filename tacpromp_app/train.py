@@ -163,7 +163,7 @@ def select_components(cfg: DictConfig, demos):
                    method=cfg.eval.loocv.method, workers=int(cfg.eval.loocv.get("workers") or 1),
                    **model_kwargs(cfg))
     if n_cfg == "auto":
-        score = cfg.eval.loocv.get("score") or "trajectory"
+        score = cfg.eval.loocv.score
         n = choose_components(lo.summary(score), cfg.eval.loocv.tolerance)
         what = "RMSE" if score == "trajectory" else "grasp error"
         rule = f"LOOCV, smallest n within {100 * cfg.eval.loocv.tolerance:g}% of the best {what}"
@@ -287,7 +287,7 @@ def experiment(cfg: DictConfig, run_dir: Path, con: Console) -> dict:
                   "rmse_std": [scores[n][1] for n in sorted(scores)],
                   "grasp_mean": [grasp[n][0] for n in sorted(grasp)],
                   "grasp_std": [grasp[n][1] for n in sorted(grasp)],
-                  "score": cfg.eval.loocv.get("score") or "trajectory"},
+                  "score": cfg.eval.loocv.score},
         "table": ev["table"], "scored": ev["scored"], "per_demo": ev["per_demo"],
         "component_interactions": {str(k): v for k, v in ev["component_interactions"].items()},
         "n_train": len(demos), "train_dataset": str(train_path),

@@ -116,8 +116,12 @@ def test_pd_servos_settle_where_the_spring_carries_the_weight(scene_dict):
         world.close()
 
 
-CANDIDATE = {**PD, "pad_stiffness": 3000.0, "pad_damping": 20.0, "phalanx_stiffness": 2e4,
-             "phalanx_damping": 50.0}
+def _candidate() -> dict:
+    """The hand keys that ``+hand=pd_servos`` sets (conf/hand/pd_servos.yaml), as shipped."""
+    import yaml
+    from pathlib import Path
+    return yaml.safe_load((Path(__file__).resolve().parents[2] / "conf" / "hand" /
+                           "pd_servos.yaml").read_text())
 
 
 def _shift_changes(scene, label: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
@@ -154,7 +158,7 @@ def test_pd_world_touch_moves_less_with_a_tiny_arm_shift_than_the_default_world(
     from sim.config import SceneConfig
     d = scene_dict("hardness")
     worlds = {"default": SceneConfig.from_dict(d),
-              "pd": SceneConfig.from_dict({**d, "hand": {**d["hand"], **CANDIDATE}})}
+              "pd": SceneConfig.from_dict({**d, "hand": {**d["hand"], **_candidate()}})}
     grasps = [(0, 7001), (1, 7002), (2, 7003), (0, 7004)]
     change, replay = {}, {}
     for name, scene in worlds.items():

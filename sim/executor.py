@@ -35,6 +35,9 @@ IK_GIVE_UP_ROT = 0.3    # rad
 # a robot started where it stands (``start``) blends into the motion over this share of it
 # (the demonstrations' transit from their random start ends at phase 0.3-0.5) ...
 START_BLEND = 0.4
+START_CONNECTS = ("fade", "nullspace")
+CONNECT_JOIN = 1e-3     # rad: the connected track joins the grasp branch's track this close
+CONNECT_ITERS = 30      # pose-correcting IK iterations per waypoint of a connected track
 # execute(guard=True): the transit (the steps before the flange comes within GUARD_REACH of its
 # final position for good: the pre-grasp standoff is 10-14 cm) is checked every GUARD_EVERY
 # steps for the robot closer than GUARD_MARGIN to an object (the demonstrator's own transit
@@ -288,7 +291,8 @@ def execute(scene: SceneConfig | dict, arm, hand, arm_kind: str = "pose", sensor
             target: str | None = None, placement=None, start=None,
             start_blend: float = START_BLEND, touch_target=None,
             touch_hold: str = "force", guard: bool = False,
-            max_joint_speed: float | None = None) -> ExecutionResult:
+            max_joint_speed: float | None = None, start_connect: str = "fade"
+            ) -> ExecutionResult:
     """Execute arm trajectory ``arm`` (T, 7) and hand trajectory ``hand`` (T, 5) in ``scene``
     (a SceneConfig or its dict; ``world``: an already built world of it to reuse).
 
@@ -317,7 +321,12 @@ def execute(scene: SceneConfig | dict, arm, hand, arm_kind: str = "pose", sensor
     rotation about one axis) fades out by minimum jerk over the first ``start_blend`` share of
     the trajectory, as a Cartesian transit, and is tracked forward from the start posture (on
     its IK branch) where that reaches every waypoint; a joint-space difference left at the
-    start (another branch) and the hand's difference fade out over the same share.
+    start (another branch) and the hand's difference fade out over the same share
+    (``start_connect="fade"``, the default), which moves the flange off the poses while it
+    fades; ``start_connect="nullspace"``: the poses tracked from the start posture, which
+    migrates onto the path's own track in the arm's null space over the same share
+    (:func:`connect_track`; ``extra["start_connect"]``: the step it joined at, "fade" where it
+    did not and the fade was used, "own" where the track began at the start anyway).
 
     ``guard`` (pose trajectories): before the rollout, the joint path is checked kinematically
     against the objects (every object, closer than ``GUARD_MARGIN``, as the demonstrator checks
@@ -338,6 +347,9 @@ def execute(scene: SceneConfig | dict, arm, hand, arm_kind: str = "pose", sensor
     (``extra``'s own arrays and ``touch_artefacts`` stay in executed steps; ``object_moved``
     is given in the motion's steps).
     """
+    if start_connect not in START_CONNECTS:
+        raise ValueError(f"execute: start_connect must be one of {START_CONNECTS}, got "
+                         f"{start_connect!r}")
     arm = np.asarray(arm.detach().cpu() if hasattr(arm, "detach") else arm, dtype=float)
     hand = np.asarray(hand.detach().cpu() if hasattr(hand, "detach") else hand, dtype=float)
     if arm.ndim != 2 or arm.shape[1] != 7 or hand.shape != (len(arm), 5):
@@ -379,7 +391,7 @@ def execute(scene: SceneConfig | dict, arm, hand, arm_kind: str = "pose", sensor
                 poses = blend_from(poses, forward_kinematics(torch.as_tensor(start[0]))
                                    .numpy(), start_blend)
             q_arm, ik_err, runs, failure, message = _joint_path(poses, seed, start, start_blend,
-                                                                world)
+                                                                world, start_connect, extra)
             extra["ik_error"] = ik_err
             missed = (ik_err > _TOL).any(axis=1)
             if strict and missed.any():
@@ -403,7 +415,8 @@ def execute(scene: SceneConfig | dict, arm, hand, arm_kind: str = "pose", sensor
             q_arm[0], hand[0] = start
         if guard and arm_kind == "pose" and failure is None:
             # steer clear of the objects on the way (before the rollout, kinematically)
-            guarded = _guard_transit(world, poses, q_arm, hand, seed, start, start_blend)
+            guarded = _guard_transit(world, poses, q_arm, hand, seed, start, start_blend,
+                                     start_connect)
             extra["guard"] = guarded.pop("info")
             if guarded:
                 q_arm = guarded["q_arm"]
@@ -511,13 +524,18 @@ def _fade_in(q: np.ndarray, start: np.ndarray, share: float, robot) -> np.ndarra
                    robot.arm_upper)
 
 
-def _joint_path(poses: np.ndarray, seed: int, start, start_blend: float, world: World):
+def _joint_path(poses: np.ndarray, seed: int, start, start_blend: float, world: World,
+                start_connect: str = "fade", info: dict | None = None):
     """The joints that track ``poses`` (T, 7) in ``execute``: (q_arm (T, 7) or None when the
     first waypoint is already out of reach, ik_err (T, 2), bridged runs, failure, message).
 
     A stretch out of reach on the way is bridged in joint space between the waypoints reached
     on either side; a stretch that reaches the end (the grasp) is a failure, the arm held at
-    the last waypoint reached; with ``start`` the path fades in from the start joints."""
+    the last waypoint reached; with ``start`` the path fades in from the start joints
+    (``start_connect="fade"``), or, with ``"nullspace"``, is tracked from the start posture
+    and pulled onto the path's own track in the arm's null space (:func:`connect_track`),
+    the fade kept where that does not join (``info["start_connect"]``: the step it joined at,
+    "fade", or "own" where the track begins at the start posture and needs no connection)."""
     q_arm, ik_err = _track(poses, seed, start=None if start is None else start[0])
     failure = message = None
     runs = _runs(np.flatnonzero((ik_err > _GIVE_UP).any(axis=1)))
@@ -539,8 +557,67 @@ def _joint_path(poses: np.ndarray, seed: int, start, start_blend: float, world: 
             s_ = np.linspace(0.0, 1.0, b - a + 2)[1:-1, None]
             q_arm[a:b] = (1 - s_) * q_arm[a - 1] + s_ * q_arm[b]
     if start is not None:
-        q_arm = _fade_in(q_arm, start[0], start_blend, world.robot)
+        joined = None
+        # a track that begins where the robot stands (the forward track from the start
+        # reached every waypoint) needs no connection
+        own = bool(np.abs(q_arm[0] - start[0]).max() < CONNECT_JOIN)
+        if start_connect == "nullspace" and failure is None and not own:
+            joined = connect_track(poses, start[0], q_arm, start_blend)
+        if info is not None and start_connect != "fade":
+            info["start_connect"] = "own" if own else "fade" if joined is None else joined[1]
+        q_arm = joined[0] if joined is not None else _fade_in(q_arm, start[0], start_blend,
+                                                               world.robot)
     return q_arm, ik_err, runs, failure, message
+
+
+@torch.inference_mode()
+def connect_track(poses: np.ndarray, start: np.ndarray, q_ref: np.ndarray, share: float,
+                  damping: float = 0.02) -> tuple[np.ndarray, int] | None:
+    """Joints (T, 7) that track ``poses`` (T, 7) from the posture ``start`` (7,) and join the
+    track ``q_ref`` (T, 7) of the same poses, or None where that fails.
+
+    The arm is redundant: a pose is reached by a one-parameter family of postures, and the
+    start posture may lie on another part of it than ``q_ref`` (the grasp branch). Fading the
+    joint difference out (``_fade_in``) moves the flange off the poses while it fades (by up to
+    30 cm, measured on hardness test motions). Here every waypoint is reached (damped
+    least-squares steps, warm-started from the last waypoint), and each waypoint first takes
+    one step towards ``q_ref[t]`` projected on the null space of the Jacobian, a share
+    ``g(t)`` of the way (minimum jerk from 0 at step 0 to 1 after ``share`` of the steps): the
+    posture migrates along the self-motion of the poses. From the first step after the blend
+    where it is within ``CONNECT_JOIN`` of ``q_ref`` on every joint, ``q_ref`` is used as it is
+    (the grasp is tracked exactly as without a start). None (the caller fades instead) if a
+    waypoint is missed by more than the IK tolerance (``IK_TOL_POS`` / ``IK_TOL_ROT``) or the
+    track never joins (joint limits between the branches); else (joints, the step joined at)."""
+    from .kinematics import PandaChain, _dls
+    from tacpromp_torch.orientation import quaternion_to_matrix
+    T = len(poses)
+    kin = PandaChain(torch.float64)
+    lim = kin.limits.to(torch.float64)
+    lo, hi = lim[:, 0], lim[:, 1]
+    tp = torch.as_tensor(poses[:, :3], dtype=torch.float64)
+    tR = quaternion_to_matrix(torch.as_tensor(poses[:, 3:], dtype=torch.float64))
+    ref = torch.as_tensor(q_ref, dtype=torch.float64)
+    n_blend = max(1, round(share * (T - 1)))
+    gain = min_jerk_profile(T, n_blend)
+    eye = torch.eye(6, dtype=torch.float64)
+    q = torch.minimum(torch.maximum(torch.as_tensor(start, dtype=torch.float64)[None], lo), hi)
+    out = np.empty((T, 7))
+    for t in range(T):
+        if gain[t] > 0:
+            J = kin.jacobian(q)                                            # (1, 6, 7)
+            JJt = J @ J.transpose(-1, -2) + damping ** 2 * eye
+            d = gain[t] * (ref[t:t + 1] - q)                               # (1, 7)
+            d = d - (J.transpose(-1, -2) @ torch.linalg.solve(JJt, (J @ d[..., None])))[..., 0]
+            q = torch.minimum(torch.maximum(q + d, lo), hi)
+        q, err = _dls(kin, q, tp[t:t + 1], tR[t:t + 1], lim, CONNECT_ITERS, damping,
+                      IK_TOL_POS * 0.05, IK_TOL_ROT * 0.05)
+        if float(err[0, :3].norm()) > IK_GIVE_UP_POS or float(err[0, 3:].norm()) > IK_GIVE_UP_ROT:
+            return None
+        out[t] = q[0].numpy()
+        if t >= n_blend and float((q[0] - ref[t]).abs().max()) < CONNECT_JOIN:
+            out[t:] = q_ref[t:]
+            return out, t
+    return None
 
 
 def transit_end(positions: np.ndarray, reach: float = None) -> int:
@@ -577,7 +654,8 @@ def lift_profile(T: int, first: int, last: int, end: int, ramp: int = None) -> n
     return np.minimum(up, down)
 
 
-def _guard_transit(world: World, poses, q_arm, hand, seed, start, start_blend) -> dict:
+def _guard_transit(world: World, poses, q_arm, hand, seed, start, start_blend,
+                   start_connect: str = "fade") -> dict:
     """``execute(guard=True)``: {"info": ...} and, where a lift cleared the path, its q_arm,
     ik_error and bridged runs."""
     end = transit_end(poses[:, :3])
@@ -592,7 +670,8 @@ def _guard_transit(world: World, poses, q_arm, hand, seed, start, start_blend) -
     for h in GUARD_LIFTS:
         lifted = poses.copy()
         lifted[:, 2] += h * lift_profile(len(poses), hits[0], hits[-1], end)
-        q2, err2, runs2, failure, _ = _joint_path(lifted, seed, start, start_blend, world)
+        q2, err2, runs2, failure, _ = _joint_path(lifted, seed, start, start_blend, world,
+                                                    start_connect)
         if q2 is None or failure is not None:
             continue
         if start is not None:

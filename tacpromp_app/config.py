@@ -63,6 +63,7 @@ class EvalConfig:
     controller: str = "position"
     transit_guard: bool = False        # lift an executed transit clear of the objects (every row)
     max_joint_speed: Optional[float] = 6.0    # rad/s: the arm never commanded faster (every row)
+    start_connect: str = "fade"          # from the robot's start into the motion: fade | nullspace
     execute: Optional[bool] = None     # None: execute when the test demos are the scene's own
     figures: bool = True
     rows: Optional[list] = None        # rows of the results table to run (None: every one)
@@ -131,6 +132,9 @@ def validate(cfg: DictConfig, schema: type = TrainConfig) -> DictConfig:
     if typed.eval.loocv.score not in SCORES:
         raise ConfigError(f"eval.loocv.score must be one of {', '.join(SCORES)}, got "
                           f"{typed.eval.loocv.score!r}")
+    if typed.eval.start_connect not in ("fade", "nullspace"):
+        raise ConfigError(f"eval.start_connect must be fade or nullspace, got "
+                          f"{typed.eval.start_connect!r}")
     scene = scene_config(typed)
     if typed.experiment is None:
         typed.experiment = Path(typed.data.path).name if typed.data.path else typed.scene.name

@@ -97,6 +97,8 @@ def score_execution(arm_kind: str, want: torch.Tensor, s_star: torch.Tensor, res
     out["touch_artefacts"] = {"count": len(events), "first": events[:3]}
     if "guard" in res.extra:                  # eval.transit_guard: what the guard found and did
         out["guard"] = res.extra["guard"]
+    if "start_connect" in res.extra:          # eval.start_connect=nullspace: joined at, or fade
+        out["start_connect"] = res.extra["start_connect"]
     if "retimed" in res.extra:                # eval.max_joint_speed: how many steps it took
         out["executed_steps_retimed"] = res.extra["retimed"]["executed_steps"]
     if "ik_error" in res.extra:
@@ -295,6 +297,7 @@ def evaluate(cfg: DictConfig, models: dict, train_demos, train_labels, test_ds, 
                              target=target, placement=demo_placement(record.arrays, scene),
                              start=at_start, guard=bool(cfg.eval.get("transit_guard")),
                              max_joint_speed=cfg.eval.get("max_joint_speed"),
+                             start_connect=cfg.eval.get("start_connect") or "fade",
                              # controller=touch: the final closure towards the anticipated touch
                              touch_target=(post.mean[-1, tac].detach().cpu().numpy()
                                            if cfg.eval.controller == "touch" else None)))
@@ -333,6 +336,11 @@ def evaluate(cfg: DictConfig, models: dict, train_demos, train_labels, test_ds, 
                      slowed=sum(r.get("executed_steps_retimed", 0) > r.get("executed_steps", 0)
                                 for r in rows + failures),
                      recognition_rate=(sum(recognised) / len(recognised)) if recognised else None)
+        if any("start_connect" in r for r in rows + failures):
+            # eval.start_connect=nullspace: executions whose start joined the motion's track in
+            # the null space (the others faded: their start was on another branch)
+            entry["start_connected"] = sum(isinstance(r.get("start_connect"), int)
+                                           for r in rows + failures)
         table[name] = entry
     bar.close()
     return {"table": table, "per_demo": per_demo, "component_interactions": mapping,

@@ -180,6 +180,7 @@ def _infer(cfg, model, arm_kind: str, source: Path, ds, demos, run_dir: Path,
                           controller=cfg.eval.controller, placement=placement or None,
                           guard=bool(cfg.eval.get("transit_guard")),
                           max_joint_speed=cfg.eval.get("max_joint_speed"),
+                          start_connect=cfg.eval.get("start_connect") or "fade",
                           start=((record.arrays["arm_joints"][0], record.arrays["hand"][0])
                                  if start is not None else None),
                           # controller=touch: the final closure towards the anticipated touch

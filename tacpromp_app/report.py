@@ -134,6 +134,12 @@ def results_markdown(results: dict) -> str:
             lines.append("| executions slowed by the joint speed limit (eval.max_joint_speed) | | "
                          + " | ".join(f"{t[k].get('slowed', 0)}/{t[k]['n_test']}"
                                       for k, _ in rows) + " |" + (" | |" if paper else ""))
+        if any("start_connected" in t[k] for k, _ in rows):
+            lines.append("| executions whose start joined the motion in the null space "
+                         "(eval.start_connect) | | "
+                         + " | ".join(f"{t[k]['start_connected']}/{t[k]['n_test']}"
+                                      if "start_connected" in t[k] else "" for k, _ in rows)
+                         + " |" + (" | |" if paper else ""))
         lines += ["", "A test target is outside the training data where its Mahalanobis distance "
                   "under the chosen component exceeds the chi-square threshold of the model "
                   "(``posterior.extrapolating``): its motion is an extrapolation of the "

@@ -13,6 +13,10 @@ transit_guard: false        # check the executed transit against the objects bef
 max_joint_speed: 6.0        # rad/s: never command the arm faster on any joint, the motion slowed along its own
                             # path where it would be (sim.executor.retime); null: as inferred; every row alike.
                             # 6: the 99.9th percentile of the training demos' own joint speeds (6.3-6.9 rad/s)
+start_connect: fade         # from the robot's start state into the motion (rows with the start, moved scenes):
+                            # fade: the joint difference fades out (the flange leaves the poses meanwhile);
+                            # nullspace: the poses tracked from the start posture, which migrates onto the
+                            # path's own IK track in the arm's null space (sim.executor.connect_track)
 controller: position        # position | inverse_dynamics (sim/executor.py) | touch (beyond the paper:
                             # the final closure driven by the anticipated touch)
 execute: null               # run the inferred motions in simulation (else score the predictions);

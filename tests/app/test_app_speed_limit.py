@@ -57,3 +57,55 @@ def test_the_default_limit_is_the_configs(compose_cfg):
     from tacpromp_app.config import validate
     cfg = validate(compose_cfg("+exp=hardness"))
     assert cfg.eval.max_joint_speed == 6.0 and cfg.eval.transit_guard is False
+
+
+@pytest.mark.parametrize("how", ["fade", "nullspace"])
+def test_every_execution_gets_the_start_connection_and_joined_ones_are_counted(
+        compose_cfg, tmp_path, monkeypatch, how):
+    """eval.start_connect reaches every execution; with nullspace the executions whose start
+    joined (an int in extra) are counted per row and shown in results.md; the default
+    (fade) adds nothing to results.json."""
+    import sim.executor
+    from sim.executor import ExecutionResult
+    from sim.kinematics import forward_kinematics
+    from sim.robot import ARM_HOME
+    from tacpromp_app.config import validate
+    from tacpromp_app.console import Console
+    from tacpromp_app.evaluation import evaluate
+    from tacpromp_app.report import results_markdown
+
+    seen = []
+
+    def fake_execute(scene, arm, hand, **kw):   # every third execution joined, others faded
+        seen.append(kw.get("start_connect"))
+        t = len(arm)
+        q = np.tile(ARM_HOME, (t, 1))
+        extra = {}
+        if kw.get("start_connect") == "nullspace":
+            extra["start_connect"] = 12 if len(seen) % 3 == 0 else "fade"
+        return ExecutionResult(np.zeros((t, 15)), np.zeros((t, 5)), q,
+                               forward_kinematics(torch.as_tensor(q)).numpy(), True, None, extra)
+    monkeypatch.setattr(sim.executor, "execute", fake_execute)
+    demos, labels, test, test_demos, models = synthetic_evaluation()
+    cfg = validate(compose_cfg("+exp=hardness", "model.num_steps=30", "progress_bar=false",
+                               "eval.workers=1", f"eval.start_connect={how}"))
+    with Console(tmp_path / "eval.log", verbose=False, progress=False) as con:
+        ev = evaluate(cfg, models, demos, labels, test, test_demos, con)
+    assert seen and all(s == how for s in seen)
+    if how == "fade":
+        assert not any("start_connected" in e for e in ev["table"].values())
+        assert not any("start_connect" in r for r in ev["per_demo"])
+    else:
+        assert sum(e["start_connected"] for e in ev["table"].values()) == len(seen) // 3
+    results = {"experiment": "x", "n_components": 3, "n_components_rule": "given",
+               "table": ev["table"], "per_demo": ev["per_demo"], "scored": ev["scored"],
+               "paper": None, "loocv": {"n_components": []}}
+    assert ("joined the motion in the null space" in results_markdown(results)) == \
+        (how == "nullspace")
+
+
+def test_an_unknown_start_connection_is_a_config_error(compose_cfg):
+    from tacpromp_app.config import ConfigError, validate
+    with pytest.raises(ConfigError, match="eval.start_connect"):
+        validate(compose_cfg("+exp=hardness", "eval.start_connect=teleport"))
+    assert validate(compose_cfg("+exp=hardness")).eval.start_connect == "fade"

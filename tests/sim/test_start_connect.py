@@ -1,0 +1,127 @@
+"""sim.executor's start connection: from the robot's start posture into the inferred motion.
+
+``start_connect="nullspace"`` tracks the poses from the start posture and pulls it onto the
+path's own IK track in the arm's null space; the default ``"fade"`` fades the joint difference
+out. Checked against pytorch-kinematics' forward kinematics of the joints (the flange stays on
+the poses) and against the fade of the same start (which leaves them)."""
+import numpy as np
+import pytest
+import torch
+
+from sim.executor import IK_TOL_POS, START_BLEND, _fade_in, connect_track, min_jerk_profile
+from sim.kinematics import forward_kinematics
+from sim.robot import ARM_HOME
+
+T = 60
+
+
+class _Limits:                      # what _fade_in reads of a robot: the joint limits
+    arm_lower = np.array([-2.8973, -1.7628, -2.8973, -3.0718, -2.8973, -0.0175, -2.8973])
+    arm_upper = np.array([2.8973, 1.7628, 2.8973, -0.0698, 2.8973, 3.7525, 2.8973])
+
+
+def _path() -> tuple[np.ndarray, np.ndarray]:
+    """A smooth joint path (T, 7) from near the rest posture, and its flange poses (T, 7)."""
+    a = ARM_HOME + np.array([0.3, -0.2, 0.1, 0.3, 0.0, 0.2, -0.3])
+    b = ARM_HOME + np.array([-0.4, 0.3, -0.2, 0.5, 0.3, -0.3, 0.4])
+    q = a + min_jerk_profile(T, T - 1)[:, None] * (b - a)
+    return q, forward_kinematics(torch.as_tensor(q)).numpy()
+
+
+def _fk6(q: np.ndarray) -> np.ndarray:
+    """(6,) flange position and the quaternion's vector part (locally a rotation coordinate)."""
+    pose = forward_kinematics(torch.as_tensor(q)).numpy()
+    return np.concatenate([pose[:3], pose[4:] * np.sign(pose[3])])
+
+
+def _jacobian_fd(q: np.ndarray, h: float = 1e-6) -> np.ndarray:
+    f0 = _fk6(q)
+    return np.stack([(_fk6(q + h * e) - f0) / h for e in np.eye(7)], axis=1)   # (6, 7)
+
+
+def _other_posture(q0: np.ndarray, steps: int = 50, size: float = 0.03) -> np.ndarray:
+    """Another posture of the pose of ``q0``: walked along the self-motion (the null vector of
+    a finite-difference Jacobian, numpy's SVD), each step corrected back onto the pose by
+    Gauss-Newton on the same Jacobian. Independent of the executor's code."""
+    target, q, prev = _fk6(q0), q0.copy(), None
+    for _ in range(steps):
+        n = np.linalg.svd(_jacobian_fd(q))[2][-1]
+        if prev is not None and n @ prev < 0:
+            n = -n
+        prev = n
+        q = q + size * n
+        for _ in range(5):
+            q = q + np.linalg.lstsq(_jacobian_fd(q), target - _fk6(q), rcond=None)[0]
+    pose0 = forward_kinematics(torch.as_tensor(q0)).numpy()
+    np.testing.assert_allclose(forward_kinematics(torch.as_tensor(q)).numpy()[:3], pose0[:3],
+                               atol=1e-6)
+    return q
+
+
+def _position_miss(q: np.ndarray, poses: np.ndarray) -> np.ndarray:
+    return np.linalg.norm(forward_kinematics(torch.as_tensor(q)).numpy()[:, :3] - poses[:, :3],
+                          axis=1)
+
+
+def test_nullspace_connection_stays_on_the_poses_and_joins_the_track():
+    q_ref, poses = _path()
+    start = _other_posture(q_ref[0])
+    assert np.abs(start - q_ref[0]).max() > 0.2          # a posture of its own, same pose
+    out = connect_track(poses, start, q_ref, START_BLEND)
+    assert out is not None
+    q, joined = out
+    n_blend = round(START_BLEND * (T - 1))
+    assert n_blend <= joined < T
+    np.testing.assert_allclose(q[0], start, atol=1e-9)   # from where the robot stands
+    np.testing.assert_array_equal(q[joined:], q_ref[joined:])    # then the track as it is
+    assert np.abs(q[joined - 1] - q_ref[joined - 1]).max() < 0.05
+    assert np.abs(q[joined] - q_ref[joined]).max() == 0.0
+    assert _position_miss(q, poses).max() <= IK_TOL_POS  # the flange on the poses throughout
+    # the fade of the same start leaves them on the way
+    faded = _fade_in(q_ref.copy(), start, START_BLEND, _Limits)
+    assert _position_miss(faded, poses).max() > 5 * _position_miss(q, poses).max()
+    assert _position_miss(faded, poses).max() > 0.01
+    # joint steps stay small: the posture migrates, it does not jump
+    assert np.abs(np.diff(q, axis=0)).max() < 0.3
+
+
+def test_a_start_on_a_disconnected_branch_is_not_connected():
+    """A track no self-motion of the poses reaches (joint 7 turned by 2.5 rad: another flange
+    orientation at every step): the posture is pulled towards it but never within
+    ``CONNECT_JOIN``, and ``connect_track`` says so (None: the executor fades) instead of
+    returning joints that leave the poses."""
+    q_ref, poses = _path()
+    out = connect_track(poses, q_ref[0], q_ref + np.array([0, 0, 0, 0, 0, 0, 2.5]), START_BLEND)
+    assert out is None
+
+
+def test_the_executor_connects_or_says_it_faded(scene_dict, monkeypatch):
+    """PyBullet's own arm state. The executor's IK track is made to begin on another posture
+    than the robot's start (as when the forward track from the start misses a waypoint and the
+    grasp branch's track is used): with ``"nullspace"`` the flange follows the poses (within
+    a few millimetres at every step) where the fade leaves them, and ``extra["start_connect"]``
+    tells the step it joined at; the fade is the default and says nothing."""
+    pytest.importorskip("pybullet")
+    import sim.executor as executor
+    q_ref, poses = _path()
+    start_q = _other_posture(q_ref[0])
+    monkeypatch.setattr(executor, "_track",
+                        lambda poses_, seed, start=None: (q_ref.copy(), np.zeros((T, 2))))
+    scene = scene_dict("hardness")
+    hand = np.zeros((T, 5))
+    got = {}
+    for how in (None, "nullspace"):
+        kw = {} if how is None else {"start_connect": how}
+        res = executor.execute(scene, poses, hand, arm_kind="pose", sensor_noise="zero",
+                               start=(start_q, np.zeros(5)), max_joint_speed=None, **kw)
+        got[how] = res
+        np.testing.assert_allclose(res.arm_joints[0], start_q, atol=0.02)
+    assert "start_connect" not in got[None].extra
+    assert isinstance(got["nullspace"].extra["start_connect"], int)
+    miss = {k: np.linalg.norm(r.extra["pybullet_pose"][:, :3] - poses[:, :3], axis=1)
+            for k, r in got.items()}
+    assert miss["nullspace"].max() < 0.01
+    assert miss[None].max() > 2 * miss["nullspace"].max()
+    with pytest.raises(ValueError, match="start_connect"):
+        executor.execute(scene, poses, hand, arm_kind="pose", start=(start_q, np.zeros(5)),
+                         start_connect="teleport")

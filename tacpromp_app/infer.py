@@ -190,6 +190,11 @@ def _infer(cfg, model, arm_kind: str, source: Path, ds, demos, run_dir: Path,
             errors = score_execution(arm_kind, truth, s_star, res, model.layout)
             errors["grasped"] = bool(res.grasped)
             slowed = res.extra.get("retimed", {}).get("executed_steps", len(res.arm_joints))
+            how = res.extra.get("start_connect")      # eval.start_connect=nullspace
+            if how is not None:
+                say.append({"own": "the start on the motion's own IK track",
+                            "fade": "the start on another IK branch: faded in"}.get(
+                    how, f"the start joined the motion's IK track at step {how}"))
             say.append(f"{len(res.arm_joints)} steps in simulation"
                        + (f", slowed to {slowed} by the joint speed limit "
                           f"({cfg.eval.max_joint_speed:g} rad/s)"

@@ -586,9 +586,10 @@ def connect_track(poses: np.ndarray, start: np.ndarray, q_ref: np.ndarray, share
     posture migrates along the self-motion of the poses. From the first step after the blend
     where it is within ``CONNECT_JOIN`` of ``q_ref`` on every joint, ``q_ref`` is used as it is
     (the grasp is tracked exactly as without a start). None (the caller fades instead) if a
-    waypoint is missed by more than the IK tolerance (``IK_TOL_POS`` / ``IK_TOL_ROT``) or the
-    track never joins (joint limits between the branches); else (joints, the step joined at)."""
-    from .kinematics import PandaChain, _dls
+    waypoint is missed by more than the executor gives up at (``IK_GIVE_UP_POS`` /
+    ``IK_GIVE_UP_ROT``: the start posture cannot follow the poses there) or the track never
+    joins (joint limits between the branches); else (joints, the step joined at)."""
+    from .kinematics import PandaChain, dls
     from tacpromp_torch.orientation import quaternion_to_matrix
     T = len(poses)
     kin = PandaChain(torch.float64)
@@ -609,7 +610,7 @@ def connect_track(poses: np.ndarray, start: np.ndarray, q_ref: np.ndarray, share
             d = gain[t] * (ref[t:t + 1] - q)                               # (1, 7)
             d = d - (J.transpose(-1, -2) @ torch.linalg.solve(JJt, (J @ d[..., None])))[..., 0]
             q = torch.minimum(torch.maximum(q + d, lo), hi)
-        q, err = _dls(kin, q, tp[t:t + 1], tR[t:t + 1], lim, CONNECT_ITERS, damping,
+        q, err = dls(kin, q, tp[t:t + 1], tR[t:t + 1], lim, CONNECT_ITERS, damping,
                       IK_TOL_POS * 0.05, IK_TOL_ROT * 0.05)
         if float(err[0, :3].norm()) > IK_GIVE_UP_POS or float(err[0, 3:].norm()) > IK_GIVE_UP_ROT:
             return None

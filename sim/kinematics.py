@@ -195,8 +195,8 @@ def _rotation_vector(R: np.ndarray) -> np.ndarray:
 
 
 @torch.inference_mode()     # not differentiated; spares autograd's bookkeeping on tiny tensors
-def _dls(kin: Kinematics, q: Tensor, target_p, target_R, limits, iters: int, damping: float,
-         tol_p: float, tol_r: float) -> tuple[Tensor, Tensor]:
+def dls(kin: Kinematics, q: Tensor, target_p, target_R, limits, iters: int, damping: float,
+        tol_p: float, tol_r: float) -> tuple[Tensor, Tensor]:
     """Damped least-squares (pseudo-inverse) IK iterations on a batch (B, 7): a start stops
     where its error is below ``tol_p`` / ``tol_r``; every step is scaled to move no joint by more
     than 0.5 rad and the iterate clamped to ``limits``. Returns the joints and their errors."""
@@ -282,7 +282,7 @@ def inverse_kinematics(poses: Tensor, q_init: Tensor, *, kinematics: Kinematics 
 
     def solve(starts: Tensor, t: int, n_iter: int) -> tuple[Tensor, Tensor]:
         B = len(starts)
-        return _dls(kin, starts, tp[t].expand(B, 3), tR[t].expand(B, 3, 3), lim, n_iter,
+        return dls(kin, starts, tp[t].expand(B, 3), tR[t].expand(B, 3, 3), lim, n_iter,
                     damping, tol_pos * 0.05, tol_rot * 0.05)
 
     for t in range(len(poses)):

@@ -579,8 +579,9 @@ def connect_track(poses: np.ndarray, start: np.ndarray, q_ref: np.ndarray, share
     The arm is redundant: a pose is reached by a one-parameter family of postures, and the
     start posture may lie on another part of it than ``q_ref`` (the grasp branch). Fading the
     joint difference out (``_fade_in``) moves the flange off the poses while it fades (by up to
-    30 cm, measured on hardness test motions). Here every waypoint is reached (damped
-    least-squares steps, warm-started from the last waypoint), and each waypoint first takes
+    30 cm, measured on hardness test motions). Here every waypoint is tracked (damped
+    least-squares steps, warm-started from the last waypoint, to the IK's tolerance where the
+    joint limits allow), and each waypoint first takes
     one step towards ``q_ref[t]`` projected on the null space of the Jacobian, a share
     ``g(t)`` of the way (minimum jerk from 0 at step 0 to 1 after ``share`` of the steps): the
     posture migrates along the self-motion of the poses. From the first step after the blend
@@ -611,7 +612,7 @@ def connect_track(poses: np.ndarray, start: np.ndarray, q_ref: np.ndarray, share
             d = d - (J.transpose(-1, -2) @ torch.linalg.solve(JJt, (J @ d[..., None])))[..., 0]
             q = torch.minimum(torch.maximum(q + d, lo), hi)
         q, err = dls(kin, q, tp[t:t + 1], tR[t:t + 1], lim, CONNECT_ITERS, damping,
-                      IK_TOL_POS * 0.05, IK_TOL_ROT * 0.05)
+                     IK_TOL_POS * 0.05, IK_TOL_ROT * 0.05)
         if float(err[0, :3].norm()) > IK_GIVE_UP_POS or float(err[0, 3:].norm()) > IK_GIVE_UP_ROT:
             return None
         out[t] = q[0].numpy()

@@ -18,6 +18,8 @@ from typing import Optional
 
 Range = tuple[float, float]          # [lo, hi], drawn uniformly (lo == hi: fixed)
 IntRange = tuple[int, int]
+# how an execution started where the robot stands gets into the motion (sim.executor.execute)
+START_CONNECTS = ("fade", "nullspace")
 
 
 def _config(cls):

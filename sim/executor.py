@@ -19,7 +19,7 @@ import torch
 
 from tacpromp_torch.orientation import make_continuous, xyzw_to_wxyz
 
-from .config import SceneConfig
+from .config import START_CONNECTS, SceneConfig
 from .kinematics import forward_kinematics, inverse_kinematics
 from .robot import ARM_HOME
 from .scenes import World
@@ -35,7 +35,6 @@ IK_GIVE_UP_ROT = 0.3    # rad
 # a robot started where it stands (``start``) blends into the motion over this share of it
 # (the demonstrations' transit from their random start ends at phase 0.3-0.5) ...
 START_BLEND = 0.4
-START_CONNECTS = ("fade", "nullspace")
 CONNECT_JOIN = 1e-3     # rad: the connected track joins the grasp branch's track this close
 CONNECT_ITERS = 30      # pose-correcting IK iterations per waypoint of a connected track
 # execute(guard=True): the transit (the steps before the flange comes within GUARD_REACH of its

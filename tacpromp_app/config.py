@@ -23,7 +23,7 @@ from hydra.errors import InstantiationException
 from omegaconf import MISSING, DictConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
-from sim.config import SceneConfig
+from sim.config import START_CONNECTS, SceneConfig
 from tacpromp_torch import TacProMPMixture
 
 ARM_KINDS = ("pose", "joints")
@@ -132,8 +132,8 @@ def validate(cfg: DictConfig, schema: type = TrainConfig) -> DictConfig:
     if typed.eval.loocv.score not in SCORES:
         raise ConfigError(f"eval.loocv.score must be one of {', '.join(SCORES)}, got "
                           f"{typed.eval.loocv.score!r}")
-    if typed.eval.start_connect not in ("fade", "nullspace"):
-        raise ConfigError(f"eval.start_connect must be fade or nullspace, got "
+    if typed.eval.start_connect not in START_CONNECTS:
+        raise ConfigError(f"eval.start_connect must be one of {', '.join(START_CONNECTS)}, got "
                           f"{typed.eval.start_connect!r}")
     scene = scene_config(typed)
     if typed.experiment is None:

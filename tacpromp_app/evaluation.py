@@ -338,7 +338,7 @@ def evaluate(cfg: DictConfig, models: dict, train_demos, train_labels, test_ds, 
                      recognition_rate=(sum(recognised) / len(recognised)) if recognised else None)
         if any("start_connect" in r for r in rows + failures):
             # eval.start_connect=nullspace: executions whose start joined the motion's track in
-            # the null space (the others faded: their start was on another branch)
+            # the null space (the others began on it, or faded in from another branch)
             entry["start_connected"] = sum(isinstance(r.get("start_connect"), int)
                                            for r in rows + failures)
         table[name] = entry

@@ -21,6 +21,7 @@ import copy
 import functools
 import math
 from dataclasses import dataclass
+from typing import Callable
 
 import torch
 from torch import Tensor
@@ -339,18 +340,18 @@ def posterior_covariance(U: Tensor, C: Tensor, sigma2: Tensor | float,
 
 
 def trajectory_prior_variance(basis: Tensor, U: Tensor, C: Tensor, sigma2: Tensor | float,
-                              num_channels: int, traj_factor: Tensor | None = None) -> Tensor:
+                              num_channels: int, traj_columns: Tensor | None = None) -> Tensor:
     """Per-step variance diag(Psi_t Sigma Psi_t^T) of every channel (eq. 3, without Sigma_y).
 
-    basis (T, K), U (P, r), C (..., r, r) -> (..., T, D). ``traj_factor``: Psi U (D, T, r) of
-    :func:`trajectory_factor` when the caller already has it (the same values).
+    basis (T, K), U (P, r), C (..., r, r) -> (..., T, D). ``traj_columns``: (Psi U)^T (r, D, T)
+    of :func:`trajectory_columns` when the caller already has it (the same values).
     """
-    a = trajectory_factor(basis, U, num_channels) if traj_factor is None else traj_factor
-    d, t, r = a.shape
-    rows = a.reshape(d * t, r)
+    a = trajectory_columns(basis, U, num_channels) if traj_columns is None else traj_columns
+    r, d, t = a.shape
+    cols = a.reshape(r, d * t)
     eye = torch.eye(C.shape[-1], device=C.device, dtype=C.dtype)
     core = (C - sigma2 * eye).reshape(-1, *C.shape[-2:])                      # (n, r, r)
-    var = torch.stack([row_quadratic(rows, c).reshape(d, t).T for c in core])  # (n, T, D)
+    var = torch.stack([column_quadratic(cols, c).reshape(d, t).T for c in core])  # (n, T, D)
     var = var.reshape(*C.shape[:-2], *var.shape[-2:])
     return var + sigma2 * (basis ** 2).sum(-1)[:, None]
 
@@ -381,7 +382,8 @@ def whitened_trajectories(basis: Tensor, moments: Conditioned, num_channels: int
 
 def row_quadratic(rows: Tensor, q: Tensor, square: bool = False) -> Tensor:
     """diag(X Q X^T) (n,) for rows X (n, r) and Q (r, r); with ``square``, diag(X Q Q^T X^T)
-    for Q (r, m). In blocks of rows whose products stay in cache, into reused buffers."""
+    for Q (r, m). In blocks of rows whose products stay in cache, into reused buffers.
+    (:func:`column_quadratic` computes the same from X's columns, faster for a square Q.)"""
     n, r = rows.shape
     out = rows.new_empty(n)
     step = max(64, (1 << 16) // max(r, 1))
@@ -395,11 +397,41 @@ def row_quadratic(rows: Tensor, q: Tensor, square: bool = False) -> Tensor:
     return out
 
 
+def column_quadratic(cols: Tensor, q: Tensor, square: bool = False) -> Tensor:
+    """:func:`row_quadratic` of X = cols^T from its columns cols (r, n): Q^T X^T in blocks of
+    columns whose products stay in cache, the quadratic forms then sums down the columns. For a
+    square Q a third faster than from the rows at r ~ 60 and as fast at r = 256 (CPU, float64);
+    for a narrow Q (r, m), m << r, the rows' products are as fast or faster."""
+    r, n = cols.shape
+    qt = q.mT
+    out = cols.new_empty(n)
+    step = max(64, (1 << 15) // max(r, 1))
+    prod, sq = cols.new_empty(q.shape[1], min(step, n)), cols.new_empty(q.shape[1], min(step, n))
+    for lo in range(0, n, step):
+        x = cols[:, lo:lo + step]
+        k = x.shape[1]
+        y = torch.mm(qt, x, out=prod[:, :k])
+        torch.mul(y, y if square else x, out=sq[:, :k])
+        torch.sum(sq[:, :k], 0, out=out[lo:lo + k])
+    return out
+
+
 def trajectory_factor(basis: Tensor, factor: Tensor, num_channels: int) -> Tensor:
     """Psi U per channel: (D, T, r) for the basis (T, K) and the span's trajectory rows
     U (D K, r) (the (T D) x r matrix the per-step variances are quadratic forms of)."""
     k = basis.shape[1]
     return torch.einsum("tk,dkr->dtr", basis, factor.reshape(num_channels, k, -1)).contiguous()
+
+
+def trajectory_columns(basis: Tensor, factor: Tensor, num_channels: int) -> Tensor:
+    """(Psi U)^T as columns (r, D, T): :func:`trajectory_factor` transposed and contiguous, the
+    layout of :func:`column_quadratic`."""
+    return trajectory_columns_of(trajectory_factor(basis, factor, num_channels))
+
+
+def trajectory_columns_of(traj_factor: Tensor) -> Tensor:
+    """:func:`trajectory_columns` from :func:`trajectory_factor`'s (D, T, r)."""
+    return traj_factor.permute(2, 0, 1).contiguous()
 
 
 class MixtureConditioning:
@@ -531,12 +563,14 @@ class MixtureConditioning:
             s2 = self.sigma2
         return self.means[i] + inside + s2 * self.obs.transpose_apply(alpha)
 
-    def variance_reduction(self, component: int, basis: Tensor, traj_factor: Tensor
-                           ) -> Tensor:
+    def variance_reduction(self, component: int, basis: Tensor, traj_factor: Tensor,
+                           traj_columns: Callable[[], Tensor] | None = None) -> Tensor:
         """diag(Psi_t Sigma H^T S^-1 H Sigma Psi_t^T) of every channel and step (T, D): what
         conditioning removes from the prior trajectory variance of ``component`` (one mixture;
         the same for every row of y). ``traj_factor`` (D, T, r): :func:`trajectory_factor` of
-        the span (formed once per fitted model). With A_d = Phi U_d (T, r) and
+        the span (formed once per fitted model); ``traj_columns``: a function giving its
+        :func:`trajectory_columns` (used when more values are observed than the span has
+        directions, where the columns' products are faster). With A_d = Phi U_d (T, r) and
         F_j = Phi b_j the basis of observed value j (channel c_j) over the steps,
         Psi_d Sigma H^T = A_d inner + sigma2 [F_j if c_j = d], so
 
@@ -548,16 +582,20 @@ class MixtureConditioning:
         if self.batched:
             raise ValueError("variance_reduction is for one mixture (not a batch of mixtures)")
         if component not in self._reductions:     # independent of y: shared by with_targets
-            self._reductions[component] = self._variance_reduction(component, basis, traj_factor)
+            self._reductions[component] = self._variance_reduction(
+                component, basis, traj_factor, traj_columns)
         return self._reductions[component]
 
-    def _variance_reduction(self, component: int, basis: Tensor, traj_factor: Tensor) -> Tensor:
+    def _variance_reduction(self, component: int, basis: Tensor, traj_factor: Tensor,
+                            traj_columns: Callable[[], Tensor] | None = None) -> Tensor:
         chol, inner = self.chol[component], self.inner[component]
         white = torch.linalg.solve_triangular(chol, inner.T, upper=False)    # L^-1 inner^T (m, r)
         d, t, r = traj_factor.shape
-        rows = traj_factor.reshape(d * t, r)
-        low = white.shape[0] < r              # fewer observed values than span directions
-        red = row_quadratic(rows, white.T if low else white.T @ white, low)
+        if white.shape[0] < r:                # fewer observed values than span directions
+            red = row_quadratic(traj_factor.reshape(d * t, r), white.T, square=True)
+        else:
+            cols = trajectory_columns_of(traj_factor) if traj_columns is None else traj_columns()
+            red = column_quadratic(cols.reshape(r, d * t), white.T @ white)
         red = red.reshape(d, t).T                                            # (T, D)
         obs = self.obs
         m_traj = obs.traj_size

@@ -1828,7 +1828,8 @@ class TacProMPMixture(nn.Module):
     def _posterior_variance(self, cm: cond.MixtureConditioning, c: int) -> Tensor:
         """Per-step variance (T, D) of component c after conditioning: eq. (7) through eq. (3),
         in the span (:meth:`MixtureConditioning.variance_reduction`)."""
-        red = cm.variance_reduction(c, self.basis.to(self.mean), self._traj_factor())
+        red = cm.variance_reduction(c, self.basis.to(self.mean), self._traj_factor(),
+                                    self._traj_columns)
         return (self.prior_var[c] - red).clamp_min(0)
 
     @property
@@ -1839,13 +1840,19 @@ class TacProMPMixture(nn.Module):
         self._require_fitted()
         return self._cached("prior_var", lambda: cond.trajectory_prior_variance(
             self.basis.to(self.mean), self.factor[:self.num_weights], self.core, self.sigma2,
-            self.num_channels, traj_factor=self._traj_factor()))
+            self.num_channels, traj_columns=self._traj_columns()))
 
     def _traj_factor(self) -> Tensor:
         """Psi U (D, T, r): the span's directions as trajectories, formed once per fitted
         state (what H U and the per-step variances are read from)."""
         return self._cached("traj_factor", lambda: cond.trajectory_factor(
             self.basis.to(self.mean), self.factor[:self.num_weights], self.num_channels))
+
+    def _traj_columns(self) -> Tensor:
+        """(Psi U)^T (r, D, T): the same values in the layout of the per-step variances,
+        formed once per fitted state when a variance is first asked for."""
+        return self._cached("traj_columns",
+                            lambda: cond.trajectory_columns_of(self._traj_factor()))
 
     def _variance_on_component(self, cm: cond.MixtureConditioning) -> Tensor:
         """Raw-unit per-step variance (n, T, D) of every observation's component d*."""

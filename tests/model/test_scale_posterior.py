@@ -131,9 +131,9 @@ def test_variance_is_computed_only_when_read_and_once_per_component(fitted, monk
     calls = []
     original = cond.MixtureConditioning._variance_reduction
 
-    def counting(self, component, basis, traj_factor):
+    def counting(self, component, *args):
         calls.append(component)
-        return original(self, component, basis, traj_factor)
+        return original(self, component, *args)
     monkeypatch.setattr(cond.MixtureConditioning, "_variance_reduction", counting)
     targets = demos[:6, -1, :30]
     post = model.condition({"tactile": targets}, at=-2)    # a layout not conditioned on before
@@ -178,3 +178,21 @@ def test_observation_operator_transpose_against_dense(fitted):
         hu = obs.project_traj_factor(a) if isinstance(obs, cond.ObservationModel) else \
             obs.project_traj_factor(a, model.factor)
         torch.testing.assert_close(hu, h @ model.factor, rtol=1e-12, atol=1e-12)
+
+
+@pytest.mark.parametrize("r, m", [(7, 7), (7, 3), (40, 40), (40, 9)])
+def test_quadratic_forms_of_rows_and_columns_match_einsum(r, m):
+    """diag(X Q X^T) and diag(X W W^T X^T) from X's rows and from its columns, over several
+    cache blocks (n well above either function's block), against a plain einsum."""
+    g = torch.Generator().manual_seed(r + m)
+    n = 3 * ((1 << 16) // r) + 5
+    x = torch.randn(n, r, generator=g, dtype=torch.float64)
+    w = torch.randn(r, m, generator=g, dtype=torch.float64)
+    q = torch.randn(r, r, generator=g, dtype=torch.float64)         # not symmetric
+    want_q = torch.einsum("ni,ij,nj->n", x, q, x)
+    want_w = torch.einsum("ni,ij,nj->n", x, w @ w.T, x)
+    cols = x.T.contiguous()
+    for got in (cond.row_quadratic(x, q), cond.column_quadratic(cols, q)):
+        torch.testing.assert_close(got, want_q, rtol=1e-12, atol=1e-10)
+    for got in (cond.row_quadratic(x, w, square=True), cond.column_quadratic(cols, w, True)):
+        torch.testing.assert_close(got, want_w, rtol=1e-12, atol=1e-10)

@@ -47,12 +47,26 @@ def robot_errors(arm_kind: str, want: torch.Tensor, got: torch.Tensor, layout) -
     (conditioned) points: here the final step. Those are the plain keys; the ``*_traj`` keys are
     the same measures over the whole trajectory, whose first part (the transit from a random
     initial pose that touch says nothing about) weighs on both methods alike.
+
+    With joint-angle arms (``arm_kind="joints"``) the joint RMSE (``arm_joints_rad``) and the
+    paper's Cartesian measures of the flange, from pytorch-kinematics FK of both joint
+    trajectories (the same keys as a pose arm's).
     """
+    pairs = [(arm_kind, want, got)]
+    if arm_kind == "joints":
+        arm = layout.slices["arm"]
+        poses = []
+        for x in (want, got):
+            p = x.detach().double().cpu().clone()
+            p[:, arm] = forward_kinematics(p[:, arm])
+            poses.append(p)
+        pairs.append(("pose", *poses))
     out = {}
-    for suffix, steps in (("", slice(-1, None)), ("_traj", slice(None))):
-        for key, value in robot_rmse(want[steps], got[steps], layout.sizes, arm_kind).items():
-            name, factor = ROBOT_MEASURES[key]
-            out[name + suffix] = factor * float(value)
+    for kind, a, b in pairs:
+        for suffix, steps in (("", slice(-1, None)), ("_traj", slice(None))):
+            for key, value in robot_rmse(a[steps], b[steps], layout.sizes, kind).items():
+                name, factor = ROBOT_MEASURES[key]
+                out[name + suffix] = factor * float(value)
     return out
 
 

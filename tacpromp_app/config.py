@@ -241,6 +241,14 @@ def model_kwargs(cfg: DictConfig, context: bool = False) -> dict:
     return kw
 
 
+def executor_options(cfg: DictConfig) -> dict:
+    """The ``sim.executor.execute`` options every execution of a run shares, from ``eval``:
+    controller, transit guard, joint speed limit, start connection (the same for every row)."""
+    return dict(controller=cfg.eval.controller, guard=bool(cfg.eval.get("transit_guard")),
+                max_joint_speed=cfg.eval.get("max_joint_speed"),
+                start_connect=cfg.eval.get("start_connect") or "fade")
+
+
 def build_model(cfg: DictConfig, n_components, context: bool = False) -> TacProMPMixture:
     """``cfg.model`` instantiated with ``n_components`` (``context``: the context model); a
     value the model rejects raises :class:`ConfigError` naming its key under ``model.``."""

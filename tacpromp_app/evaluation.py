@@ -16,7 +16,7 @@ from sim.kinematics import forward_kinematics
 from tacpromp_torch import ExtrapolationWarning, TacProMPMixture
 from tacpromp_torch.metrics import atre, robot_rmse
 
-from .config import scene_config
+from .config import executor_options, scene_config
 from .console import Console
 from .datasets import sources
 
@@ -307,11 +307,9 @@ def evaluate(cfg: DictConfig, models: dict, train_demos, train_labels, test_ds, 
             jobs.append(dict(arm=post.mean[:, arm].detach().cpu().numpy(),
                              hand=post.mean[:, hand].detach().cpu().numpy(),
                              arm_kind=cfg.data.arm, sensor_noise=cfg.data.sensor_noise,
-                             seed=int(record.seed), controller=cfg.eval.controller,
+                             seed=int(record.seed), **executor_options(cfg),
                              target=target, placement=demo_placement(record.arrays, scene),
-                             start=at_start, guard=bool(cfg.eval.get("transit_guard")),
-                             max_joint_speed=cfg.eval.get("max_joint_speed"),
-                             start_connect=cfg.eval.get("start_connect") or "fade",
+                             start=at_start,
                              # controller=touch: the final closure towards the anticipated touch
                              touch_target=(post.mean[-1, tac].detach().cpu().numpy()
                                            if cfg.eval.controller == "touch" else None)))

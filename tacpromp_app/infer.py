@@ -24,7 +24,8 @@ from omegaconf import DictConfig
 
 from tacpromp_torch.checkpoint import atomic_write
 
-from .config import ConfigError, InferConfig, recorded_in, scene_config, validate
+from .config import (ConfigError, InferConfig, executor_options, recorded_in, scene_config,
+                     validate)
 from .console import Console
 from .datasets import check_user_datasets, dataset_path, read_demos
 from .evaluation import (condition_final, context_groups, demo_context, robot_truth,
@@ -177,10 +178,7 @@ def _infer(cfg, model, arm_kind: str, source: Path, ds, demos, run_dir: Path,
             res = execute(scene, out["mean"][:, arm], out["mean"][:, hand], arm_kind=arm_kind,
                           target=target,
                           sensor_noise=cfg.data.sensor_noise, seed=int(record.seed),
-                          controller=cfg.eval.controller, placement=placement or None,
-                          guard=bool(cfg.eval.get("transit_guard")),
-                          max_joint_speed=cfg.eval.get("max_joint_speed"),
-                          start_connect=cfg.eval.get("start_connect") or "fade",
+                          **executor_options(cfg), placement=placement or None,
                           start=((record.arrays["arm_joints"][0], record.arrays["hand"][0])
                                  if start is not None else None),
                           # controller=touch: the final closure towards the anticipated touch

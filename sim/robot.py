@@ -17,6 +17,7 @@ its own position motor whose target is multiplier x actuator command.
 """
 from __future__ import annotations
 
+import copy
 import hashlib
 import math
 import os
@@ -62,19 +63,25 @@ def panda_urdf_path() -> Path:
 
 
 @lru_cache(maxsize=1)
-def hand_figures() -> dict:
-    """The RH8D figures of ``assets/rh8d_kinematics.yaml`` (see its attribution)."""
+@lru_cache(maxsize=1)
+def _figures() -> dict:
+    """The parsed figures file, read once per process (the hand commands ask every step)."""
     return yaml.safe_load(KINEMATICS_YAML.read_text())
+
+
+def hand_figures() -> dict:
+    """The RH8D figures of ``assets/rh8d_kinematics.yaml`` (see its attribution); a copy."""
+    return copy.deepcopy(_figures())
 
 
 def actuator_coupling() -> dict[str, dict[str, float]]:
     """actuator -> {finger joint: multiplier}; joint angle = multiplier x actuator command."""
-    return {a: dict(v["joints"]) for a, v in hand_figures()["actuators"].items()}
+    return {a: dict(v["joints"]) for a, v in _figures()["actuators"].items()}
 
 
 def actuator_ranges() -> np.ndarray:
     """(5, 2) command range of each actuator, in :data:`ACTUATORS` order."""
-    act = hand_figures()["actuators"]
+    act = _figures()["actuators"]
     return np.array([act[a]["range"] for a in ACTUATORS], dtype=float)
 
 
@@ -363,13 +370,23 @@ class Robot:
     # ---- state ----------------------------------------------------------------------------
     def finger_targets(self, hand) -> dict[int, float]:
         """joint index -> target angle for actuator commands ``hand`` (5,), clipped to limits."""
-        hand = np.clip(np.asarray(hand, dtype=float), *actuator_ranges().T)
+        if not hasattr(self, "_coupled"):
+            # per actuator: (joint, multiplier, lower, upper) of its joints, read once
+            coupling = actuator_coupling()
+            self._ranges = actuator_ranges().T
+            self._coupled = []
+            for a in ACTUATORS:
+                joints = []
+                for jn, mult in coupling[a].items():
+                    j = self.finger_joints[jn]
+                    info = self.p.getJointInfo(self.body, j)
+                    joints.append((j, mult, info[8], info[9]))
+                self._coupled.append(joints)
+        hand = np.clip(np.asarray(hand, dtype=float), *self._ranges)
         out = {}
-        for a, cmd in zip(ACTUATORS, hand):
-            for jn, mult in actuator_coupling()[a].items():
-                j = self.finger_joints[jn]
-                info = self.p.getJointInfo(self.body, j)
-                out[j] = float(np.clip(mult * cmd, info[8], info[9]))
+        for joints, cmd in zip(self._coupled, hand):
+            for j, mult, lo, hi in joints:
+                out[j] = float(np.clip(mult * cmd, lo, hi))
         return out
 
     def reset(self, arm_q, hand) -> None:
@@ -397,9 +414,11 @@ class Robot:
     def command_arm(self, q, qd=None, gain: float = 0.8) -> None:
         """Joint position control of the arm (PyBullet's motor: PD on position and velocity)."""
         qd = np.zeros(7) if qd is None else qd
+        if not hasattr(self, "_arm_forces"):
+            self._arm_forces = [float(f) for f in self.arm_effort * 3]
         self.p.setJointMotorControlArray(
-            self.body, self.arm, self.p.POSITION_CONTROL, targetPositions=[float(x) for x in q],
-            targetVelocities=[float(x) for x in qd], forces=[float(f) for f in self.arm_effort * 3],
+            self.body, self.arm, self.p.POSITION_CONTROL, targetPositions=np.asarray(q, dtype=float).tolist(),
+            targetVelocities=np.asarray(qd, dtype=float).tolist(), forces=self._arm_forces,
             positionGains=[gain] * 7, velocityGains=[1.0] * 7)
 
     def command_arm_torque(self, tau) -> None:

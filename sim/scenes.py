@@ -21,6 +21,22 @@ from .config import ObjectConfig, PartConfig, SceneConfig
 from .robot import ARM_PARK, Robot
 
 
+class Client(BulletClient):
+    """PyBullet's ``BulletClient`` that binds each pybullet function to its client once.
+
+    ``BulletClient.__getattr__`` looks the name up in ``pybullet``, asks ``inspect.isbuiltin``
+    and makes a new ``functools.partial`` on every call, ~10 us: a demonstration's rollout calls
+    pybullet ~16,000 times (the arm and finger commands, the sensors' contact reads). Here the
+    bound function is kept on the instance at its first use, so later calls find it directly:
+    the same functions with the same client id, the same results."""
+
+    def __getattr__(self, name):
+        attribute = super().__getattr__(name)
+        if name != "disconnect":
+            self.__dict__[name] = attribute
+        return attribute
+
+
 def frustum_mesh(r_bottom: float, r_top: float, height: float, n: int = 24, phase: float = 0.0):
     """Vertices and triangle indices of a closed frustum centred on its axis (z), z in +-h/2."""
     verts = []
@@ -120,7 +136,7 @@ class World:
     """One PyBullet client with table, robot and the objects of the scene ``scene``."""
 
     scene: SceneConfig
-    p: BulletClient
+    p: Client
     robot: Robot
     objects: dict[str, SceneObject]
     table_top: float
@@ -133,7 +149,7 @@ class World:
     def build(cls, scene: SceneConfig | dict) -> "World":
         """A new PyBullet DIRECT client with the world of ``scene`` (a SceneConfig or its dict)."""
         scene = SceneConfig.coerce(scene)
-        p = BulletClient(pb.DIRECT)
+        p = Client(pb.DIRECT)
         phys = scene.physics
         rate = phys.rate_hz
         p.setPhysicsEngineParameter(fixedTimeStep=1.0 / rate, numSubSteps=0,

@@ -160,3 +160,35 @@ def test_inverse_dynamics_controller_tracks_a_demo(world, demos):
     err = np.abs(r.arm_pose[:, :3] - d.arrays["arm_pose"][:, :3]).max()
     print(f"inverse dynamics: max flange position error {err * 1000:.1f} mm, {r.failure}")
     assert err < 0.02
+
+
+def test_client_binds_each_function_once_with_its_own_client_id(world):
+    """sim.scenes.Client keeps the bound function: the same client id as BulletClient's, one
+    object per name (not a new partial per call), and ``disconnect`` is never kept."""
+    import pybullet as pb
+    p = world.p
+    step = p.getNumBodies
+    assert p.getNumBodies is step                    # kept on the instance
+    assert step.keywords == {"physicsClientId": p._client}
+    assert step() == pb.getNumBodies(physicsClientId=p._client)
+    p.disconnect                                     # looked up, not called
+    assert "disconnect" not in vars(p)
+
+
+def test_finger_targets_follow_the_coupling_file_and_pybullet_limits(world):
+    """Robot.finger_targets (its coupling and limits read once) against the figures file and
+    PyBullet's joint info read now, for commands inside and beyond the actuator ranges."""
+    from sim.robot import ACTUATORS, actuator_coupling, actuator_ranges
+    r = world.robot
+    lo, hi = actuator_ranges().T
+    rng = np.random.default_rng(3)
+    for cmd in [lo, hi, hi + 0.5, lo - 0.5, rng.uniform(lo, hi)]:
+        got = r.finger_targets(cmd)
+        want = {}
+        for a, c in zip(ACTUATORS, np.clip(cmd, lo, hi)):
+            for name, mult in actuator_coupling()[a].items():
+                j = r.finger_joints[name]
+                info = world.p.getJointInfo(r.body, j)
+                want[j] = min(max(mult * c, info[8]), info[9])
+        assert got.keys() == want.keys()
+        np.testing.assert_array_equal(list(got.values()), [want[j] for j in got])

@@ -55,7 +55,8 @@ def test_replanned_demo_differs_by_at_most_the_bump_and_only_in_the_transit(scen
         world.close()
     bumped = 0
     for seed in range(6):
-        with_bump, without, bounds, same = floor.plan_paths(scene, 0, seed, nominal)
+        with_bump, without, bounds, same, _ = floor.plan_paths(scene, 0, seed, nominal,
+                                                               joint_bend=False)
         if not same:
             continue
         n_t = int(bounds[1])
@@ -66,3 +67,24 @@ def test_replanned_demo_differs_by_at_most_the_bump_and_only_in_the_transit(scen
             assert abs(int(gap.argmax()) - n_t / 2) <= 0.1 * n_t
             assert gap[n_t + 3:].max() < 1e-3         # the approach and the grasp: the same
     assert bumped >= 2
+
+
+def test_joint_space_transit_tells_the_fallback_from_a_cartesian_transit():
+    """The demonstrator's joint-space transit (minimum jerk plus sin(pi s) times one joint
+    offset, with or without the offset) is recognised; a path with two bends, or one bent
+    in a direction that turns along the way, is not."""
+    from sim.demonstrator import min_jerk
+    floor = _script()
+    rng = np.random.default_rng(0)
+    n = 70
+    q0, q1, dq = rng.normal(size=7), rng.normal(size=7), rng.normal(size=7) * 0.15
+    s = min_jerk(n)[:, None]
+    joint = q0 + s * (q1 - q0) + np.sin(np.pi * s) * dq
+    arm_q = np.concatenate([q0[None], joint, np.repeat(joint[-1:], 40, 0)])
+    assert floor.joint_space_transit(arm_q, n)
+    plain = arm_q.copy()
+    plain[1:n + 1] = q0 + s * (q1 - q0)
+    assert floor.joint_space_transit(plain, n)
+    twisted = arm_q.copy()
+    twisted[1:n + 1] += np.sin(2 * np.pi * s) * rng.normal(size=7) * 0.05
+    assert not floor.joint_space_transit(twisted, n)

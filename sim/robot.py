@@ -17,7 +17,6 @@ its own position motor whose target is multiplier x actuator command.
 """
 from __future__ import annotations
 
-import copy
 import hashlib
 import math
 import os
@@ -63,25 +62,19 @@ def panda_urdf_path() -> Path:
 
 
 @lru_cache(maxsize=1)
-@lru_cache(maxsize=1)
-def _figures() -> dict:
-    """The parsed figures file, read once per process (the hand commands ask every step)."""
-    return yaml.safe_load(KINEMATICS_YAML.read_text())
-
-
 def hand_figures() -> dict:
-    """The RH8D figures of ``assets/rh8d_kinematics.yaml`` (see its attribution); a copy."""
-    return copy.deepcopy(_figures())
+    """The RH8D figures of ``assets/rh8d_kinematics.yaml`` (see its attribution)."""
+    return yaml.safe_load(KINEMATICS_YAML.read_text())
 
 
 def actuator_coupling() -> dict[str, dict[str, float]]:
     """actuator -> {finger joint: multiplier}; joint angle = multiplier x actuator command."""
-    return {a: dict(v["joints"]) for a, v in _figures()["actuators"].items()}
+    return {a: dict(v["joints"]) for a, v in hand_figures()["actuators"].items()}
 
 
 def actuator_ranges() -> np.ndarray:
     """(5, 2) command range of each actuator, in :data:`ACTUATORS` order."""
-    act = _figures()["actuators"]
+    act = hand_figures()["actuators"]
     return np.array([act[a]["range"] for a in ACTUATORS], dtype=float)
 
 
@@ -417,7 +410,8 @@ class Robot:
         if not hasattr(self, "_arm_forces"):
             self._arm_forces = [float(f) for f in self.arm_effort * 3]
         self.p.setJointMotorControlArray(
-            self.body, self.arm, self.p.POSITION_CONTROL, targetPositions=np.asarray(q, dtype=float).tolist(),
+            self.body, self.arm, self.p.POSITION_CONTROL,
+            targetPositions=np.asarray(q, dtype=float).tolist(),
             targetVelocities=np.asarray(qd, dtype=float).tolist(), forces=self._arm_forces,
             positionGains=[gain] * 7, velocityGains=[1.0] * 7)
 

@@ -71,8 +71,8 @@ def test_replanned_demo_differs_by_at_most_the_bump_and_only_in_the_transit(scen
 
 def test_joint_space_transit_tells_the_fallback_from_a_cartesian_transit():
     """The demonstrator's joint-space transit (minimum jerk plus sin(pi s) times one joint
-    offset, with or without the offset) is recognised; a path with two bends, or one bent
-    in a direction that turns along the way, is not."""
+    offset, with or without the offset) is recognised; the same path with a second bend
+    (sin(2 pi s) times another offset) is not."""
     from sim.demonstrator import min_jerk
     floor = _script()
     rng = np.random.default_rng(0)

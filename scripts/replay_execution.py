@@ -1,0 +1,145 @@
+"""Replay one execution of a finished run and tell where it went wrong.
+
+    python scripts/replay_execution.py RUN_DIR --row tacpromp_context --demo 7 [--json out.json]
+
+Rebuilds the evaluation's job for test demo ``--demo`` of results row ``--row`` from the run's
+``config.yaml``, its checkpoints and the test dataset its ``results.json`` names, as
+``tacpromp_app.evaluation.evaluate`` builds it (the same conditioning, executor options, seed,
+placement and start), executes it in a world built here and reports:
+
+* the failure and the final flange position error against the test demo, beside the figures
+  ``results.json`` holds for that execution (they must be equal: the replay checks itself);
+* the IK's worst miss and the bridged stretches;
+* the arm joints that did not reach their command at the end (commanded minus executed);
+* the robot's contacts at the end: robot link, other body, summed normal force [N];
+* per tenth of the phase, the distance [cm] between the commanded flange (FK of the commanded
+  joints) and the executed one.
+
+Pose runs (``data.arm=pose``) of the simulated scenes only.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))
+
+
+def replay(run_dir: str | Path, row: str, demo: int) -> dict:
+    """The report (a dict, see the module text) of execution ``demo`` of ``row`` in ``run_dir``."""
+    from omegaconf import OmegaConf
+
+    from sim.kinematics import forward_kinematics
+    from sim.placement import demo_placement, placed_scene
+    from sim.scenes import World
+    from sim.executor import execute
+    from tacpromp_app.config import executor_options, scene_config
+    from tacpromp_app.datasets import read_demos
+    from tacpromp_app.evaluation import ROWS, condition_final, demo_context
+    from tacpromp_torch.checkpoint import load_model
+
+    run = Path(run_dir)
+    cfg = OmegaConf.load(run / "config.yaml")
+    results = json.loads((run / "results.json").read_text())
+    if row not in ROWS:
+        raise SystemExit(f"--row must be one of {sorted(ROWS)}, got {row!r}")
+    if cfg.data.arm != "pose":
+        raise SystemExit("only pose runs (data.arm=pose) are replayed")
+    model_name, use_start, use_context = ROWS[row]
+    tac_model = load_model(run / "tacpromp.ckpt")
+    model = load_model(run / f"{model_name}.ckpt")
+    test_ds, test_demos = read_demos(results["test_dataset"], tac_model.layout.sizes, cfg.data.arm)
+    if not 0 <= demo < len(test_demos):
+        raise SystemExit(f"--demo must be in 0 .. {len(test_demos) - 1}, got {demo}")
+    tac, hand, arm = (tac_model.layout.slices[g] for g in ("tactile", "hand", "arm"))
+    truth = tac_model.preprocess(test_demos)[0]
+    record = test_ds.demos[demo]
+    start = (truth[demo, 0, arm], truth[demo, 0, hand]) if use_start else None
+    context = demo_context(model, record) if use_context else None
+    post = condition_final(model, test_demos[demo][-1, tac].to(model.mean), start, context)
+    scene = scene_config(cfg)
+    label = int(record.label)
+    at_start = None
+    if (use_start or scene.moved) and "arm_joints" in record.arrays:
+        at_start = (record.arrays["arm_joints"][0], record.arrays["hand"][0])
+    placement = demo_placement(record.arrays, scene)
+    world = World.build(placed_scene(scene, placement) if placement else scene)
+    try:
+        res = execute(world.scene, post.mean[:, arm].detach().cpu().numpy(),
+                      post.mean[:, hand].detach().cpu().numpy(), arm_kind="pose",
+                      sensor_noise=cfg.data.sensor_noise, seed=int(record.seed),
+                      **executor_options(cfg), world=world, start=at_start,
+                      target=(scene.interactions[label].object
+                              if 0 <= label < len(scene.interactions) else None))
+        names = {o.body: n for n, o in world.objects.items()}
+        contacts: dict[str, float] = {}
+        for c in world.p.getContactPoints(bodyA=world.robot.body):
+            link = (world.p.getJointInfo(world.robot.body, c[3])[12].decode()
+                    if c[3] >= 0 else "base")
+            other = names.get(c[2], "robot" if c[2] == world.robot.body else f"body {c[2]}")
+            key = f"{link} | {other}"
+            contacts[key] = contacts.get(key, 0.0) + float(c[9])
+    finally:
+        world.close()
+    commanded = np.asarray(res.extra["arm_command"])
+    fk_cmd = forward_kinematics(torch.as_tensor(commanded)).numpy()[:, :3]
+    executed = res.arm_pose[:, :3]
+    n = min(len(fk_cmd), len(executed))
+    gap = np.linalg.norm(fk_cmd[:n] - executed[:n], axis=1) * 100
+    tenths = [float(g.mean()) for g in np.array_split(gap, 10)]
+    ik = np.asarray(res.extra["ik_error"])
+    logged = next((d for d in results["per_demo"] if d["model"] == row and d["demo"] == demo),
+                  None)
+    final = float(np.linalg.norm(executed[-1] - record.arrays["arm_pose"][-1, :3]) * 100)
+    return {
+        "run": str(run), "row": row, "demo": demo, "label": label,
+        "component": int(post.component),
+        "failure": res.failure,
+        "final_position_error_cm": final,
+        "results_json": None if logged is None else
+        {"failure": logged.get("failure"), "arm_position_cm": logged.get("arm_position_cm")},
+        "ik_miss_max": [float(v) for v in np.nanmax(np.where(np.isinf(ik), np.nan, ik), 0)],
+        "bridged": res.extra.get("bridged"),
+        "joints_off_at_end_rad": (commanded[-1] - res.arm_joints[-1]).tolist(),
+        "contacts_at_end_N": contacts,
+        "command_to_execution_cm_per_tenth": tenths,
+    }
+
+
+def main(argv=None) -> dict:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("run_dir")
+    ap.add_argument("--row", default="tacpromp")
+    ap.add_argument("--demo", type=int, default=0)
+    ap.add_argument("--json", default=None)
+    args = ap.parse_args(argv)
+    torch.set_num_threads(1)
+    out = replay(args.run_dir, args.row, args.demo)
+    logged = out["results_json"]
+    print(f"\n{out['row']} demo {out['demo']} (label {out['label']}, component "
+          f"{out['component']}): {out['failure'] or 'held'}; final flange "
+          f"{out['final_position_error_cm']:.2f} cm off the demo's"
+          + ("" if logged is None else f" (results.json: {logged['failure'] or 'held'}, "
+                                       f"{logged['arm_position_cm']:.2f} cm)"))
+    print(f"IK worst miss {out['ik_miss_max'][0] * 1000:.2f} mm / {out['ik_miss_max'][1]:.3f} "
+          f"rad; bridged {out['bridged']}")
+    print("joints off their command at the end [rad]: "
+          + ", ".join(f"{v:+.3f}" for v in out["joints_off_at_end_rad"]))
+    print("contacts at the end: " + (", ".join(f"{k} {v:.1f} N" for k, v in
+                                               out["contacts_at_end_N"].items()) or "none"))
+    print("commanded -> executed flange per tenth [cm]: "
+          + " ".join(f"{v:.1f}" for v in out["command_to_execution_cm_per_tenth"]))
+    if args.json:
+        Path(args.json).write_text(json.dumps(out, indent=1))
+    return out
+
+
+if __name__ == "__main__":
+    main()

@@ -3,9 +3,9 @@
     python scripts/replay_execution.py RUN_DIR --row tacpromp_context --demo 7 [--json out.json]
 
 Rebuilds the evaluation's job for test demo ``--demo`` of results row ``--row`` from the run's
-``config.yaml``, its checkpoints and the test dataset its ``results.json`` names, as
-``tacpromp_app.evaluation.evaluate`` builds it (the same conditioning, executor options, seed,
-placement and start), executes it in a world built here and reports:
+``config.yaml``, its checkpoints and the test dataset its ``results.json`` names, with the
+evaluation's own builder (``tacpromp_app.evaluation.condition_job``: the same conditioning,
+executor options, seed, placement and start), executes it in a world built here and reports:
 
 * the failure and the final flange position error against the test demo, beside the figures
   ``results.json`` holds for that execution (they must be equal: the replay checks itself);
@@ -37,12 +37,12 @@ def replay(run_dir: str | Path, row: str, demo: int) -> dict:
     from omegaconf import OmegaConf
 
     from sim.kinematics import forward_kinematics
-    from sim.placement import demo_placement, placed_scene
+    from sim.placement import placed_scene
     from sim.scenes import World
     from sim.executor import execute
-    from tacpromp_app.config import executor_options, scene_config
+    from tacpromp_app.config import scene_config
     from tacpromp_app.datasets import read_demos
-    from tacpromp_app.evaluation import ROWS, condition_final, demo_context
+    from tacpromp_app.evaluation import ROWS, condition_job
     from tacpromp_torch.checkpoint import load_model
 
     run = Path(run_dir)
@@ -52,32 +52,21 @@ def replay(run_dir: str | Path, row: str, demo: int) -> dict:
         raise SystemExit(f"--row must be one of {sorted(ROWS)}, got {row!r}")
     if cfg.data.arm != "pose":
         raise SystemExit("only pose runs (data.arm=pose) are replayed")
-    model_name, use_start, use_context = ROWS[row]
     tac_model = load_model(run / "tacpromp.ckpt")
-    model = load_model(run / f"{model_name}.ckpt")
+    model = load_model(run / f"{ROWS[row][0]}.ckpt")
     test_ds, test_demos = read_demos(results["test_dataset"], tac_model.layout.sizes, cfg.data.arm)
     if not 0 <= demo < len(test_demos):
         raise SystemExit(f"--demo must be in 0 .. {len(test_demos) - 1}, got {demo}")
-    tac, hand, arm = (tac_model.layout.slices[g] for g in ("tactile", "hand", "arm"))
     truth = tac_model.preprocess(test_demos)[0]
     record = test_ds.demos[demo]
-    start = (truth[demo, 0, arm], truth[demo, 0, hand]) if use_start else None
-    context = demo_context(model, record) if use_context else None
-    post = condition_final(model, test_demos[demo][-1, tac].to(model.mean), start, context)
     scene = scene_config(cfg)
+    # the evaluation's own job; the world is built here (where the objects stood) to read it
+    _, post, job = condition_job(cfg, scene, row, model, test_demos[demo], record, truth[demo])
+    placement = job.pop("placement")
     label = int(record.label)
-    at_start = None
-    if (use_start or scene.moved) and "arm_joints" in record.arrays:
-        at_start = (record.arrays["arm_joints"][0], record.arrays["hand"][0])
-    placement = demo_placement(record.arrays, scene)
     world = World.build(placed_scene(scene, placement) if placement else scene)
     try:
-        res = execute(world.scene, post.mean[:, arm].detach().cpu().numpy(),
-                      post.mean[:, hand].detach().cpu().numpy(), arm_kind="pose",
-                      sensor_noise=cfg.data.sensor_noise, seed=int(record.seed),
-                      **executor_options(cfg), world=world, start=at_start,
-                      target=(scene.interactions[label].object
-                              if 0 <= label < len(scene.interactions) else None))
+        res = execute(world.scene, world=world, **job)
         names = {o.body: n for n, o in world.objects.items()}
         contacts: dict[str, float] = {}
         for c in world.p.getContactPoints(bodyA=world.robot.body):

@@ -147,6 +147,49 @@ ROWS = {"tacpromp": ("tacpromp", False, False), "promp": ("promp", False, False)
         "tacpromp_context_start": ("tacpromp_context", True, True)}
 
 
+def condition_job(cfg: DictConfig, scene, row: str, model: TacProMPMixture, demo: torch.Tensor,
+                  record, truth: torch.Tensor):
+    """What results row ``row`` does with one test demo: ``(s_star, post, job)``, its final
+    touch (the target), the posterior (conditioned as the row says, :data:`ROWS`) and the
+    keyword arguments of ``sim.executor.execute(scene, **job)`` that execute the posterior mean
+    there (None without a ``scene``: predictions scored, nothing executed).
+
+    ``demo`` is the test demo (T, D) as the model reads it, ``record`` its dataset entry (label,
+    seed, recorded arrays) and ``truth`` its resampled trajectory (T, D) in raw units, whose
+    step 0 is the start state a row with the start conditions on. The execution happens where
+    the test demo's objects stood (its recorded true placement); a row with the start, and every
+    row of a scene whose objects move, starts the robot at the test demo's start joints.
+    ``evaluate`` and ``scripts/replay_execution.py`` both build their executions here."""
+    _, use_start, use_context = ROWS[row]
+    layout = model.layout
+    tac, hand, arm = (layout.slices[g] for g in ("tactile", "hand", "arm"))
+    s_star = demo[-1, tac].to(model.mean)
+    start = (truth[0, arm], truth[0, hand]) if use_start else None
+    context = demo_context(model, record) if use_context else None
+    post = condition_final(model, s_star, start, context)
+    if scene is None:
+        return s_star, post, None
+    from sim.placement import demo_placement  # PyBullet: only when something is executed
+    label = int(record.label)
+    # the object the test demo grasped: holding another one is a failure
+    target = scene.interactions[label].object if 0 <= label < len(scene.interactions) else None
+    at_start = None
+    # where the robot stood in the test demo; a demo without recorded joints starts at the
+    # motion's own first state (as the paper's rows), its start being a pose
+    if (use_start or scene.moved) and "arm_joints" in record.arrays:
+        at_start = (record.arrays["arm_joints"][0], record.arrays["hand"][0])
+    job = dict(arm=post.mean[:, arm].detach().cpu().numpy(),
+               hand=post.mean[:, hand].detach().cpu().numpy(),
+               arm_kind=cfg.data.arm, sensor_noise=cfg.data.sensor_noise,
+               seed=int(record.seed), **executor_options(cfg),
+               target=target, placement=demo_placement(record.arrays, scene),
+               start=at_start,
+               # controller=touch: the final closure towards the anticipated touch
+               touch_target=(post.mean[-1, tac].detach().cpu().numpy()
+                             if cfg.eval.controller == "touch" else None))
+    return s_star, post, job
+
+
 def context_groups(model) -> dict[str, int]:
     """{group: size} of a model's context ({} for a model without)."""
     spec = getattr(model, "context_spec", None)
@@ -248,10 +291,7 @@ def evaluate(cfg: DictConfig, models: dict, train_demos, train_labels, test_ds, 
     conditioned on the start state, and every row of a scene whose objects move, starts the
     robot at the test demo's start state (``sim.executor.execute(start=...)``)."""
     layout = models["tacpromp"].layout
-    tac, hand, arm = (layout.slices[g] for g in ("tactile", "hand", "arm"))
     scene = scene_config(cfg) if cfg.eval.execute else None
-    if scene is not None:
-        from sim.placement import demo_placement  # PyBullet: only when something is executed
     rows_run = [r for r, (m, _, _) in ROWS.items() if m in models]
     if cfg.eval.get("rows"):                  # a subset, e.g. the context rows of a model option
         unknown = set(cfg.eval.rows) - set(rows_run)
@@ -274,15 +314,12 @@ def evaluate(cfg: DictConfig, models: dict, train_demos, train_labels, test_ds, 
     # at once (independent, seeded: ``eval.workers`` processes give the same numbers as one)
     per_row, jobs = {}, []
     for name in rows_run:
-        model_name, use_start, use_context = ROWS[name]
+        model_name = ROWS[name][0]
         model = models[model_name]
         per_row[name] = entries = []
         for i, demo in enumerate(test_demos):
-            s_star = demo[-1, tac].to(model.mean)
             record = test_ds.demos[i]
-            start = (truth[i, 0, arm], truth[i, 0, hand]) if use_start else None
-            context = demo_context(model, record) if use_context else None
-            post = condition_final(model, s_star, start, context)
+            s_star, post, job = condition_job(cfg, scene, name, model, demo, record, truth[i])
             label = int(record.label)
             interaction = (maps[model_name].get(int(post.component), -1)
                            if model_name != "promp" else None)
@@ -296,23 +333,7 @@ def evaluate(cfg: DictConfig, models: dict, train_demos, train_labels, test_ds, 
                                         post.mean.detach().double().cpu(), layout))
                 row["failure"] = None
                 continue
-            # the object the test demo grasped: holding another one is a failure
-            target = (scene.interactions[label].object
-                      if 0 <= label < len(scene.interactions) else None)
-            at_start = None
-            # where the robot stood in the test demo; a demo without recorded joints starts
-            # at the motion's own first state (as the paper's rows), its start being a pose
-            if (use_start or scene.moved) and "arm_joints" in record.arrays:
-                at_start = (record.arrays["arm_joints"][0], record.arrays["hand"][0])
-            jobs.append(dict(arm=post.mean[:, arm].detach().cpu().numpy(),
-                             hand=post.mean[:, hand].detach().cpu().numpy(),
-                             arm_kind=cfg.data.arm, sensor_noise=cfg.data.sensor_noise,
-                             seed=int(record.seed), **executor_options(cfg),
-                             target=target, placement=demo_placement(record.arrays, scene),
-                             start=at_start,
-                             # controller=touch: the final closure towards the anticipated touch
-                             touch_target=(post.mean[-1, tac].detach().cpu().numpy()
-                                           if cfg.eval.controller == "touch" else None)))
+            jobs.append(job)
     results = iter(execute_all(scene, jobs, workers=int(cfg.eval.get("workers") or 1),
                                threads=int(cfg.get("threads") or 1)) if scene else ())
     for name in rows_run:

@@ -51,10 +51,11 @@ class LOOCVConfig:
     max_components: int = 20
     tolerance: float = 0.02
     method: str = "exact"
+    n_init: int = 5                    # EM restarts per fold (at most model.n_init)
     workers: int = 2                   # LOOCV batches fitted at once (threads; same numbers)
-    score: str = "trajectory"          # what the auto rule compares: the paper's RMSE over the
-                                       # whole trajectory, or "grasp" (the robot at the step
-                                       # conditioned on)
+    score: str = "grasp"               # what the auto rule compares: "grasp" (the robot at the
+                                       # step conditioned on) or "trajectory" (the paper's RMSE
+                                       # over the whole trajectory)
 
 
 @dataclass
@@ -117,6 +118,7 @@ def validate(cfg: DictConfig, schema: type = TrainConfig) -> DictConfig:
     for key, value in (("threads", typed.threads), ("data.workers", typed.data.workers),
                        ("eval.workers", typed.eval.workers),
                        ("eval.loocv.workers", typed.eval.loocv.workers),
+                       ("eval.loocv.n_init", typed.eval.loocv.n_init),
                        ("data.batch_size", typed.data.batch_size),
                        ("data.demos_per_interaction", typed.data.demos_per_interaction)):
         if value < 1:

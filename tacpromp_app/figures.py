@@ -18,20 +18,35 @@ PHASE = "phase (0: start of the motion, 1: final grasp)"
 
 def loocv_curve(scores: Mapping[int, tuple[float, float]], chosen: int | None = None,
                 n_demos: int | None = None,
-                title: str = "Leave-one-out error against the number of components"):
+                title: str = "Leave-one-out error against the number of components",
+                grasp: Mapping[int, tuple[float, float]] | None = None,
+                chosen_by: str = "trajectory"):
     """Figs. 5 / 8: the LOOCV RMSE (mean and 1 s.d. over the held-out demos) per number of
     components, in the unit it is computed in: sqrt(mean_t ||q_pred - q_true||^2) over the hand
-    [rad] and arm [m, unit quaternion] channels, raw values in one norm."""
+    [rad] and arm [m, unit quaternion] channels, raw values in one norm. With ``grasp`` (the
+    same demos' error of the predicted robot state at the step conditioned on,
+    ``LOOCVResult.summary("grasp")``) that curve too, on its own axis; ``chosen_by`` names the
+    curve the chosen number came from (``"trajectory"`` or ``"grasp"``; ``"given"``: the number
+    was set, not chosen)."""
     ns = sorted(scores)
     mean = [scores[n][0] for n in ns]
     std = [scores[n][1] for n in ns]
-    fig = Figure(figsize=(6.4, 4.4), layout="constrained")
+    fig = Figure(figsize=(6.4, 4.8 if grasp else 4.4), layout="constrained")
     ax = fig.subplots()
     held = f"the {n_demos} held-out demos" if n_demos else "the held-out demos"
     ax.errorbar(ns, mean, yerr=std, marker="o", ms=4, capsize=3,
-                label=f"LOOCV RMSE: mean over {held}; error bars: +-1 s.d.")
+                label=f"LOOCV RMSE over every step: mean over {held}; error bars: +-1 s.d.")
+    if grasp:
+        gx = ax.twinx()
+        gn = sorted(grasp)
+        gx.plot(gn, [grasp[n][0] for n in gn], marker="s", ms=4, color="tab:green",
+                label="LOOCV grasp error (robot state at the conditioned step): mean, right axis")
+        gx.set_ylabel("grasp error of hand + arm, raw units", color="tab:green")
     if chosen is not None:
-        ax.axvline(chosen, color="tab:red", ls="--", label=f"chosen: {chosen} components")
+        label = (f"given: {chosen} components" if chosen_by == "given" else
+                 f"chosen: {chosen} components (by the "
+                 f"{'grasp error' if chosen_by == 'grasp' else 'RMSE'})")
+        ax.axvline(chosen, color="tab:red", ls="--", label=label)
     ax.xaxis.set_major_locator(MaxNLocator(integer=True))
     ax.set_xlabel("number of components")
     ax.set_ylabel("RMSE of hand + arm, raw units\n(rad; m and unit quaternion)")

@@ -257,23 +257,26 @@ def write_results(results: dict, run_dir: Path, writers) -> str:
 
 
 def make_figures(models: dict, demos, lo, n_components: int, run_dir: Path,
-                 writer) -> list[Path]:
+                 writer, chosen_by: str = "grasp") -> list[Path]:
     """run_dir/figures/*.png (and into TensorBoard ``writer``, if any): the LOOCV curve (Figs. 5,
     8) and predictions (Fig. 6) where ``lo`` (a LOOCVResult) is given, the conditioning (Fig. 4)
-    of the mixture on the final tactile state of the first training demo, and the EM curves.
+    of the mixture on the final tactile state of the first training demo, and the EM curves;
+    ``chosen_by`` says what chose ``n_components`` (the LOOCV score that did, or ``"given"``).
     Returns the files written."""
     fig_dir = run_dir / "figures"
     fig_dir.mkdir(exist_ok=True)
     figs = {}
     if lo is not None:
         scores = lo.summary()
-        figs["loocv_rmse"] = figures.loocv_curve(scores, n_components, len(lo.ground_truth))
+        grasp = lo.summary("grasp") if lo.robot is not None else None
+        figs["loocv_rmse"] = figures.loocv_curve(scores, n_components, len(lo.ground_truth),
+                                                 grasp=grasp, chosen_by=chosen_by)
         if writer is not None:
             for n, (m, s) in scores.items():
                 writer.add_scalar("loocv/rmse_mean", m, n)
                 writer.add_scalar("loocv/rmse_std", s, n)
-            if lo.robot is not None:
-                for n, (m, _) in lo.summary("grasp").items():
+            if grasp is not None:
+                for n, (m, _) in grasp.items():
                     writer.add_scalar("loocv/grasp_mean", m, n)
         arm0 = models["tacpromp"].layout.slices["arm"].start
         if 1 in lo.predictions and n_components in lo.predictions:

@@ -159,9 +159,12 @@ def select_components(cfg: DictConfig, demos):
     n_cfg, lo = cfg.model.n_components, None
     if cfg.eval.loocv.enabled or n_cfg == "auto":
         top = min(cfg.eval.loocv.max_components, len(demos) - 1)
+        kw = model_kwargs(cfg)
+        # the folds are N fits per candidate: fewer EM restarts than the final fit's
+        kw["n_init"] = min(kw["n_init"], int(cfg.eval.loocv.get("n_init") or kw["n_init"]))
         lo = loocv(demos, range(1, top + 1), progress=cfg.progress_bar,
                    method=cfg.eval.loocv.method, workers=int(cfg.eval.loocv.get("workers") or 1),
-                   **model_kwargs(cfg))
+                   **kw)
     if n_cfg == "auto":
         score = cfg.eval.loocv.score
         n = choose_components(lo.summary(score), cfg.eval.loocv.tolerance)
@@ -301,7 +304,9 @@ def experiment(cfg: DictConfig, run_dir: Path, con: Console) -> dict:
         t0 = time.perf_counter()
         with con.stage("figures") as say:
             written = make_figures(models, demos, lo, n_components, run_dir,
-                                   writers.get("tacpromp"))
+                                   writers.get("tacpromp"),
+                                   chosen_by=(cfg.eval.loocv.score
+                                              if cfg.model.n_components == "auto" else "given"))
             say.append(f"{len(written)} in {run_dir / 'figures'}")
         timings["figures_s"] = time.perf_counter() - t0
     for name, lg in loggers.items():

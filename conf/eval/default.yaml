@@ -1,12 +1,14 @@
 loocv:
   enabled: true
   max_components: 20        # candidates 1..max_components
-  tolerance: 0.02           # auto rule: the smallest n within 2% of the best LOOCV RMSE
+  tolerance: 0.02           # auto rule: the smallest n within 2% of the best LOOCV score
   method: exact             # exact: true leave-one-out (each fold fit on its N-1 demos only);
                             # warm | update: faster approximations that reuse the full-data fit
+  n_init: 5                 # EM restarts per fold (at most model.n_init): the folds are N fits per candidate
   workers: ${data.workers}  # LOOCV batches fitted at once, in threads (the same numbers whatever the count)
-  score: trajectory         # what the auto rule compares: trajectory (the paper's RMSE over every step) |
-                            # grasp (the error of the robot state at the step conditioned on)
+  score: grasp              # what the auto rule compares: grasp (the error of the predicted robot state at
+                            # the step conditioned on: where the touch is) | trajectory (the paper's RMSE
+                            # over every step, the default until 2026-12-17; README, "The number of components")
 workers: ${data.workers}    # execution processes (every execution is seeded: the same numbers whatever the count)
 transit_guard: false        # check the executed transit against the objects before the rollout and lift
                             # it clear where it hits one (sim.executor.execute(guard=...)); every row alike

@@ -13,7 +13,8 @@ covariance: shrunk          # shrunk | full | tied (tacpromp_torch/em.py)
 shrinkage: 4.0
 scale_range: [0.0, 1.0]      # eq. (13) maps the tactile channels to this range (paper text: [-1, 1])
 orientation: auto           # the arm group's last 4 channels are a wxyz quaternion (pose data)
-n_init: 5
+n_init: 20                  # EM restarts of the fitted models: n_init k-means++ starts on the weights and
+                            # n_init on the final states, the most likely kept (the LOOCV's folds: eval.loocv.n_init)
 max_iter: 200
 tol: 1.0e-7
 seed: ${seed}

@@ -29,6 +29,7 @@ def test_bad_configs_and_files_give_clear_errors(tmp_path, make_cfg):
     ("eval.execute=maybe", "^eval.execute: "), ("eval.loocv.tolerance=2", "^eval.loocv.tolerance"),
     ("eval.loocv.score=final", "^eval.loocv.score must be one of trajectory, grasp"),
     ("eval.loocv.max_components=0", "^eval.loocv.max_components"),
+    ("eval.loocv.n_init=0", "^eval.loocv.n_init must be an int >= 1"),
     ("scene.hand.max_torque=abc", "^scene.hand.max_torque: "),
     ("model.num_basis=0", "^model.num_basis "), ("model.covariance=diag", "^model.covariance "),
     ("model.noise.hand=-1", "^model.noise "), ("model.scale_range=[1,0]", "^model.scale_range "),

@@ -22,6 +22,18 @@ def test_loocv_curve_has_integer_ticks_its_unit_and_explains_the_error_bars():
     assert "chosen: 3" in texts
 
 
+def test_loocv_curve_shows_the_grasp_curve_and_which_curve_chose():
+    scores = {n: (1.0 / n, 0.1) for n in range(1, 6)}
+    grasp = {n: (0.5 / n, 0.05) for n in range(1, 6)}
+    fig = figures.loocv_curve(scores, chosen=4, n_demos=60, grasp=grasp, chosen_by="grasp")
+    fig.canvas.draw()
+    texts = " ".join(_legend_texts(fig))
+    assert "grasp error" in texts and "chosen: 4 components (by the grasp error)" in texts
+    assert len(fig.axes) == 2 and "grasp error" in fig.axes[1].get_ylabel()
+    given = figures.loocv_curve(scores, chosen=2, grasp=grasp, chosen_by="given")
+    assert "given: 2 components" in " ".join(_legend_texts(given))
+
+
 def test_conditioning_names_demos_prior_posterior_and_observed_points():
     T, D = 20, 4
     demos = torch.randn(5, T, D)

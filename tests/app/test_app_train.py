@@ -25,8 +25,12 @@ def test_train_writes_results_checkpoints_and_tensorboard(trained):
     assert saved["experiment"] == "hardness"
     assert saved["loocv"]["n_components"] == [1, 2]
     assert len(saved["loocv"]["rmse_mean"]) == 2 == len(saved["loocv"]["rmse_std"])
-    assert len(saved["loocv"]["grasp_mean"]) == 2 and saved["loocv"]["score"] == "trajectory"
+    assert len(saved["loocv"]["grasp_mean"]) == 2 and saved["loocv"]["score"] == "grasp"
     assert all(g > 0 for g in saved["loocv"]["grasp_mean"])
+    # the default rule: the smallest n whose grasp error is within 2 % of the best
+    grasp = saved["loocv"]["grasp_mean"]
+    assert saved["n_components"] == min(n for n, g in zip(saved["loocv"]["n_components"], grasp)
+                                        if g <= 1.02 * min(grasp))
     for name in ("promp", "tacpromp"):
         entry = saved["table"][name]
         assert entry["n_test"] == 2
@@ -163,3 +167,31 @@ def test_verbose_brings_the_detail_back(tmp_path):
     assert "test demo 0" not in quiet.stdout and "_target_" not in quiet.stdout
     assert "test demo 0" in loud.stdout and "_target_" in loud.stdout
     assert "GPU available" in loud.stdout + loud.stderr
+
+
+@pytest.mark.parametrize("folds, expected", [(5, 5), (50, 20)])
+def test_the_loocv_folds_take_at_most_the_final_fits_restarts(compose_cfg, monkeypatch, folds,
+                                                              expected):
+    """The folds are fit with eval.loocv.n_init restarts (never more than model.n_init, the
+    final fit's), and the grasp rule picks the smallest n within 2 % of the best."""
+    import tacpromp_app.train as train_module
+    from tacpromp_app.config import model_kwargs, validate
+
+    cfg = validate(compose_cfg("+exp=hardness", "model.n_init=20", f"eval.loocv.n_init={folds}",
+                               "eval.loocv.max_components=3"))
+    seen = {}
+
+    class Curve:
+        def summary(self, score):
+            assert score == "grasp"
+            return {1: (1.0, 0.0), 2: (0.505, 0.0), 3: (0.5, 0.0)}
+
+    def fake_loocv(demos, candidates, **kw):
+        seen.update(kw, candidates=list(candidates))
+        return Curve()
+
+    monkeypatch.setattr(train_module, "loocv", fake_loocv)
+    n, rule, _ = train_module.select_components(cfg, [None] * 10)
+    assert seen["n_init"] == expected and seen["candidates"] == [1, 2, 3]
+    assert n == 2 and "grasp error" in rule
+    assert model_kwargs(cfg)["n_init"] == 20

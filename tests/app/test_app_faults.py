@@ -124,9 +124,10 @@ def earlier(done, tmp_path):
 @pytest.mark.parametrize("override, words", [
     ("model.num_basis=9", ["model.num_basis (8 -> 9)"]),
     ("seed=1", ["seed (0 -> 1)", "model.seed (0 -> 1)"]),
-    ("model.covariance=full", ["model.covariance"]),
-    ("data.arm=joints", ["data.arm"]),
-    ("data.batch_size=4", ["data.batch_size"]),
+    # the default run keeps two (each is a train.py process); the rest run with -m slow
+    pytest.param("model.covariance=full", ["model.covariance"], marks=pytest.mark.slow),
+    pytest.param("data.arm=joints", ["data.arm"], marks=pytest.mark.slow),
+    pytest.param("data.batch_size=4", ["data.batch_size"], marks=pytest.mark.slow),
 ])
 def test_resume_with_another_config_is_refused_naming_the_keys(data, earlier, override, words):
     run_dir, before = earlier
@@ -182,8 +183,9 @@ def bad_dataset(tmp: Path, kind: str) -> Path:
     return path
 
 
-@pytest.mark.parametrize("kind", ["meta_list", "meta_count", "string_array", "wrong_width",
-                                  "not_a_zip"])
+@pytest.mark.parametrize("kind", ["meta_list", "not_a_zip",   # the default run keeps two
+                                  *(pytest.param(k, marks=pytest.mark.slow)
+                                    for k in ("meta_count", "string_array", "wrong_width"))])
 def test_a_malformed_dataset_is_one_line(data, earlier, tmp_path, kind):
     run_dir, before = earlier
     bad = bad_dataset(tmp_path, kind)
@@ -194,13 +196,14 @@ def test_a_malformed_dataset_is_one_line(data, earlier, tmp_path, kind):
 
 @pytest.mark.parametrize("override, words", [
     ("+model.foo=1", ["model.foo", "not a key"]),
-    ("threads=0", ["threads"]),
-    ("seed=abc", ["seed"]),
-    ("data.batch_size=0", ["data.batch_size"]),
-    ("model.noise.tactile=inf", ["noise"]),
-    ("model.num_basis=0", ["model.num_basis"]),
     ("callbacks.model_checkpoint.every_n_epochs=0", ["callbacks.model_checkpoint",
                                                      "every_n_epochs"]),
+    # the same checks in-process, every value: tests/app/test_app_config.py; as a command, -m slow
+    pytest.param("threads=0", ["threads"], marks=pytest.mark.slow),
+    pytest.param("seed=abc", ["seed"], marks=pytest.mark.slow),
+    pytest.param("data.batch_size=0", ["data.batch_size"], marks=pytest.mark.slow),
+    pytest.param("model.noise.tactile=inf", ["noise"], marks=pytest.mark.slow),
+    pytest.param("model.num_basis=0", ["model.num_basis"], marks=pytest.mark.slow),
 ])
 def test_a_bad_value_is_one_line_naming_its_key(data, earlier, override, words):
     run_dir, before = earlier
@@ -258,9 +261,10 @@ def kill_run(data, run_dir: Path, tmp: Path, **kill) -> None:
 
 @pytest.mark.parametrize("fit, epoch", [
     ("tacpromp", 2),        # during the mixture's EM: last.ckpt of iteration 2
-    ("tacpromp", None),     # after the mixture's last.ckpt, before tacpromp.ckpt
     ("promp", 0),           # tacpromp.ckpt written, the single primitive's EM begun
-    ("promp", None),        # after promp's last.ckpt, before promp.ckpt
+    # after the mixture's last.ckpt, before tacpromp.ckpt; after promp's, before promp.ckpt
+    pytest.param("tacpromp", None, marks=pytest.mark.slow),
+    pytest.param("promp", None, marks=pytest.mark.slow),
 ])
 def test_a_run_killed_during_a_fit_resumes_to_the_uninterrupted_result(data, done, tmp_path,
                                                                        fit, epoch):
@@ -279,7 +283,9 @@ def test_a_run_killed_during_a_fit_resumes_to_the_uninterrupted_result(data, don
     assert_same_outcome(done, run_dir)
 
 
-@pytest.mark.parametrize("stage", ["before_fits", "torn_last_ckpt", "before_results"])
+@pytest.mark.parametrize("stage", ["torn_last_ckpt",
+                                   pytest.param("before_fits", marks=pytest.mark.slow),
+                                   pytest.param("before_results", marks=pytest.mark.slow)])
 def test_a_run_killed_outside_the_fits_resumes_to_the_uninterrupted_result(data, done, tmp_path,
                                                                            stage):
     """The files as a kill would leave them: after the data stage (config.yaml and the log), a
@@ -346,8 +352,10 @@ def broken_checkpoint(src: Path, dst: Path, kind: str) -> Path:
 
 
 @pytest.mark.parametrize("kind, words", [
-    ("missing", ["core"]), ("extra", ["bogus"]), ("shape", ["mean", "shape"]),
-    ("truncated", ["corrupt"]),
+    ("missing", ["core"]), ("truncated", ["corrupt"]),
+    # in-process, these and more: tests/model/test_model_faults.py; as a command, -m slow
+    pytest.param("extra", ["bogus"], marks=pytest.mark.slow),
+    pytest.param("shape", ["mean", "shape"], marks=pytest.mark.slow),
 ])
 def test_infer_with_a_broken_checkpoint_is_one_line(data, earlier, tmp_path, kind, words):
     run_dir, before = earlier

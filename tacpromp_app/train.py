@@ -161,7 +161,7 @@ def select_components(cfg: DictConfig, demos):
         top = min(cfg.eval.loocv.max_components, len(demos) - 1)
         kw = model_kwargs(cfg)
         # the folds are N fits per candidate: fewer EM restarts than the final fit's
-        kw["n_init"] = min(kw["n_init"], int(cfg.eval.loocv.get("n_init") or kw["n_init"]))
+        kw["n_init"] = min(kw["n_init"], cfg.eval.loocv.n_init)
         lo = loocv(demos, range(1, top + 1), progress=cfg.progress_bar,
                    method=cfg.eval.loocv.method, workers=int(cfg.eval.loocv.get("workers") or 1),
                    **kw)

@@ -20,14 +20,20 @@ def test_train_and_test_seeds_never_meet(scene_config):
         jobs(scene, "val", **kw)
 
 
-def test_datasets_do_not_depend_on_the_number_of_workers(scene_dict):
+@pytest.mark.parametrize("name, n_demos", [
+    ("hardness", 6),
+    # multi_object's attempts fail more often (planning, knock-overs): the failures counted
+    # are compared too; about a minute more, so in the slow run
+    pytest.param("multi_object", 16, marks=pytest.mark.slow),
+])
+def test_datasets_do_not_depend_on_the_number_of_workers(scene_dict, name, n_demos):
     """Each attempt runs in a fresh world and the IK warm starts are computed once, before the
     demos: which worker ran what before cannot change a demo, nor the failures counted."""
-    scene = scene_dict("multi_object")
+    scene = scene_dict(name)
     runs = [generate(scene, "train", seed=0, demos_per_interaction=2, workers=workers,
                      progress=False) for workers in (2, 1)]
     (a, info_a), (b, info_b) = runs
-    assert len(a) == len(b) == 16 and info_a["workers"] == 2 and info_b["workers"] == 1
+    assert len(a) == len(b) == n_demos and info_a["workers"] == 2 and info_b["workers"] == 1
     for x, y in zip(a, b):
         assert x.seed == y.seed and x.label == y.label and sorted(x.arrays) == sorted(y.arrays)
         for key in x.arrays:

@@ -65,6 +65,7 @@ class EvalConfig:
     transit_guard: bool = False        # lift an executed transit clear of the objects (every row)
     max_joint_speed: Optional[float] = 6.0    # rad/s: the arm never commanded faster (every row)
     start_connect: str = "fade"          # from the robot's start into the motion: fade | nullspace
+    start_chooses: bool = False          # the start state in eq. (10) (rows with the start)
     execute: Optional[bool] = None     # None: execute when the test demos are the scene's own
     figures: bool = True
     rows: Optional[list] = None        # rows of the results table to run (None: every one)

@@ -121,21 +121,33 @@ def score_execution(arm_kind: str, want: torch.Tensor, s_star: torch.Tensor, res
     return out
 
 
-def condition_final(model: TacProMPMixture, s_star: torch.Tensor, start=None, context=None):
+def condition_final(model: TacProMPMixture, s_star: torch.Tensor, start=None, context=None,
+                    start_chooses: bool = False):
     """The posterior given the final tactile state ``s_star`` (eq. 10 picks the component),
     and, where given, the robot's start state ``start`` = (arm (7,), hand (5,)) at step 0 and the
     measured ``context`` ({group: (size,)}). A target far outside the training data is flagged
     on the posterior (``extrapolating``, ``mahalanobis``) and reported by the caller, not as a
-    Python warning."""
+    Python warning.
+
+    ``start_chooses`` (``eval.start_chooses``): False (default): the start state conditions the
+    motion but takes no part in choosing the component: eq. (10) on the rest of what is
+    observed (the touch, and the context groups the model's ``independent`` keeps in), as the
+    scripted demonstrator draws the start without regard to the interaction; True: eq. (10) on
+    everything observed, start included (the ``tacpromp_start`` row before 2026-12-22). Without
+    a start state it changes nothing."""
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", ExtrapolationWarning)
         if start is None and context is None:
             return model.condition({"tactile": s_star}, at=-1)
         obs, at = {"tactile": s_star}, {"tactile": -1}
+        kw = {"context": context} if context is not None else {}
         if start is not None:
             obs.update(arm=start[0].to(s_star), hand=start[1].to(s_star))
             at.update(arm=0, hand=0)
-        kw = {"context": context} if context is not None else {}
+            left_out = set(model.independent or ())
+            if not start_chooses and not {"arm", "hand"} <= left_out:
+                kept = [] if context is None else [g for g in context if g not in left_out]
+                kw["select"] = ["tactile", *kept]
         return model.condition(obs, at=at, **kw)
 
 
@@ -166,7 +178,8 @@ def condition_job(cfg: DictConfig, scene, row: str, model: TacProMPMixture, demo
     s_star = demo[-1, tac].to(model.mean)
     start = (truth[0, arm], truth[0, hand]) if use_start else None
     context = demo_context(model, record) if use_context else None
-    post = condition_final(model, s_star, start, context)
+    post = condition_final(model, s_star, start, context,
+                           bool(cfg.eval.get("start_chooses", False)))
     if scene is None:
         return s_star, post, None
     from sim.placement import demo_placement  # PyBullet: only when something is executed

@@ -45,6 +45,9 @@ def test_train_writes_results_checkpoints_and_tensorboard(trained):
     # the paper's two rows and tacpromp_start (touch + start state), each over the 2 test demos
     assert list(saved["table"]) == ["tacpromp", "promp", "tacpromp_start"]
     assert len(saved["per_demo"]) == 6
+    # eval.start_chooses=false: the touch alone chooses the component of tacpromp_start too
+    chosen = {(r["model"], r["demo"]): r["component"] for r in saved["per_demo"]}
+    assert all(chosen["tacpromp_start", d] == chosen["tacpromp", d] for d in range(2))
     for r in saved["per_demo"]:               # where a failure began, for every execution
         assert isinstance(r["object_moved"], dict) and isinstance(r["bridged"], list)
         assert len(r["ik_miss_max"]) == 2

@@ -1,0 +1,72 @@
+"""eval.start_chooses: whether the robot's start state takes part in choosing the component
+(eq. 10) in the rows that observe it (tacpromp_app.evaluation.condition_final)."""
+import torch
+
+from tacpromp_app.evaluation import condition_final
+from tacpromp_torch import TacProMPMixture
+from tacpromp_torch.synthetic import multimodal_demos
+
+LAYOUT = {"tactile": 15, "hand": 5, "arm": 7}
+ARM, HAND, TAC = slice(20, 27), slice(15, 20), slice(0, 15)
+
+
+def _model_and_demos(**kw):
+    demos, labels, _ = multimodal_demos(8, 3, seed=0)
+    model = TacProMPMixture(3, layout=LAYOUT, num_basis=8, num_steps=30, n_init=2, **kw)
+    return model, demos, labels
+
+
+def _resampled(model, demos):
+    return model.preprocess(demos)[0]            # (N, T, D) raw units, the model's steps
+
+
+def test_without_start_chooses_the_touch_alone_picks_the_component():
+    """start_chooses=False: the component is the touch-only row's for every pairing of a touch
+    with a start (also one drawn from another interaction's demo); the motion is still
+    conditioned on the start. start_chooses=True: eq. (10) on touch and start together, which
+    for some pairings picks another component (so the two settings are not the same rule)."""
+    model, demos, labels = _model_and_demos()
+    model.fit(demos)
+    traj = _resampled(model, demos)
+    differ = 0
+    # touches of single demos, and blends between two interactions' touches (where the touch
+    # alone is ambiguous and a start may tip the choice)
+    touches = [traj[i, -1, TAC] for i in range(0, len(demos), 3)] + \
+        [a * traj[1, -1, TAC] + (1 - a) * traj[9, -1, TAC] for a in (0.3, 0.4, 0.5, 0.6, 0.7)] + \
+        [a * traj[9, -1, TAC] + (1 - a) * traj[17, -1, TAC] for a in (0.3, 0.4, 0.5, 0.6, 0.7)]
+    for s_star in touches:
+        touch_only = condition_final(model, s_star)
+        for j in range(0, len(demos), 5):
+            start = (traj[j, 0, ARM], traj[j, 0, HAND])
+            post = condition_final(model, s_star, start)
+            assert int(post.component) == int(touch_only.component)
+            torch.testing.assert_close(post.component_probs, touch_only.component_probs)
+            # conditioned on the start: step 0 moves towards it (by at least half the way)
+            before = float((touch_only.mean[0, ARM] - start[0]).norm())
+            assert float((post.mean[0, ARM] - start[0]).norm()) <= 0.5 * before + 1e-3
+            both = condition_final(model, s_star, start, start_chooses=True)
+            full = model.condition({"tactile": s_star, "arm": start[0], "hand": start[1]},
+                                   at={"tactile": -1, "arm": 0, "hand": 0})
+            assert int(both.component) == int(full.component)
+            torch.testing.assert_close(both.mean, full.mean)
+            differ += int(both.component) != int(post.component)
+    assert differ > 0, "no pairing where the start changes the choice: the test shows nothing"
+
+
+def test_a_model_whose_independent_leaves_the_start_out_is_conditioned_as_it_says():
+    """A context model with independent=[object, arm, hand] (the moved experiments') already
+    leaves the start out of eq. (10): condition_final passes nothing more (the same posterior
+    as the model's own call), with either setting."""
+    model, demos, labels = _model_and_demos(context={"object": 3},
+                                            independent=["object", "arm", "hand"])
+    g = torch.Generator().manual_seed(3)
+    ctx = torch.rand(len(demos), 3, generator=g, dtype=torch.float64)
+    model.fit(demos, context={"object": ctx})
+    traj = _resampled(model, demos)
+    s_star, start = traj[2, -1, TAC], (traj[20, 0, ARM], traj[20, 0, HAND])
+    own = model.condition({"tactile": s_star, "arm": start[0], "hand": start[1]},
+                          at={"tactile": -1, "arm": 0, "hand": 0}, context={"object": ctx[5]})
+    for chooses in (False, True):
+        post = condition_final(model, s_star, start, {"object": ctx[5]}, start_chooses=chooses)
+        assert int(post.component) == int(own.component)
+        assert torch.equal(post.mean, own.mean)

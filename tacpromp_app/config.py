@@ -50,6 +50,7 @@ class LOOCVConfig:
     enabled: bool = True
     max_components: int = 20
     tolerance: float = 0.02
+    rule: str = "relative"             # relative (within tolerance of the best) | one_se
     method: str = "exact"
     n_init: int = 5                    # EM restarts per fold (at most model.n_init)
     workers: int = 2                   # LOOCV batches fitted at once (threads; same numbers)
@@ -131,6 +132,9 @@ def validate(cfg: DictConfig, schema: type = TrainConfig) -> DictConfig:
                           f"{typed.eval.loocv.max_components}")
     if not 0 <= typed.eval.loocv.tolerance < 1:
         raise ConfigError(f"eval.loocv.tolerance must be in [0, 1), got {typed.eval.loocv.tolerance}")
+    if typed.eval.loocv.rule not in ("relative", "one_se"):
+        raise ConfigError(f"eval.loocv.rule must be relative or one_se, got "
+                          f"{typed.eval.loocv.rule!r}")
     from tacpromp_torch.selection import SCORES
     if typed.eval.loocv.score not in SCORES:
         raise ConfigError(f"eval.loocv.score must be one of {', '.join(SCORES)}, got "

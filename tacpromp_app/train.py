@@ -6,6 +6,8 @@ simulation or scored as predicted (a user's data without test demos: the LOOCV i
 """
 from __future__ import annotations
 
+import math
+
 import time
 import zipfile
 from pathlib import Path
@@ -32,10 +34,37 @@ from .report import console_table, log_em_curve, log_hparams, make_figures, writ
 MODELS = {"tacpromp": "TacProMPs", "promp": "ProMPs", "tacpromp_context": "TacProMPs + context"}
 
 
-def choose_components(scores: dict[int, tuple[float, float]], tolerance: float) -> int:
-    """The smallest n whose LOOCV RMSE is within ``tolerance`` of the best over the candidates."""
-    best = min(m for m, _ in scores.values())
-    return min(n for n, (m, _) in scores.items() if m <= best * (1 + tolerance))
+RULES = ("relative", "one_se")
+
+
+def choose_components(scores: dict[int, tuple[float, float]], tolerance: float,
+                      rule: str = "relative", n_held_out: int | None = None) -> int:
+    """The smallest n whose LOOCV score (mean over the held-out demos) is close enough to the
+    best over the candidates: ``rule="relative"``, within ``tolerance`` of it (best * (1 +
+    tolerance)); ``"one_se"``, within one standard error of it (the one-standard-error rule,
+    Hastie, Tibshirani and Friedman, *The Elements of Statistical Learning*, 2nd ed., 7.10:
+    the best candidate's standard deviation over its ``n_held_out`` held-out demos / sqrt of
+    their number)."""
+    best_n = min(scores, key=lambda n: (scores[n][0], n))
+    best, std = scores[best_n]
+    if rule == "relative":
+        limit = best * (1 + tolerance)
+    elif rule == "one_se":
+        if not n_held_out or n_held_out < 2:
+            raise ValueError("the one-standard-error rule needs the number of held-out demos "
+                             "(>= 2)")
+        limit = best + std / math.sqrt(n_held_out)
+    else:
+        raise ValueError(f"rule must be one of {RULES}, got {rule!r}")
+    return min(n for n, (m, _) in scores.items() if m <= limit)
+
+
+def rule_words(cfg: DictConfig) -> str:
+    """How ``eval.loocv`` chose, in words (results.json's ``n_components_rule``)."""
+    what = "RMSE" if cfg.eval.loocv.score == "trajectory" else "grasp error"
+    if cfg.eval.loocv.get("rule", "relative") == "one_se":
+        return f"LOOCV, smallest n within one standard error of the best {what}"
+    return f"LOOCV, smallest n within {100 * cfg.eval.loocv.tolerance:g}% of the best {what}"
 
 
 class AtomicCheckpointIO(TorchCheckpointIO):
@@ -167,9 +196,9 @@ def select_components(cfg: DictConfig, demos):
                    **kw)
     if n_cfg == "auto":
         score = cfg.eval.loocv.score
-        n = choose_components(lo.summary(score), cfg.eval.loocv.tolerance)
-        what = "RMSE" if score == "trajectory" else "grasp error"
-        rule = f"LOOCV, smallest n within {100 * cfg.eval.loocv.tolerance:g}% of the best {what}"
+        n = choose_components(lo.summary(score), cfg.eval.loocv.tolerance,
+                              cfg.eval.loocv.get("rule", "relative"), len(demos))
+        rule = rule_words(cfg)
     else:
         n, rule = int(n_cfg), "given"
     if n > len(demos):

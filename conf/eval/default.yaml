@@ -2,6 +2,7 @@ loocv:
   enabled: true
   max_components: 20        # candidates 1..max_components
   tolerance: 0.02           # auto rule: the smallest n within 2% of the best LOOCV score
+  rule: relative            # relative: within tolerance of the best; one_se: within one standard error of it
   method: exact             # exact: true leave-one-out (each fold fit on its N-1 demos only);
                             # warm | update: faster approximations that reuse the full-data fit
   n_init: 5                 # EM restarts per fold (at most model.n_init): the folds are N fits per candidate

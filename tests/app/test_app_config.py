@@ -28,6 +28,7 @@ def test_bad_configs_and_files_give_clear_errors(tmp_path, make_cfg):
     ("seed=abc", "^seed: "), ("+sede=1", "^sede: "), ("data.batch_size=x", "^data.batch_size: "),
     ("eval.execute=maybe", "^eval.execute: "), ("eval.loocv.tolerance=2", "^eval.loocv.tolerance"),
     ("eval.loocv.score=final", "^eval.loocv.score must be one of trajectory, grasp"),
+    ("eval.loocv.rule=lowest", "^eval.loocv.rule must be relative or one_se"),
     ("eval.loocv.max_components=0", "^eval.loocv.max_components"),
     ("eval.loocv.n_init=0", "^eval.loocv.n_init must be an int >= 1"),
     ("scene.hand.max_torque=abc", "^scene.hand.max_torque: "),

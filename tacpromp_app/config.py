@@ -45,6 +45,11 @@ class DataConfig:
     batch_size: int = 64
 
 
+# eval.loocv.rule: relative (within eval.loocv.tolerance of the best score) | one_se (within one
+# standard error of it); tacpromp_app.train.choose_components
+LOOCV_RULES = ("relative", "one_se")
+
+
 @dataclass
 class LOOCVConfig:
     enabled: bool = True
@@ -132,8 +137,8 @@ def validate(cfg: DictConfig, schema: type = TrainConfig) -> DictConfig:
                           f"{typed.eval.loocv.max_components}")
     if not 0 <= typed.eval.loocv.tolerance < 1:
         raise ConfigError(f"eval.loocv.tolerance must be in [0, 1), got {typed.eval.loocv.tolerance}")
-    if typed.eval.loocv.rule not in ("relative", "one_se"):
-        raise ConfigError(f"eval.loocv.rule must be relative or one_se, got "
+    if typed.eval.loocv.rule not in LOOCV_RULES:
+        raise ConfigError(f"eval.loocv.rule must be {' or '.join(LOOCV_RULES)}, got "
                           f"{typed.eval.loocv.rule!r}")
     from tacpromp_torch.selection import SCORES
     if typed.eval.loocv.score not in SCORES:

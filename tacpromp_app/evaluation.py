@@ -178,8 +178,9 @@ def condition_job(cfg: DictConfig, scene, row: str, model: TacProMPMixture, demo
     s_star = demo[-1, tac].to(model.mean)
     start = (truth[0, arm], truth[0, hand]) if use_start else None
     context = demo_context(model, record) if use_context else None
+    # a run's config.yaml from before the key existed (a replay) had the start choosing
     post = condition_final(model, s_star, start, context,
-                           bool(cfg.eval.get("start_chooses", False)))
+                           bool(cfg.eval.get("start_chooses", True)))
     if scene is None:
         return s_star, post, None
     from sim.placement import demo_placement  # PyBullet: only when something is executed

@@ -7,7 +7,6 @@ simulation or scored as predicted (a user's data without test demos: the LOOCV i
 from __future__ import annotations
 
 import math
-
 import time
 import zipfile
 from pathlib import Path
@@ -23,8 +22,8 @@ from tacpromp_torch.checkpoint import atomic_write, load_checkpoint, save_model
 from tacpromp_torch.lightning import DemoDataModule, EMModule
 from tacpromp_torch.selection import loocv
 
-from .config import (ConfigError, build_model, checkpoint_config, config_differences,
-                     model_kwargs, run_directory, validate)
+from .config import (LOOCV_RULES, ConfigError, build_model, checkpoint_config,
+                     config_differences, model_kwargs, run_directory, validate)
 from .console import Console
 from .datasets import check_user_datasets, load_demos
 from .evaluation import evaluate
@@ -32,9 +31,6 @@ from .report import console_table, log_em_curve, log_hparams, make_figures, writ
 
 
 MODELS = {"tacpromp": "TacProMPs", "promp": "ProMPs", "tacpromp_context": "TacProMPs + context"}
-
-
-RULES = ("relative", "one_se")
 
 
 def choose_components(scores: dict[int, tuple[float, float]], tolerance: float,
@@ -55,14 +51,14 @@ def choose_components(scores: dict[int, tuple[float, float]], tolerance: float,
                              "(>= 2)")
         limit = best + std / math.sqrt(n_held_out)
     else:
-        raise ValueError(f"rule must be one of {RULES}, got {rule!r}")
+        raise ValueError(f"rule must be one of {LOOCV_RULES}, got {rule!r}")
     return min(n for n, (m, _) in scores.items() if m <= limit)
 
 
 def rule_words(cfg: DictConfig) -> str:
     """How ``eval.loocv`` chose, in words (results.json's ``n_components_rule``)."""
     what = "RMSE" if cfg.eval.loocv.score == "trajectory" else "grasp error"
-    if cfg.eval.loocv.get("rule", "relative") == "one_se":
+    if cfg.eval.loocv.rule == "one_se":
         return f"LOOCV, smallest n within one standard error of the best {what}"
     return f"LOOCV, smallest n within {100 * cfg.eval.loocv.tolerance:g}% of the best {what}"
 
@@ -196,8 +192,8 @@ def select_components(cfg: DictConfig, demos):
                    **kw)
     if n_cfg == "auto":
         score = cfg.eval.loocv.score
-        n = choose_components(lo.summary(score), cfg.eval.loocv.tolerance,
-                              cfg.eval.loocv.get("rule", "relative"), len(demos))
+        n = choose_components(lo.summary(score), cfg.eval.loocv.tolerance, cfg.eval.loocv.rule,
+                              len(demos))
         rule = rule_words(cfg)
     else:
         n, rule = int(n_cfg), "given"

@@ -23,7 +23,7 @@ start_connect: fade         # from the robot's start state into the motion (rows
 start_chooses: false        # rows with the start state: does it take part in choosing the component (eq. 10)?
                             # false: no, the touch chooses (the start is drawn regardless of the interaction)
                             # and the start only conditions the motion; true: everything observed chooses
-                            # (the tacpromp_start row before 2026-12-22; README, "The start state chooses")
+                            # (the tacpromp_start row before 2026-12-22; README, "The touch chooses")
 controller: position        # position | inverse_dynamics (sim/executor.py) | touch (beyond the paper:
                             # the final closure driven by the anticipated touch)
 execute: null               # run the inferred motions in simulation (else score the predictions);

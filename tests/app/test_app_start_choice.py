@@ -1,5 +1,6 @@
 """eval.start_chooses: whether the robot's start state takes part in choosing the component
 (eq. 10) in the rows that observe it (tacpromp_app.evaluation.condition_final)."""
+import pytest
 import torch
 
 from tacpromp_app.evaluation import condition_final
@@ -8,6 +9,8 @@ from tacpromp_torch.synthetic import multimodal_demos
 
 LAYOUT = {"tactile": 15, "hand": 5, "arm": 7}
 ARM, HAND, TAC = slice(20, 27), slice(15, 20), slice(0, 15)
+# touches blended between interactions and starts of other demos lie outside the training data
+pytestmark = pytest.mark.filterwarnings("ignore::tacpromp_torch.mixture.ExtrapolationWarning")
 
 
 def _model_and_demos(**kw):

@@ -379,6 +379,8 @@ _REFERENCE_SCRIPT = textwrap.dedent("""
     m = TacProMPMixture(2, {"tactile": 3, "hand": 2, "arm": 7}, num_basis=8, num_steps=40,
                         seed=3).fit(demos)
     out = {k: v for k, v in m.state_dict().items()}
+    # a buffer at the reference commit, derived (formed when read) since: read it in both
+    out["prior_var"] = m.prior_var
     raw, _ = m.preprocess(demos[:3])
     p = m.condition({"tactile": raw[:, -1, :3], "arm": raw[:, -1, 5:]})
     q = m.condition({"tactile": raw[:, [4, 30], :3]}, at=[4, 30], mixture=True)
@@ -389,8 +391,13 @@ _REFERENCE_SCRIPT = textwrap.dedent("""
 
 @pytest.mark.slow
 def test_no_context_model_is_bit_identical_to_the_library_before_context(tmp_path):
-    """The fitted state bit-identical, the posterior to 1e-12 (slow: two fresh interpreters,
-    ~10 s)"""
+    """A model without context fits and conditions as the library before context did
+    (e81d51f): the fitted state and the posterior to 1e-12 of each array's magnitude (slow: two
+    fresh interpreters, ~10 s). The fitted state was bit-identical until the fit's own speed
+    changes of 2026-12-16 (the weights by one matmul and solve; db9a89f's SVD of the (N, P)
+    weights): they moved it in the last bits (the span's factor by 1e-13, the component
+    covariances by 1e-12 of 16, the means by 2e-11 of 1e4; found 2026-12-22, when this slow
+    test was run again after a week out of CI)."""
     root = Path(__file__).resolve().parents[2]
     ref = tmp_path / "ref"
     ref.mkdir()
@@ -409,14 +416,13 @@ def test_no_context_model_is_bit_identical_to_the_library_before_context(tmp_pat
                         str(Path(__file__).parent)], check=True, env=env, cwd=tmp_path)
         results[name] = torch.load(tmp_path / f"{name}.pt")
     assert sorted(results["before"]) == sorted(results["now"])
-    posterior = {"mean", "var", "probs", "mmean", "mvar"}
     for k, v in results["before"].items():
-        if k in posterior:     # the posterior is computed in the span since: equal to 1e-12
-            # of each array's magnitude (posterior variances cancel: prior minus reduction)
-            torch.testing.assert_close(results["now"][k], v, rtol=1e-12,
-                                       atol=1e-12 * float(v.abs().max()), msg=k)
-        else:                  # the fitted state: bit-identical
-            assert torch.equal(results["now"][k], v), k
+        # the posterior is computed in the span since, the fit rounds otherwise since
+        # 2026-12-16: equal to 1e-12 of each array's magnitude (posterior variances cancel:
+        # prior minus reduction)
+        assert results["now"][k].shape == v.shape, k
+        torch.testing.assert_close(results["now"][k], v, rtol=1e-12,
+                                   atol=1e-12 * float(v.abs().max()), msg=k)
 
 
 def test_recursive_conditioning_equals_all_at_once(fitted):

@@ -122,7 +122,7 @@ def score_execution(arm_kind: str, want: torch.Tensor, s_star: torch.Tensor, res
 
 
 def condition_final(model: TacProMPMixture, s_star: torch.Tensor, start=None, context=None,
-                    start_chooses: bool = False):
+                    start_chooses: bool = False, start_localisation: float | None = None):
     """The posterior given the final tactile state ``s_star`` (eq. 10 picks the component),
     and, where given, the robot's start state ``start`` = (arm (7,), hand (5,)) at step 0 and the
     measured ``context`` ({group: (size,)}). A target far outside the training data is flagged
@@ -134,7 +134,12 @@ def condition_final(model: TacProMPMixture, s_star: torch.Tensor, start=None, co
     observed (the touch, and the context groups the model's ``independent`` keeps in), as the
     scripted demonstrator draws the start without regard to the interaction; True: eq. (10) on
     everything observed, start included (the ``tacpromp_start`` row before 2026-12-22). Without
-    a start state it changes nothing."""
+    a start state it changes nothing.
+
+    ``start_localisation`` (``eval.start_localisation``): with a start state and a model without
+    context, condition :meth:`TacProMPMixture.localised` of that half-width instead of the model
+    itself (covariance localisation in phase: the start then shapes the transit, not the grasp);
+    None: the model as fitted."""
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", ExtrapolationWarning)
         if start is None and context is None:
@@ -148,6 +153,12 @@ def condition_final(model: TacProMPMixture, s_star: torch.Tensor, start=None, co
             if not start_chooses and not {"arm", "hand"} <= left_out:
                 kept = [] if context is None else [g for g in context if g not in left_out]
                 kw["select"] = ["tactile", *kept]
+            if start_localisation is not None and not context_groups(model):
+                # the fitted model chooses (as without localisation); the localised one
+                # conditions that component
+                chosen = model.condition(obs, at=at, **kw).component
+                return model.localised(start_localisation).condition(
+                    obs, at=at, component=chosen, **kw)
         return model.condition(obs, at=at, **kw)
 
 
@@ -180,7 +191,8 @@ def condition_job(cfg: DictConfig, scene, row: str, model: TacProMPMixture, demo
     context = demo_context(model, record) if use_context else None
     # a run's config.yaml from before the key existed (a replay) had the start choosing
     post = condition_final(model, s_star, start, context,
-                           bool(cfg.eval.get("start_chooses", True)))
+                           bool(cfg.eval.get("start_chooses", True)),
+                           cfg.eval.get("start_localisation"))
     if scene is None:
         return s_star, post, None
     from sim.placement import demo_placement  # PyBullet: only when something is executed

@@ -1032,6 +1032,46 @@ class TacProMPMixture(nn.Module):
         cross = self._arm_prior_cross()
         return self._to_world(self.mean_trajectory(self.mean), self.prior_var, pose, cross)
 
+    def localised(self, half_width: float) -> "TacProMPMixture":
+        """A copy of this fitted model whose component covariances are localised in phase
+        (:mod:`tacpromp_torch.localisation`): Sigma_d becomes taper * Sigma_d, the taper a
+        Gaspari-Cohn correlation of the phase distance between the weights' basis centres
+        (1 at 0, 5/24 at ``half_width``, 0 from ``2 * half_width`` on). Correlations between
+        distant phases, which a component estimated from a few demos holds mostly as sampling
+        noise, are removed: conditioned on the start state at step 0, the localised model
+        leaves the grasp at the end as the touch alone puts it (for ``half_width`` < 0.5).
+        Means, mixture weights and every variance stay as fitted.
+
+        The copy holds each component's covariance densely, (C, P, P) in the identity span
+        (8 C P^2 bytes: 219 MB for 15 components at the paper's P = 1350), and conditions
+        through the same code as the original (eq. 10 under the localised prior included). It
+        is kept with the fitted state: asked again for the same ``half_width``, the same copy
+        is returned. Not for models with context (their context axes have no phase)."""
+        from . import localisation as loc
+        self._require_fitted()
+        half_width = loc.check_half_width(half_width)
+        if self.context_spec is not None:
+            raise ValueError("localised() is for models without context: the context axes have "
+                             "no phase to taper by")
+        return self._cached(("localised", half_width), lambda: self._localised(half_width))
+
+    def _localised(self, half_width: float) -> "TacProMPMixture":
+        from . import localisation as loc
+        p = self.num_weights
+        taper = loc.phase_taper(self.num_basis, self.num_channels, half_width,
+                                dtype=self.mean.dtype, device=self.mean.device)
+        covs = loc.localised_covariances(self.factor, self.core, self.sigma2, taper)
+        new = type(self)(**self.config())
+        new.load_state_dict(self.state_dict())
+        new.factor = torch.eye(p, dtype=self.mean.dtype, device=self.mean.device)
+        new.core = covs            # sigma2 stays: with U = I no direction lies outside the span
+        new.localisation = half_width
+        # the per-step prior variance from the channels' own blocks (the span formula would
+        # read all of the P x P covariances for every step)
+        prior_var = loc.block_diagonal_variance(self.basis.to(covs), covs, self.num_channels)
+        new._cached("prior_var", lambda: prior_var)
+        return new
+
     # ------------------------------------------------------------------ context and frames
     def raw_context(self, w: Tensor) -> Tensor:
         """The context part of extended weight vectors (..., P + c) in raw units (..., c)."""
@@ -1522,7 +1562,7 @@ class TacProMPMixture(nn.Module):
         post = TrajectoryPosterior(mean[comp], var[comp], comp, probs, torch.zeros_like(probs),
                                    self.mean[comp])
         post._recondition = partial(self._recondition, ({}, {}, None, None), mixture,
-                                    extrapolation_level, None)
+                                    extrapolation_level, None, None)
         return post
 
     def _step_lists(self, observations: Mapping, at) -> tuple[dict, dict]:
@@ -1544,7 +1584,7 @@ class TacProMPMixture(nn.Module):
         return values, steps
 
     def _recondition(self, record: tuple, mixture: bool, extrapolation_level: float,
-                     select, observations: Mapping, at=-1, context=None, noise=None
+                     select, component, observations: Mapping, at=-1, context=None, noise=None
                      ) -> TrajectoryPosterior:
         """``post.condition(...)``: the observations of ``record`` (observations, at, context,
         noise) and the new ones, conditioned on at once (the recursive form, exact by
@@ -1588,12 +1628,13 @@ class TacProMPMixture(nn.Module):
         merged = {**old_n, **new_n}
         return self.condition(values, at=steps, mixture=mixture,
                               extrapolation_level=extrapolation_level, context=ctx,
-                              noise=merged or None, select=select)
+                              noise=merged or None, select=select, component=component)
 
     def condition(self, observations: Mapping[str, Tensor], at=-1, mixture: bool = False,
                   extrapolation_level: float = 1 - 1e-6, *, context=None,
                   noise: Mapping[str, float] | None = None,
-                  select: Sequence[str] | None = None) -> TrajectoryPosterior:
+                  select: Sequence[str] | None = None,
+                  component: int | Tensor | None = None) -> TrajectoryPosterior:
         """Condition on desired observations, e.g. ``{"tactile": s_star}`` at the last step.
 
         ``observations`` maps group names to raw-unit values of shape (c,) or (B, c) for an int
@@ -1612,6 +1653,10 @@ class TacProMPMixture(nn.Module):
         interaction while the start state, whose distribution no interaction owns, only shapes
         the posterior. ``component_probs`` are then p(d | selected observations);
         ``log_marginal`` stays that of everything observed.
+
+        ``component``: condition on this component instead of d* (an int for every target, or
+        a (*b,) tensor of ints), e.g. the one another model or another call chose;
+        ``component_probs`` stay p(d | observations). Not with ``mixture=True``.
 
         Conditioning happens on the most probable component d* (eq. 10), chosen by the marginal
         likelihood of everything observed, context included; with ``mixture=True`` every
@@ -1666,6 +1711,8 @@ class TacProMPMixture(nn.Module):
             self._select_component(cm, select, observations, at, context, noise)
         elif self.independent:
             self._choose_without_independent(cm, observations, at, context, noise)
+        if component is not None:
+            self._force_component(cm, component, batch, mixture)
         # the mean now; the variance (var_of: a function) when the posterior's is first read
         if self._framed:
             w, traj, var_of = self._condition_object_frame(cm, seen, mixture)
@@ -1700,7 +1747,28 @@ class TacProMPMixture(nn.Module):
                                    maha2.sqrt().reshape(batch), extrapolating.reshape(batch),
                                    math.sqrt(limit), ctx_mean,
                                    partial(self._recondition, (observations, at, context, noise),
-                                           mixture, extrapolation_level, select))
+                                           mixture, extrapolation_level, select, component))
+
+    def _force_component(self, cm: cond.MixtureConditioning, component, batch: tuple,
+                         mixture: bool) -> None:
+        """Set d* of ``cm`` to ``component`` (an int, or a tensor of the targets' batch shape)."""
+        if mixture:
+            raise ValueError("component= conditions one component; mixture=True conditions all")
+        n = cm.y.shape[0]
+        comp = torch.as_tensor(component)
+        if comp.is_floating_point() or comp.is_complex() or comp.dtype == torch.bool:
+            raise ValueError(f"component must be an int or a tensor of ints, got {component!r}")
+        if comp.ndim == 0:
+            comp = comp.expand(n)
+        elif tuple(comp.shape) != tuple(batch):
+            raise ValueError(f"component has shape {tuple(comp.shape)}; the targets' batch "
+                             f"shape is {tuple(batch)}")
+        comp = comp.reshape(n).to(device=cm.y.device, dtype=torch.long)
+        bad = (comp < 0) | (comp >= self.n_components)
+        if bool(bad.any()):
+            raise ValueError(f"component {int(comp[bad][0])} is not one of the model's "
+                             f"{self.n_components} components")
+        cm.component = comp
 
     def _select_component(self, cm: cond.MixtureConditioning, select, observations, at,
                           context, noise) -> None:

@@ -29,6 +29,8 @@ def test_bad_configs_and_files_give_clear_errors(tmp_path, make_cfg):
     ("eval.execute=maybe", "^eval.execute: "), ("eval.loocv.tolerance=2", "^eval.loocv.tolerance"),
     ("eval.loocv.score=final", "^eval.loocv.score must be one of trajectory, grasp"),
     ("eval.loocv.rule=lowest", "^eval.loocv.rule must be relative or one_se"),
+    ("eval.start_localisation=-0.3", "^eval.start_localisation must be null or a positive"),
+    ("eval.start_localisation=nan", "^eval.start_localisation must be null or a positive"),
     ("eval.loocv.max_components=0", "^eval.loocv.max_components"),
     ("eval.loocv.n_init=0", "^eval.loocv.n_init must be an int >= 1"),
     ("scene.hand.max_torque=abc", "^scene.hand.max_torque: "),

@@ -73,3 +73,35 @@ def test_a_model_whose_independent_leaves_the_start_out_is_conditioned_as_it_say
         post = condition_final(model, s_star, start, {"object": ctx[5]}, start_chooses=chooses)
         assert int(post.component) == int(own.component)
         assert torch.equal(post.mean, own.mean)
+
+
+def test_start_localisation_conditions_the_localised_model_on_the_touch_choice():
+    """eval.start_localisation: with a start, the component is the one the fitted model's touch
+    chooses (the touch-only row's), and the motion is the localised model's posterior on it;
+    without a start, or with a context model, nothing changes."""
+    model, demos, labels = _model_and_demos()
+    model.fit(demos)
+    traj = _resampled(model, demos)
+    loc = model.localised(0.3)
+    for i, j in ((1, 4), (9, 20), (17, 2)):
+        s_star, start = traj[i, -1, TAC], (traj[j, 0, ARM], traj[j, 0, HAND])
+        touch_only = condition_final(model, s_star)
+        post = condition_final(model, s_star, start, start_localisation=0.3)
+        assert int(post.component) == int(touch_only.component)
+        want = loc.condition({"tactile": s_star, "arm": start[0], "hand": start[1]},
+                             at={"tactile": -1, "arm": 0, "hand": 0},
+                             component=touch_only.component)
+        assert torch.equal(post.mean, want.mean)
+        plain = condition_final(model, s_star, start)
+        assert not torch.allclose(post.mean, plain.mean)      # the localisation did something
+        assert torch.equal(condition_final(model, s_star, start_localisation=0.3).mean,
+                           touch_only.mean)
+    cmodel, demos, _ = _model_and_demos(context={"object": 3})
+    ctx = torch.rand(len(demos), 3, generator=torch.Generator().manual_seed(3),
+                     dtype=torch.float64)
+    cmodel.fit(demos, context={"object": ctx})
+    traj = _resampled(cmodel, demos)
+    s_star, start = traj[2, -1, TAC], (traj[20, 0, ARM], traj[20, 0, HAND])
+    a = condition_final(cmodel, s_star, start, {"object": ctx[5]}, start_localisation=0.3)
+    b = condition_final(cmodel, s_star, start, {"object": ctx[5]})
+    assert torch.equal(a.mean, b.mean)

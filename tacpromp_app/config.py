@@ -73,7 +73,7 @@ class EvalConfig:
     max_joint_speed: Optional[float] = 6.0    # rad/s: the arm never commanded faster (every row)
     start_connect: str = "fade"          # from the robot's start into the motion: fade | nullspace
     start_chooses: bool = False          # the start state in eq. (10) (rows with the start)
-    start_localisation: Optional[float] = None   # rows with the start, models without context:
+    start_localisation: Optional[float] = 0.3    # rows with the start, models without context:
                                          # condition model.localised(half-width) (None: as fitted)
     execute: Optional[bool] = None     # None: execute when the test demos are the scene's own
     figures: bool = True

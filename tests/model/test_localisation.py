@@ -192,7 +192,8 @@ def test_localised_needs_a_fitted_model_without_context(fitted):
     with pytest.raises(RuntimeError, match="not fitted"):
         TacProMPMixture(2, LAYOUT).localised(0.3)
     demos, _, _ = multimodal_demos(6, 2, seed=1)
-    ctx = torch.randn(len(demos), 3, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
+    ctx = torch.randn(len(demos), 3, dtype=torch.float64,
+                      generator=torch.Generator().manual_seed(0))
     model = TacProMPMixture(2, LAYOUT, num_basis=8, num_steps=30, n_init=2, orientation=None,
                             context={"object": 3}, context_noise={"object": [1e-6] * 3})
     model.fit(demos, context={"object": ctx})

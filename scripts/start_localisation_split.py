@@ -1,0 +1,84 @@
+#!/usr/bin/env python
+"""Choose ``eval.start_localisation`` on a *train* split: fit on 3/4 of a recorded train set
+(4 folds, a fixed permutation), predict the other 1/4 from each demo's own final touch and start
+state, as the ``tacpromp_start`` row does (``tacpromp_app.evaluation.condition_final``), with
+and without covariance localisation. No test demo is read.
+
+    python scripts/start_localisation_split.py --exp hardness \\
+        --dataset data/hardness-train-7adb2e3ac4 --components 7 --half-widths 0.25,0.3,0.35
+
+Prints per variant (touch only; touch + start as fitted; touch + start localised at each
+half-width): the arm position error of the posterior mean against the held-out demo over the
+trajectory, at the grasp (the last step) and per tenth of the phase (cm), the final hand error
+(rad), and in how many predictions the component differs from the touch-only one.
+"""
+from __future__ import annotations
+
+import argparse
+import warnings
+
+import numpy as np
+import torch
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--exp", required=True, help="hardness | multi_object (the config of conf/exp)")
+    ap.add_argument("--dataset", required=True, help="a recorded train dataset directory")
+    ap.add_argument("--components", type=int, required=True)
+    ap.add_argument("--half-widths", default="0.25,0.3,0.35")
+    ap.add_argument("--folds", type=int, default=4)
+    args = ap.parse_args()
+    torch.set_num_threads(1)
+    warnings.filterwarnings("ignore", category=UserWarning)
+    from pathlib import Path
+
+    from hydra import compose, initialize_config_dir
+
+    from tacpromp_app.config import model_kwargs
+    from tacpromp_app.datasets import read_demos
+    from tacpromp_app.evaluation import condition_final
+    from tacpromp_torch import TacProMPMixture
+
+    conf = Path(__file__).resolve().parents[1] / "conf"
+    with initialize_config_dir(config_dir=str(conf), version_base=None):
+        cfg = compose("config", overrides=[f"+exp={args.exp}"])
+    _, demos = read_demos(args.dataset, dict(cfg.model.layout), cfg.data.arm)
+    kw = model_kwargs(cfg)
+    widths = [float(x) for x in args.half_widths.split(",")]
+    n = len(demos)
+    perm = np.random.default_rng(0).permutation(n)
+    res: dict[str, dict[str, list]] = {}
+    for f in range(args.folds):
+        test = perm[f::args.folds]
+        train = np.setdiff1d(perm, test)
+        model = TacProMPMixture(args.components, **kw).fit([demos[i] for i in train])
+        sl = model.layout.slices
+        pos = slice(sl["arm"].start, sl["arm"].start + 3)
+        truths = model.preprocess([demos[i] for i in test])[0]
+        for truth in truths:
+            s = truth[-1, sl["tactile"]]
+            start = (truth[0, sl["arm"]], truth[0, sl["hand"]])
+            ref = condition_final(model, s)
+            posts = [("touch", ref), ("start", condition_final(model, s, start))] + \
+                [(f"start, L={w}", condition_final(model, s, start, start_localisation=w))
+                 for w in widths]
+            for name, post in posts:
+                e = (post.mean[:, pos] - truth[:, pos]).norm(dim=-1) * 100
+                r = res.setdefault(name, {k: [] for k in ("traj", "grasp", "hand", "other",
+                                                          "tenths")})
+                r["traj"].append(float(e.mean()))
+                r["grasp"].append(float(e[-1]))
+                r["hand"].append(float((post.mean[-1, sl["hand"]] - truth[-1, sl["hand"]]).norm()))
+                r["other"].append(int(post.component) != int(ref.component))
+                r["tenths"].append(e[: len(e) // 10 * 10].reshape(10, -1).mean(-1).numpy())
+    print(f"{args.dataset} ({args.components} components, {n} demos, {args.folds} folds)")
+    for k, v in res.items():
+        print(f"  {k:14s} trajectory {np.mean(v['traj']):.3f} cm  "
+              f"grasp {np.mean(v['grasp']):.3f} cm"
+              f"  hand {np.mean(v['hand']):.3f} rad  other component {sum(v['other'])}/"
+              f"{len(v['other'])}  tenths {np.round(np.mean(v['tenths'], 0), 1).tolist()}")
+
+
+if __name__ == "__main__":
+    main()

@@ -6,6 +6,7 @@ and without covariance localisation. No test demo is read.
 
     python scripts/start_localisation_split.py --exp hardness \\
         --dataset data/hardness-train-7adb2e3ac4 --components 7 --half-widths 0.25,0.3,0.35
+    ... --half-widths 0.3 --figure docs/img/start_localisation.png     # the error per phase
 
 Prints per variant (touch only; touch + start as fitted; touch + start localised at each
 half-width): the arm position error of the posterior mean against the held-out demo over the
@@ -28,6 +29,7 @@ def main() -> None:
     ap.add_argument("--components", type=int, required=True)
     ap.add_argument("--half-widths", default="0.25,0.3,0.35")
     ap.add_argument("--folds", type=int, default=4)
+    ap.add_argument("--figure", default=None, help="save the mean error per phase step here")
     args = ap.parse_args()
     torch.set_num_threads(1)
     warnings.filterwarnings("ignore", category=UserWarning)
@@ -66,7 +68,8 @@ def main() -> None:
             for name, post in posts:
                 e = (post.mean[:, pos] - truth[:, pos]).norm(dim=-1) * 100
                 r = res.setdefault(name, {k: [] for k in ("traj", "grasp", "hand", "other",
-                                                          "tenths")})
+                                                          "tenths", "steps")})
+                r["steps"].append(e.numpy())
                 r["traj"].append(float(e.mean()))
                 r["grasp"].append(float(e[-1]))
                 r["hand"].append(float((post.mean[-1, sl["hand"]] - truth[-1, sl["hand"]]).norm()))
@@ -78,6 +81,34 @@ def main() -> None:
               f"grasp {np.mean(v['grasp']):.3f} cm"
               f"  hand {np.mean(v['hand']):.3f} rad  other component {sum(v['other'])}/"
               f"{len(v['other'])}  tenths {np.round(np.mean(v['tenths'], 0), 1).tolist()}")
+    if args.figure:
+        figure(res, args).savefig(args.figure, dpi=110, bbox_inches="tight")
+        print(f"figure: {args.figure}")
+
+
+def figure(res: dict, args):
+    """The mean arm position error (cm) per phase step of every variant."""
+    from matplotlib.figure import Figure
+    fig = Figure(figsize=(7.5, 3.6))
+    ax = fig.add_subplot()
+    styles = {"touch": dict(color="0.55", ls="--"), "start": dict(color="tab:red")}
+    for name, v in res.items():
+        err = np.mean(v["steps"], 0)
+        phase = np.linspace(0, 1, len(err))
+        labels = {"touch": "touch only (TacProMPs)",
+                  "start": "touch + start, covariances as fitted"}
+        label = labels[name] if name in labels else \
+            f"touch + start, localised (half-width {name.split('=')[1]})"
+        ax.plot(phase, err, label=f"{label}: {np.mean(v['traj']):.2f} cm",
+                **styles.get(name, dict(color="tab:blue")))
+    ax.set_xlabel("phase (0: start of the motion, 1: final grasp)")
+    ax.set_ylabel("arm position error (cm)")
+    name = args.dataset.rstrip("/").split("/")[-1]
+    ax.set_title(f"Held-out train demos of {name} ({args.components} components, "
+                 f"{args.folds} folds): posterior mean vs demo", fontsize=9)
+    ax.legend(fontsize=8, title="mean over the trajectory", title_fontsize=8)
+    ax.grid(alpha=0.3)
+    return fig
 
 
 if __name__ == "__main__":

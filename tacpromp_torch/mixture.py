@@ -28,6 +28,7 @@ from .posterior import TrajectoryPosterior
 from .scaling import fit_minmax
 
 _FITTED = ("offset", "scale", "quat_ref", "mean", "factor", "core", "sigma2", "log_weights")
+LOCALISED_MAX_BYTES = 4 << 30   # the dense covariances localised() may hold (4 GiB)
 _DERIVED = ("prior_var",)   # in checkpoints of earlier versions; recomputed, so ignored on load
 _CONTEXT_FITTED = ("ctx_offset", "ctx_scale")
 INITS = ("both", "weights")
@@ -1043,7 +1044,8 @@ class TacProMPMixture(nn.Module):
         Means, mixture weights and every variance stay as fitted.
 
         The copy holds each component's covariance densely, (C, P, P) in the identity span
-        (8 C P^2 bytes: 219 MB for 15 components at the paper's P = 1350), and conditions
+        (8 C P^2 bytes in float64: 219 MB for 15 components at the paper's P = 1350; more
+        than ``LOCALISED_MAX_BYTES`` is refused with a ValueError), and conditions
         through the same code as the original (eq. 10 under the localised prior included). It
         is kept with the fitted state: asked again for the same ``half_width``, the same copy
         is returned. Not for models with context (their context axes have no phase)."""
@@ -1053,6 +1055,12 @@ class TacProMPMixture(nn.Module):
         if self.context_spec is not None:
             raise ValueError("localised() is for models without context: the context axes have "
                              "no phase to taper by")
+        need = self.n_components * self.num_weights ** 2 * self.mean.element_size()
+        if need > LOCALISED_MAX_BYTES:
+            raise ValueError(f"localised() would hold {self.n_components} dense {self.num_weights}"
+                             f" x {self.num_weights} covariances ({need / 2 ** 30:.1f} GiB, above "
+                             f"LOCALISED_MAX_BYTES = {LOCALISED_MAX_BYTES / 2 ** 30:.0f} GiB): "
+                             f"fewer channels or basis functions, or no localisation")
         return self._cached(("localised", half_width), lambda: self._localised(half_width))
 
     def _localised(self, half_width: float) -> "TacProMPMixture":

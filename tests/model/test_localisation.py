@@ -241,3 +241,16 @@ def test_a_bad_component_is_refused(fitted, bad, words):
         model.condition({"tactile": raw[:3, -1, TAC]}, at=-1, component=bad)
     with pytest.raises(ValueError, match="mixture=True"):
         model.condition({"tactile": raw[0, -1, TAC]}, at=-1, component=0, mixture=True)
+
+
+def test_a_localised_copy_too_large_for_memory_is_refused(fitted, monkeypatch):
+    """The dense copy's size is checked before anything is formed (a taxel skin of 300
+    channels x 50 basis functions would need 1.8 GB per component)."""
+    import tacpromp_torch.mixture as mixture
+    model = fitted[0]
+    need = model.n_components * model.num_weights ** 2 * 8
+    monkeypatch.setattr(mixture, "LOCALISED_MAX_BYTES", need - 1)
+    with pytest.raises(ValueError, match=r"dense .* covariances .*GiB.*LOCALISED_MAX_BYTES"):
+        model.localised(0.41)
+    monkeypatch.setattr(mixture, "LOCALISED_MAX_BYTES", need)
+    assert model.localised(0.41).core.shape == (3, model.num_weights, model.num_weights)

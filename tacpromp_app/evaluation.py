@@ -122,7 +122,8 @@ def score_execution(arm_kind: str, want: torch.Tensor, s_star: torch.Tensor, res
 
 
 def condition_final(model: TacProMPMixture, s_star: torch.Tensor, start=None, context=None,
-                    start_chooses: bool = False, start_localisation: float | None = None):
+                    start_chooses: bool = False, start_localisation: float | None = None,
+                    localise_context: bool = False):
     """The posterior given the final tactile state ``s_star`` (eq. 10 picks the component),
     and, where given, the robot's start state ``start`` = (arm (7,), hand (5,)) at step 0 and the
     measured ``context`` ({group: (size,)}). A target far outside the training data is flagged
@@ -139,7 +140,8 @@ def condition_final(model: TacProMPMixture, s_star: torch.Tensor, start=None, co
     ``start_localisation`` (``eval.start_localisation``): with a start state and a model without
     context, condition :meth:`TacProMPMixture.localised` of that half-width instead of the model
     itself (covariance localisation in phase: the start then shapes the transit, not the grasp);
-    None: the model as fitted."""
+    None: the model as fitted. ``localise_context`` (``eval.start_localisation_context``): a
+    model with context too (its context at the grasp's phase in the taper)."""
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", ExtrapolationWarning)
         if start is None and context is None:
@@ -153,7 +155,8 @@ def condition_final(model: TacProMPMixture, s_star: torch.Tensor, start=None, co
             if not start_chooses and not {"arm", "hand"} <= left_out:
                 kept = [] if context is None else [g for g in context if g not in left_out]
                 kw["select"] = ["tactile", *kept]
-            if start_localisation is not None and not context_groups(model):
+            if start_localisation is not None and (localise_context or
+                                                   not context_groups(model)):
                 # the fitted model chooses (as without localisation); the localised one
                 # conditions that component
                 chosen = model.condition(obs, at=at, **kw).component
@@ -192,7 +195,8 @@ def condition_job(cfg: DictConfig, scene, row: str, model: TacProMPMixture, demo
     # a run's config.yaml from before the key existed (a replay) had the start choosing
     post = condition_final(model, s_star, start, context,
                            bool(cfg.eval.get("start_chooses", True)),
-                           cfg.eval.get("start_localisation"))
+                           cfg.eval.get("start_localisation"),
+                           bool(cfg.eval.get("start_localisation_context", False)))
     if scene is None:
         return s_star, post, None
     from sim.placement import demo_placement  # PyBullet: only when something is executed

@@ -137,7 +137,7 @@ def _infer(cfg, model, arm_kind: str, source: Path, ds, demos, run_dir: Path,
         first = model.preprocess([demos[i]], context=ctx)[0][0, 0]
         start = (first[arm], first[hand])
     post = condition_final(model, s_star, start, context, bool(cfg.eval.start_chooses),
-                           cfg.eval.start_localisation)
+                           cfg.eval.start_localisation, bool(cfg.eval.start_localisation_context))
     out = {"mean": post.mean.detach().cpu().numpy(), "variance": post.variance.cpu().numpy(),
            "component": int(post.component), "mahalanobis": float(post.mahalanobis),
            "extrapolating": bool(post.extrapolating),

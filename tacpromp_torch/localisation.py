@@ -52,15 +52,24 @@ def check_half_width(half_width) -> float:
 
 
 def phase_taper(num_basis: int, num_channels: int, half_width: float, *,
+                context_size: int = 0, context_phase: float = 1.0,
                 dtype=torch.float64, device=None) -> Tensor:
-    """The (P, P) taper, P = num_channels * num_basis, of weights ordered channel-major (as the
-    model's weight vector): entry (i, j) is :func:`gaspari_cohn` of the phase distance between
-    the basis centres of weights i and j (evenly spaced over [0, 1], as ``gaussian_basis``)
-    divided by ``half_width``."""
+    """The (P + c, P + c) taper, P = num_channels * num_basis, of weights ordered channel-major
+    (as the model's weight vector), then ``context_size`` context values: entry (i, j) is
+    :func:`gaspari_cohn` of the phase distance between the basis centres of weights i and j
+    (evenly spaced over [0, 1], as ``gaussian_basis``) divided by ``half_width``; the context
+    values sit at phase ``context_phase`` (1: the grasp), so they stay correlated with each other
+    and with the weights near that phase only. A correlation function evaluated at points: the
+    taper is positive semi-definite with unit diagonal."""
     half_width = check_half_width(half_width)
-    centres = torch.linspace(0.0, 1.0, num_basis, dtype=dtype, device=device)
-    block = gaspari_cohn((centres[:, None] - centres[None, :]) / half_width)    # (K, K)
-    return block.repeat(num_channels, num_channels)
+    if isinstance(context_phase, bool) or not isinstance(context_phase, (int, float)) or \
+            not 0 <= context_phase <= 1:
+        raise ValueError(f"context_phase must be a phase in [0, 1], got {context_phase!r}")
+    centres = torch.linspace(0.0, 1.0, num_basis, dtype=dtype, device=device).repeat(num_channels)
+    if context_size:
+        centres = torch.cat([centres, torch.full((context_size,), float(context_phase),
+                                                 dtype=dtype, device=device)])
+    return gaspari_cohn((centres[:, None] - centres[None, :]) / half_width)
 
 
 def localised_covariances(factor: Tensor, core: Tensor, sigma2: Tensor, taper: Tensor
@@ -76,9 +85,11 @@ def localised_covariances(factor: Tensor, core: Tensor, sigma2: Tensor, taper: T
 
 def block_diagonal_variance(basis: Tensor, covs: Tensor, num_channels: int) -> Tensor:
     """Per-step variance diag(Phi Sigma_dd Phi^T) (C, T, D) of every channel d of dense weight
-    covariances ``covs`` (C, P, P): only the channels' own K x K blocks are read."""
+    covariances ``covs`` (C, P [+ c], P [+ c]): only the channels' own K x K blocks are read."""
     k = basis.shape[1]
     c = covs.shape[0]
-    blocks = covs.reshape(c, num_channels, k, num_channels, k).diagonal(dim1=1, dim2=3)
+    p = num_channels * k
+    blocks = covs[:, :p, :p].reshape(c, num_channels, k, num_channels, k).diagonal(dim1=1,
+                                                                                   dim2=3)
     blocks = blocks.permute(0, 3, 1, 2)                                  # (C, D, K, K)
     return torch.einsum("tk,cdkl,tl->ctd", basis, blocks, basis)

@@ -1033,7 +1033,8 @@ class TacProMPMixture(nn.Module):
         cross = self._arm_prior_cross()
         return self._to_world(self.mean_trajectory(self.mean), self.prior_var, pose, cross)
 
-    def localised(self, half_width: float) -> "TacProMPMixture":
+    def localised(self, half_width: float, *, context_phase: float = 1.0
+                  ) -> "TacProMPMixture":
         """A copy of this fitted model whose component covariances are localised in phase
         (:mod:`tacpromp_torch.localisation`): Sigma_d becomes taper * Sigma_d, the taper a
         Gaspari-Cohn correlation of the phase distance between the weights' basis centres
@@ -1047,27 +1048,32 @@ class TacProMPMixture(nn.Module):
         (8 C P^2 bytes in float64: 219 MB for 15 components at the paper's P = 1350; more
         than ``LOCALISED_MAX_BYTES`` is refused with a ValueError), and conditions
         through the same code as the original (eq. 10 under the localised prior included). It
-        is kept with the fitted state: asked again for the same ``half_width``, the same copy
-        is returned. Not for models with context (their context axes have no phase)."""
+        is kept with the fitted state: asked again for the same arguments, the same copy is
+        returned. A model with context: its context values are placed at phase
+        ``context_phase`` (default 1, the grasp) of the taper (:func:`localisation.phase_taper`).
+        Not for ``shared_marginal`` models."""
         from . import localisation as loc
         self._require_fitted()
         half_width = loc.check_half_width(half_width)
-        if self.context_spec is not None:
-            raise ValueError("localised() is for models without context: the context axes have "
-                             "no phase to taper by")
-        need = self.n_components * self.num_weights ** 2 * self.mean.element_size()
+        if self.shared_marginal:
+            raise ValueError("localised() is not for shared_marginal models (their components "
+                             "share a marginal that a taper per component would break)")
+        size = self.num_weights + self.context_size
+        need = self.n_components * size ** 2 * self.mean.element_size()
         if need > LOCALISED_MAX_BYTES:
-            raise ValueError(f"localised() would hold {self.n_components} dense {self.num_weights}"
-                             f" x {self.num_weights} covariances ({need / 2 ** 30:.1f} GiB, above "
+            raise ValueError(f"localised() would hold {self.n_components} dense {size}"
+                             f" x {size} covariances ({need / 2 ** 30:.1f} GiB, above "
                              f"LOCALISED_MAX_BYTES = {LOCALISED_MAX_BYTES / 2 ** 30:.0f} GiB): "
                              f"fewer channels or basis functions, or no localisation")
-        return self._cached(("localised", half_width), lambda: self._localised(half_width))
-
-    def _localised(self, half_width: float) -> "TacProMPMixture":
-        from . import localisation as loc
-        p = self.num_weights
         taper = loc.phase_taper(self.num_basis, self.num_channels, half_width,
+                                context_size=self.context_size, context_phase=context_phase,
                                 dtype=self.mean.dtype, device=self.mean.device)
+        return self._cached(("localised", half_width, float(context_phase)),
+                            lambda: self._localised(taper, half_width))
+
+    def _localised(self, taper: Tensor, half_width: float) -> "TacProMPMixture":
+        from . import localisation as loc
+        p = taper.shape[0]
         covs = loc.localised_covariances(self.factor, self.core, self.sigma2, taper)
         new = type(self)(**self.config())
         new.load_state_dict(self.state_dict())

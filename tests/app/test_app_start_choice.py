@@ -105,3 +105,13 @@ def test_start_localisation_conditions_the_localised_model_on_the_touch_choice()
     a = condition_final(cmodel, s_star, start, {"object": ctx[5]}, start_localisation=0.3)
     b = condition_final(cmodel, s_star, start, {"object": ctx[5]})
     assert torch.equal(a.mean, b.mean)
+    # eval.start_localisation_context: the context model localised too, on the fitted choice
+    c = condition_final(cmodel, s_star, start, {"object": ctx[5]}, start_localisation=0.3,
+                        localise_context=True)
+    assert int(c.component) == int(b.component)
+    want = cmodel.localised(0.3).condition(
+        {"tactile": s_star, "arm": start[0], "hand": start[1]},
+        at={"tactile": -1, "arm": 0, "hand": 0}, context={"object": ctx[5]},
+        select=["tactile", "object"], component=b.component)
+    assert torch.equal(c.mean, want.mean)
+    assert not torch.allclose(c.mean, b.mean)

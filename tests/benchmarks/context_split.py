@@ -11,7 +11,9 @@ moved-object scenes). Components are mapped to interactions by the majority labe
 each one is most responsible for in the fitted part. Models (``--marginals``): ``component``
 (every component its own marginal of the context), ``shared`` (the context's marginal shared
 by the components: ``shared_marginal=[context groups]``), ``shared_start`` (the context's and
-the start state's: ``+ ["arm", "hand"]``). 1 torch thread; prints the CPU time of each fit.
+the start state's: ``+ ["arm", "hand"]``). ``--localise L ...``: the rows that select by touch
+also conditioned on ``model.localised(L, context_phase=--context-phase)``. 1 torch thread;
+prints the CPU time of each fit.
 """
 from __future__ import annotations
 
@@ -34,6 +36,12 @@ def main() -> None:
                          "predict the farthest (extrapolation; one split, --repeats ignored)")
     ap.add_argument("--marginals", nargs="+", default=["component", "shared", "shared_start"],
                     choices=["component", "shared", "shared_start"])
+    ap.add_argument("--localise", nargs="*", type=float, default=[],
+                    help="also the rows that select by touch, conditioned on the model localised "
+                         "at these half-widths (TacProMPMixture.localised; the fitted model's "
+                         "touch chooses the component)")
+    ap.add_argument("--context-phase", type=float, default=1.0,
+                    help="where the context sits in the localisation's taper (phase 0-1)")
     args = ap.parse_args()
 
     import torch
@@ -94,6 +102,14 @@ def main() -> None:
                     "touch + pose + start, select touch": model.condition(
                         start, at=at, context=cb, select=["tactile"]),
                 }
+                for half in args.localise:
+                    loc = model.localised(half, context_phase=args.context_phase)
+                    tag = f"localised {half:g} (context at {args.context_phase:g})"
+                    for name, obs, kw in (("touch + pose", {"tactile": s}, {}),
+                                          ("touch + pose + start", start, {"at": at})):
+                        chosen = runs[f"{name}, select touch"].component
+                        runs[f"{name}, select touch, {tag}"] = loc.condition(
+                            obs, context=cb, component=chosen, **kw)
                 for name, post in runs.items():
                     pred = torch.tensor([to_label.get(c, -1) for c in post.component.tolist()])
                     grasp = (post.mean[:, -1, pos] - truth[:, -1, pos]).norm(dim=-1) * 100

@@ -188,17 +188,50 @@ def test_a_bad_half_width_is_refused(fitted, bad):
         fitted[0].localised(bad)
 
 
-def test_localised_needs_a_fitted_model_without_context(fitted):
+def test_localised_needs_a_fitted_model_and_no_shared_marginal(fitted):
     with pytest.raises(RuntimeError, match="not fitted"):
         TacProMPMixture(2, LAYOUT).localised(0.3)
     demos, _, _ = multimodal_demos(6, 2, seed=1)
     ctx = torch.randn(len(demos), 3, dtype=torch.float64,
                       generator=torch.Generator().manual_seed(0))
     model = TacProMPMixture(2, LAYOUT, num_basis=8, num_steps=30, n_init=2, orientation=None,
-                            context={"object": 3}, context_noise={"object": [1e-6] * 3})
+                            context={"object": 3}, context_noise={"object": [1e-6] * 3},
+                            shared_marginal=["object"])
     model.fit(demos, context={"object": ctx})
-    with pytest.raises(ValueError, match="without context"):
+    with pytest.raises(ValueError, match="shared_marginal"):
         model.localised(0.3)
+    with pytest.raises(ValueError, match="context_phase"):
+        fitted[0].localised(0.3, context_phase=1.5)
+
+
+@pytest.mark.parametrize("frame", ["world", "object"])
+def test_a_context_model_localises_its_context_at_the_grasp(frame):
+    """Context values sit at ``context_phase`` in the taper: a wide taper is the fitted model
+    (also in the object frame); a short one at phase 1 leaves the start of the motion as the
+    prior has it whatever the context (nothing observed near it), and moves the end."""
+    demos, labels, _ = multimodal_demos(8, 3, seed=2)
+    g = torch.Generator().manual_seed(1)
+    ctx = torch.cat([0.05 * torch.randn(len(demos), 2, generator=g, dtype=torch.float64),
+                     0.2 * torch.randn(len(demos), 1, generator=g, dtype=torch.float64)], 1)
+    kw = dict(arm_frame="object", frame_context="object") if frame == "object" else {}
+    model = TacProMPMixture(3, LAYOUT, num_basis=20, num_steps=30, n_init=2, seed=0,
+                            context={"object": 3}, context_noise={"object": [1e-6] * 3},
+                            **kw).fit(demos, context={"object": ctx})
+    raw, _ = model.preprocess(demos, context={"object": ctx})
+    s = raw[[0, 9, 17], -1, TAC]
+    c = ctx[[0, 9, 17]]
+    a = model.condition({"tactile": s}, context={"object": c})
+    b = model.localised(1e6).condition({"tactile": s}, context={"object": c})
+    torch.testing.assert_close(b.mean, a.mean, rtol=1e-8, atol=1e-8 * float(a.mean.abs().max()))
+    torch.testing.assert_close(b.variance, a.variance, rtol=1e-6,
+                               atol=1e-8 * float(a.variance.abs().max()))
+    if frame == "world":
+        loc = model.localised(0.2)
+        one = loc.condition({"tactile": s}, context={"object": c}, component=a.component)
+        other = loc.condition({"tactile": s}, context={"object": c + 0.05},
+                              component=a.component)
+        torch.testing.assert_close(one.mean[:, 0], other.mean[:, 0], rtol=1e-9, atol=1e-9)
+        assert float((one.mean[:, -1] - other.mean[:, -1]).abs().max()) > 1e-6
 
 
 def test_conditioning_on_a_given_component(fitted):

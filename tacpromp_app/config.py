@@ -75,7 +75,7 @@ class EvalConfig:
     start_chooses: bool = False          # the start state in eq. (10) (rows with the start)
     start_localisation: Optional[float] = 0.3    # rows with the start, models without context:
                                          # condition model.localised(half-width) (None: as fitted)
-    start_localisation_context: bool = False     # the context models' start row (+obj+start) too
+    start_localisation_context: bool = True      # the context models' start row (+obj+start) too
     execute: Optional[bool] = None     # None: execute when the test demos are the scene's own
     figures: bool = True
     rows: Optional[list] = None        # rows of the results table to run (None: every one)

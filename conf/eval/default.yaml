@@ -29,8 +29,9 @@ start_localisation: 0.3     # rows with the start state, models without context:
                             # the basis centres' phase distance, TacProMPMixture.localised), so the start
                             # shapes the transit and no longer the grasp; null: as fitted (the rows before
                             # 2026-12-22 #11; README, "Covariance localisation in the +start rows")
-start_localisation_context: false  # the context model's start row (tacpromp_context_start) localised too
-                            # (its context at the grasp's phase in the taper); false: as fitted
+start_localisation_context: true  # the context model's start row (tacpromp_context_start) localised too
+                            # (its context at the grasp's phase in the taper); false: as fitted (before
+                            # 2026-12-22 #11)
 controller: position        # position | inverse_dynamics (sim/executor.py) | touch (beyond the paper:
                             # the final closure driven by the anticipated touch)
 execute: null               # run the inferred motions in simulation (else score the predictions);

@@ -7,12 +7,11 @@ the grasp, yet with 20 demos and 12 start values the fitted covariance regresses
 the start, and conditioning on the robot's start state moves the predicted grasp (measured on
 the train splits: README, *Covariance localisation in the `+start` rows*). Ensemble Kalman
 filters meet the same problem with covariances estimated from a few ensemble members and solve
-it by *localisation*:
-the sample covariance is multiplied entry by entry (a Schur product) by a compactly supported
-correlation function of the distance between the two variables (Houtekamer & Mitchell, Mon.
-Weather Rev. 129, 2001; Hamill, Whitaker & Snyder, Mon. Weather Rev. 129, 2001), usually the
-fifth-order piecewise rational function of Gaspari & Cohn (Q. J. R. Meteorol. Soc. 125, 1999,
-eq. 4.10). Here the distance between two weights is the phase distance between the centres of
+it by *localisation*: the sample covariance is multiplied entry by entry (a Schur product) by a
+compactly supported correlation function of the distance between the two variables (Houtekamer
+& Mitchell, Mon. Weather Rev. 129, 2001; Hamill, Whitaker & Snyder, Mon. Weather Rev. 129,
+2001), usually the fifth-order piecewise rational function of Gaspari & Cohn (Q. J. R.
+Meteorol. Soc. 125, 1999, eq. 4.10). Here the distance between two weights is the phase distance between the centres of
 their basis functions, whatever their channels: a weight's correlations with weights whose
 centres lie closer than ``half_width`` in phase are kept almost whole, they fall off beyond it
 and vanish beyond ``2 * half_width``.

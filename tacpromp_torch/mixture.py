@@ -1041,8 +1041,9 @@ class TacProMPMixture(nn.Module):
         (1 at 0, 5/24 at ``half_width``, 0 from ``2 * half_width`` on). Correlations between
         distant phases, which a component estimated from a few demos holds mostly as sampling
         noise, are removed: conditioned on the start state at step 0, the localised model
-        leaves the grasp at the end as the touch alone puts it (for ``half_width`` < 0.5).
-        Means, mixture weights and every variance stay as fitted.
+        leaves the grasp at the end as the touch alone puts it (where the basis functions that
+        the two steps read lie more than ``2 * half_width`` apart in phase). Means, mixture
+        weights and every variance stay as fitted.
 
         The copy holds each component's covariance densely, (C, P, P) in the identity span
         (8 C P^2 bytes in float64: 219 MB for 15 components at the paper's P = 1350; more
@@ -1065,11 +1066,15 @@ class TacProMPMixture(nn.Module):
                              f" x {size} covariances ({need / 2 ** 30:.1f} GiB, above "
                              f"LOCALISED_MAX_BYTES = {LOCALISED_MAX_BYTES / 2 ** 30:.0f} GiB): "
                              f"fewer channels or basis functions, or no localisation")
-        taper = loc.phase_taper(self.num_basis, self.num_channels, half_width,
-                                context_size=self.context_size, context_phase=context_phase,
-                                dtype=self.mean.dtype, device=self.mean.device)
-        return self._cached(("localised", half_width, float(context_phase)),
-                            lambda: self._localised(taper, half_width))
+        if isinstance(context_phase, bool) or not isinstance(context_phase, (int, float)):
+            raise ValueError(f"context_phase must be a phase in [0, 1], got {context_phase!r}")
+
+        def make():
+            taper = loc.phase_taper(self.num_basis, self.num_channels, half_width,
+                                    context_size=self.context_size, context_phase=context_phase,
+                                    dtype=self.mean.dtype, device=self.mean.device)
+            return self._localised(taper, half_width)
+        return self._cached(("localised", half_width, float(context_phase)), make)
 
     def _localised(self, taper: Tensor, half_width: float) -> "TacProMPMixture":
         from . import localisation as loc

@@ -1,5 +1,5 @@
 #!/usr/bin/env python
-"""Choose ``eval.start_localisation`` on a *train* split: fit on 3/4 of a recorded train set
+"""Choose ``eval.localisation`` on a *train* split: fit on 3/4 of a recorded train set
 (4 folds, a fixed permutation), predict the other 1/4 from each demo's own final touch and start
 state, as the ``tacpromp_start`` row does (``tacpromp_app.evaluation.condition_final``), with
 and without covariance localisation. No test demo is read.
@@ -63,7 +63,7 @@ def main() -> None:
             start = (truth[0, sl["arm"]], truth[0, sl["hand"]])
             ref = condition_final(model, s)
             posts = [("touch", ref), ("start", condition_final(model, s, start))] + \
-                [(f"start, L={w}", condition_final(model, s, start, start_localisation=w))
+                [(f"start, L={w}", condition_final(model, s, start, localisation=w))
                  for w in widths]
             for name, post in posts:
                 e = (post.mean[:, pos] - truth[:, pos]).norm(dim=-1) * 100

@@ -73,9 +73,9 @@ class EvalConfig:
     max_joint_speed: Optional[float] = 6.0    # rad/s: the arm never commanded faster (every row)
     start_connect: str = "fade"          # from the robot's start into the motion: fade | nullspace
     start_chooses: bool = False          # the start state in eq. (10) (rows with the start)
-    start_localisation: Optional[float] = 0.3    # rows with the start, models without context:
-                                         # condition model.localised(half-width) (None: as fitted)
-    start_localisation_context: bool = True      # the context models' start row (+obj+start) too
+    localisation: Optional[float] = 0.3  # half-width of model.localised in localised_rows (None: none)
+    localised_rows: list = field(default_factory=lambda: ["tacpromp_start", "tacpromp_context",
+                                                          "tacpromp_context_start"])
     execute: Optional[bool] = None     # None: execute when the test demos are the scene's own
     figures: bool = True
     rows: Optional[list] = None        # rows of the results table to run (None: every one)
@@ -148,10 +148,15 @@ def validate(cfg: DictConfig, schema: type = TrainConfig) -> DictConfig:
     if typed.eval.loocv.score not in SCORES:
         raise ConfigError(f"eval.loocv.score must be one of {', '.join(SCORES)}, got "
                           f"{typed.eval.loocv.score!r}")
-    sl = typed.eval.start_localisation
+    sl = typed.eval.localisation
     if sl is not None and not (math.isfinite(sl) and sl > 0):
-        raise ConfigError(f"eval.start_localisation must be null or a positive half-width in "
+        raise ConfigError(f"eval.localisation must be null or a positive half-width in "
                           f"phase units (e.g. 0.3), got {sl}")
+    from .evaluation import ROWS
+    unknown = sorted(set(typed.eval.localised_rows) - set(ROWS))
+    if unknown:
+        raise ConfigError(f"eval.localised_rows names unknown rows {unknown}; rows: "
+                          f"{', '.join(ROWS)}")
     if typed.eval.start_connect not in START_CONNECTS:
         raise ConfigError(f"eval.start_connect must be one of {', '.join(START_CONNECTS)}, got "
                           f"{typed.eval.start_connect!r}")

@@ -122,8 +122,7 @@ def score_execution(arm_kind: str, want: torch.Tensor, s_star: torch.Tensor, res
 
 
 def condition_final(model: TacProMPMixture, s_star: torch.Tensor, start=None, context=None,
-                    start_chooses: bool = False, start_localisation: float | None = None,
-                    localise_context: bool = False):
+                    start_chooses: bool = False, localisation: float | None = None):
     """The posterior given the final tactile state ``s_star`` (eq. 10 picks the component),
     and, where given, the robot's start state ``start`` = (arm (7,), hand (5,)) at step 0 and the
     measured ``context`` ({group: (size,)}). A target far outside the training data is flagged
@@ -137,14 +136,13 @@ def condition_final(model: TacProMPMixture, s_star: torch.Tensor, start=None, co
     everything observed, start included (the ``tacpromp_start`` row before 2026-12-22). Without
     a start state it changes nothing.
 
-    ``start_localisation`` (``eval.start_localisation``): with a start state and a model without
-    context, condition :meth:`TacProMPMixture.localised` of that half-width instead of the model
-    itself (covariance localisation in phase: the start then shapes the transit, not the grasp);
-    None: the model as fitted. ``localise_context`` (``eval.start_localisation_context``): a
-    model with context too (its context at the grasp's phase in the taper)."""
+    ``localisation`` (``eval.localisation`` in the rows of ``eval.localised_rows``): the
+    fitted model chooses the component as above, and :meth:`TacProMPMixture.localised` of that
+    half-width conditions it (covariance localisation in phase: an observed start then shapes
+    the transit, not the grasp); None: the model as fitted."""
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", ExtrapolationWarning)
-        if start is None and context is None:
+        if start is None and context is None and localisation is None:
             return model.condition({"tactile": s_star}, at=-1)
         obs, at = {"tactile": s_star}, {"tactile": -1}
         kw = {"context": context} if context is not None else {}
@@ -155,14 +153,12 @@ def condition_final(model: TacProMPMixture, s_star: torch.Tensor, start=None, co
             if not start_chooses and not {"arm", "hand"} <= left_out:
                 kept = [] if context is None else [g for g in context if g not in left_out]
                 kw["select"] = ["tactile", *kept]
-            if start_localisation is not None and (localise_context or
-                                                   not context_groups(model)):
-                # the fitted model chooses (as without localisation); the localised one
-                # conditions that component
-                chosen = model.condition(obs, at=at, **kw).component
-                return model.localised(start_localisation).condition(
-                    obs, at=at, component=chosen, **kw)
-        return model.condition(obs, at=at, **kw)
+        post = model.condition(obs, at=at, **kw)
+        if localisation is None:
+            return post
+        # the fitted model chose (as without localisation); the localised one conditions that
+        return model.localised(localisation).condition(obs, at=at, component=post.component,
+                                                       **kw)
 
 
 # The rows of the results table: name -> (model, conditioned on the start state, on the context).
@@ -194,9 +190,7 @@ def condition_job(cfg: DictConfig, scene, row: str, model: TacProMPMixture, demo
     context = demo_context(model, record) if use_context else None
     # a run's config.yaml from before the key existed (a replay) had the start choosing
     post = condition_final(model, s_star, start, context,
-                           bool(cfg.eval.get("start_chooses", True)),
-                           cfg.eval.get("start_localisation"),
-                           bool(cfg.eval.get("start_localisation_context", False)))
+                           bool(cfg.eval.get("start_chooses", True)), row_localisation(cfg, row))
     if scene is None:
         return s_star, post, None
     from sim.placement import demo_placement  # PyBullet: only when something is executed
@@ -218,6 +212,14 @@ def condition_job(cfg: DictConfig, scene, row: str, model: TacProMPMixture, demo
                touch_target=(post.mean[-1, tac].detach().cpu().numpy()
                              if cfg.eval.controller == "touch" else None))
     return s_star, post, job
+
+
+def row_localisation(cfg: DictConfig, row: str) -> float | None:
+    """The localisation half-width results row ``row`` conditions with (``eval.localisation``
+    if the row is in ``eval.localised_rows``), None for none; a replayed run's config.yaml from
+    before the keys existed: None."""
+    half = cfg.eval.get("localisation")
+    return half if half is not None and row in (cfg.eval.get("localised_rows") or ()) else None
 
 
 def context_groups(model) -> dict[str, int]:

@@ -29,7 +29,7 @@ from .config import (ConfigError, InferConfig, executor_options, recorded_in, sc
 from .console import Console
 from .datasets import check_user_datasets, dataset_path, read_demos
 from .evaluation import (condition_final, context_groups, demo_context, robot_truth,
-                         score_execution)
+                         row_localisation, score_execution)
 from .report import MEASURE_NAMES
 from .train import read_checkpoint
 
@@ -136,8 +136,10 @@ def _infer(cfg, model, arm_kind: str, source: Path, ds, demos, run_dir: Path,
         ctx = None if context is None else {g: v[None] for g, v in context.items()}
         first = model.preprocess([demos[i]], context=ctx)[0][0, 0]
         start = (first[arm], first[hand])
+    row = ("tacpromp_context" if context is not None else "tacpromp") + \
+        ("_start" if start is not None else "")
     post = condition_final(model, s_star, start, context, bool(cfg.eval.start_chooses),
-                           cfg.eval.start_localisation, bool(cfg.eval.start_localisation_context))
+                           row_localisation(cfg, row))
     out = {"mean": post.mean.detach().cpu().numpy(), "variance": post.variance.cpu().numpy(),
            "component": int(post.component), "mahalanobis": float(post.mahalanobis),
            "extrapolating": bool(post.extrapolating),

@@ -24,14 +24,13 @@ start_chooses: false        # rows with the start state: does it take part in ch
                             # false: no, the touch chooses (the start is drawn regardless of the interaction)
                             # and the start only conditions the motion; true: everything observed chooses
                             # (the tacpromp_start row before 2026-12-22; README, "The touch chooses")
-start_localisation: 0.3     # rows with the start state, models without context: condition the model's
-                            # covariances localised in phase (a Gaspari-Cohn taper of this half-width over
-                            # the basis centres' phase distance, TacProMPMixture.localised), so the start
-                            # shapes the transit and no longer the grasp; null: as fitted (the rows before
+localisation: 0.3           # the rows of localised_rows condition the model's covariances localised in phase
+                            # (a Gaspari-Cohn taper of this half-width over the basis centres' phase distance,
+                            # TacProMPMixture.localised; a context model's context sits at the grasp's phase),
+                            # so an observed start shapes the transit and no longer the grasp; the fitted
+                            # model still chooses the component; null: every row as fitted (the rows before
                             # 2026-12-22 #11; README, "Covariance localisation in the +start rows")
-start_localisation_context: true  # the context model's start row (tacpromp_context_start) localised too
-                            # (its context at the grasp's phase in the taper); false: as fitted (before
-                            # 2026-12-22 #11)
+localised_rows: [tacpromp_start, tacpromp_context, tacpromp_context_start]   # the paper's rows: never by default
 controller: position        # position | inverse_dynamics (sim/executor.py) | touch (beyond the paper:
                             # the final closure driven by the anticipated touch)
 execute: null               # run the inferred motions in simulation (else score the predictions);

@@ -75,10 +75,10 @@ def test_a_model_whose_independent_leaves_the_start_out_is_conditioned_as_it_say
         assert torch.equal(post.mean, own.mean)
 
 
-def test_start_localisation_conditions_the_localised_model_on_the_touch_choice():
-    """eval.start_localisation: with a start, the component is the one the fitted model's touch
-    chooses (the touch-only row's), and the motion is the localised model's posterior on it;
-    without a start, or with a context model, nothing changes."""
+def test_localisation_conditions_the_localised_model_on_the_fitted_choice():
+    """eval.localisation in a localised row: with a start, the component is the one the fitted
+    model's touch chooses (the touch-only row's), and the motion is the localised model's
+    posterior on it; without localisation nothing changes; a context model likewise."""
     model, demos, labels = _model_and_demos()
     model.fit(demos)
     traj = _resampled(model, demos)
@@ -86,7 +86,7 @@ def test_start_localisation_conditions_the_localised_model_on_the_touch_choice()
     for i, j in ((1, 4), (9, 20), (17, 2)):
         s_star, start = traj[i, -1, TAC], (traj[j, 0, ARM], traj[j, 0, HAND])
         touch_only = condition_final(model, s_star)
-        post = condition_final(model, s_star, start, start_localisation=0.3)
+        post = condition_final(model, s_star, start, localisation=0.3)
         assert int(post.component) == int(touch_only.component)
         want = loc.condition({"tactile": s_star, "arm": start[0], "hand": start[1]},
                              at={"tactile": -1, "arm": 0, "hand": 0},
@@ -94,20 +94,24 @@ def test_start_localisation_conditions_the_localised_model_on_the_touch_choice()
         assert torch.equal(post.mean, want.mean)
         plain = condition_final(model, s_star, start)
         assert not torch.allclose(post.mean, plain.mean)      # the localisation did something
-        assert torch.equal(condition_final(model, s_star, start_localisation=0.3).mean,
-                           touch_only.mean)
+        # touch alone, localised: the touch's component, the localised posterior
+        alone = condition_final(model, s_star, localisation=0.3)
+        assert int(alone.component) == int(touch_only.component)
+        assert torch.equal(alone.mean, loc.condition({"tactile": s_star}, at={"tactile": -1},
+                                                     component=touch_only.component).mean)
     cmodel, demos, _ = _model_and_demos(context={"object": 3})
     ctx = torch.rand(len(demos), 3, generator=torch.Generator().manual_seed(3),
                      dtype=torch.float64)
     cmodel.fit(demos, context={"object": ctx})
     traj = _resampled(cmodel, demos)
     s_star, start = traj[2, -1, TAC], (traj[20, 0, ARM], traj[20, 0, HAND])
-    a = condition_final(cmodel, s_star, start, {"object": ctx[5]}, start_localisation=0.3)
     b = condition_final(cmodel, s_star, start, {"object": ctx[5]})
-    assert torch.equal(a.mean, b.mean)
-    # eval.start_localisation_context: the context model localised too, on the fitted choice
-    c = condition_final(cmodel, s_star, start, {"object": ctx[5]}, start_localisation=0.3,
-                        localise_context=True)
+    own = cmodel.condition({"tactile": s_star, "arm": start[0], "hand": start[1]},
+                           at={"tactile": -1, "arm": 0, "hand": 0}, context={"object": ctx[5]},
+                           select=["tactile", "object"])
+    assert torch.equal(b.mean, own.mean)
+    # the context model localised, on the fitted choice
+    c = condition_final(cmodel, s_star, start, {"object": ctx[5]}, localisation=0.3)
     assert int(c.component) == int(b.component)
     want = cmodel.localised(0.3).condition(
         {"tactile": s_star, "arm": start[0], "hand": start[1]},
@@ -115,3 +119,21 @@ def test_start_localisation_conditions_the_localised_model_on_the_touch_choice()
         select=["tactile", "object"], component=b.component)
     assert torch.equal(c.mean, want.mean)
     assert not torch.allclose(c.mean, b.mean)
+
+
+def test_the_rows_localised_are_those_the_config_names(compose_cfg):
+    """row_localisation: eval.localisation in the rows of eval.localised_rows (by default every
+    row but the paper's two), None elsewhere, and None for a replayed config without the keys."""
+    from omegaconf import OmegaConf
+
+    from tacpromp_app.evaluation import ROWS, row_localisation
+    cfg = compose_cfg()
+    assert {r for r in ROWS if row_localisation(cfg, r) is not None} == \
+        {"tacpromp_start", "tacpromp_context", "tacpromp_context_start"}
+    assert row_localisation(cfg, "tacpromp_start") == 0.3
+    cfg = compose_cfg("eval.localisation=null")
+    assert all(row_localisation(cfg, r) is None for r in ROWS)
+    cfg = compose_cfg("eval.localised_rows=[tacpromp_context]", "eval.localisation=0.25")
+    assert [r for r in ROWS if row_localisation(cfg, r)] == ["tacpromp_context"]
+    old = OmegaConf.create({"eval": {"start_chooses": True}})
+    assert row_localisation(old, "tacpromp_start") is None

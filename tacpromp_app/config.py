@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import inspect
 import json
-import math
 import re
 import time
 from dataclasses import dataclass, field
@@ -148,10 +147,13 @@ def validate(cfg: DictConfig, schema: type = TrainConfig) -> DictConfig:
     if typed.eval.loocv.score not in SCORES:
         raise ConfigError(f"eval.loocv.score must be one of {', '.join(SCORES)}, got "
                           f"{typed.eval.loocv.score!r}")
-    sl = typed.eval.localisation
-    if sl is not None and not (math.isfinite(sl) and sl > 0):
-        raise ConfigError(f"eval.localisation must be null or a positive half-width in "
-                          f"phase units (e.g. 0.3), got {sl}")
+    if typed.eval.localisation is not None:
+        from tacpromp_torch.localisation import check_half_width
+        try:
+            check_half_width(typed.eval.localisation)
+        except ValueError as e:
+            raise ConfigError(f"eval.localisation must be null or a positive half-width: "
+                              f"{e}") from None
     from .evaluation import ROWS
     unknown = sorted(set(typed.eval.localised_rows) - set(ROWS))
     if unknown:

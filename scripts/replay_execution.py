@@ -61,7 +61,7 @@ def replay(run_dir: str | Path, row: str, demo: int) -> dict:
     record = test_ds.demos[demo]
     scene = scene_config(cfg)
     # the evaluation's own job; the world is built here (where the objects stood) to read it
-    _, post, job = condition_job(cfg, scene, row, model, test_demos[demo], record, truth[demo])
+    _, post, job, _ = condition_job(cfg, scene, row, model, test_demos[demo], record, truth[demo])
     placement = job.pop("placement")
     label = int(record.label)
     world = World.build(placed_scene(scene, placement) if placement else scene)

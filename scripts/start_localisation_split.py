@@ -30,8 +30,12 @@ def main() -> None:
     ap.add_argument("--half-widths", default="0.25,0.3,0.35")
     ap.add_argument("--folds", type=int, default=4)
     ap.add_argument("--figure", default=None, help="save the mean error per phase step here")
+    ap.add_argument("--blend", action="store_true",
+                    help="score each predicted arm pose path as the executor runs it from the "
+                         "demo's start: sim.executor.blend_from over START_BLEND (pose arms)")
+    ap.add_argument("--threads", type=int, default=1)
     args = ap.parse_args()
-    torch.set_num_threads(1)
+    torch.set_num_threads(args.threads)
     warnings.filterwarnings("ignore", category=UserWarning)
     from pathlib import Path
 
@@ -40,6 +44,7 @@ def main() -> None:
     from tacpromp_app.config import model_kwargs
     from tacpromp_app.datasets import read_demos
     from tacpromp_app.evaluation import condition_final
+    from sim.executor import START_BLEND, blend_from
     from tacpromp_torch import TacProMPMixture
 
     conf = Path(__file__).resolve().parents[1] / "conf"
@@ -66,7 +71,11 @@ def main() -> None:
                 [(f"start, L={w}", condition_final(model, s, start, localisation=w))
                  for w in widths]
             for name, post in posts:
-                e = (post.mean[:, pos] - truth[:, pos]).norm(dim=-1) * 100
+                path = post.mean[:, sl["arm"]]
+                if args.blend:
+                    path = torch.as_tensor(blend_from(path.numpy().copy(),
+                                                      truth[0, sl["arm"]].numpy(), START_BLEND))
+                e = (path[:, :3] - truth[:, pos]).norm(dim=-1) * 100
                 r = res.setdefault(name, {k: [] for k in ("traj", "grasp", "hand", "other",
                                                           "tenths", "steps")})
                 r["steps"].append(e.numpy())

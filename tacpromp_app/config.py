@@ -72,6 +72,7 @@ class EvalConfig:
     max_joint_speed: Optional[float] = 6.0    # rad/s: the arm never commanded faster (every row)
     start_connect: str = "fade"          # from the robot's start into the motion: fade | nullspace
     start_chooses: bool = False          # the start state in eq. (10) (rows with the start)
+    start_model: str = "blend"           # rows with the start: blend from it | condition on it
     localisation: Optional[float] = 0.3  # half-width of model.localised in localised_rows (None: none)
     localised_rows: list = field(default_factory=lambda: ["tacpromp_start", "tacpromp_context",
                                                           "tacpromp_context_start"])
@@ -159,6 +160,10 @@ def validate(cfg: DictConfig, schema: type = TrainConfig) -> DictConfig:
     if unknown:
         raise ConfigError(f"eval.localised_rows names unknown rows {unknown}; rows: "
                           f"{', '.join(ROWS)}")
+    from .evaluation import START_MODELS
+    if typed.eval.start_model not in START_MODELS:
+        raise ConfigError(f"eval.start_model must be one of {', '.join(START_MODELS)}, got "
+                          f"{typed.eval.start_model!r}")
     if typed.eval.start_connect not in START_CONNECTS:
         raise ConfigError(f"eval.start_connect must be one of {', '.join(START_CONNECTS)}, got "
                           f"{typed.eval.start_connect!r}")

@@ -167,14 +167,61 @@ ROWS = {"tacpromp": ("tacpromp", False, False), "promp": ("promp", False, False)
         "tacpromp_start": ("tacpromp", True, False),
         "tacpromp_context": ("tacpromp_context", False, True),
         "tacpromp_context_start": ("tacpromp_context", True, True)}
+# The row each row with the start state is without it (eval.start_model=blend conditions as that).
+WITHOUT_START = {"tacpromp_start": "tacpromp", "tacpromp_context_start": "tacpromp_context"}
+# How the rows with the start state take it in (eval.start_model).
+START_MODELS = ("condition", "blend")
+
+
+def row_posterior(cfg: DictConfig, row: str, model: TacProMPMixture, s_star: torch.Tensor,
+                  start=None, context=None):
+    """The posterior of results row ``row`` (:data:`ROWS`) given the final touch ``s_star``, the
+    robot's start state ``start`` (arm, hand) and the measured ``context``.
+
+    ``eval.start_model=blend`` (the default since 2026-12-22 #12): the start conditions
+    nothing; the posterior is that of the row without it (:data:`WITHOUT_START`, with that
+    row's localisation) and the start enters as the executor connects every motion to where the
+    robot stands (:func:`blend_start`). ``condition``: the start state conditions the model
+    with the touch (:func:`condition_final`, with the row's localisation). A replayed run's
+    config.yaml from before the key: condition (and, before ``eval.start_chooses``, the start
+    choosing)."""
+    if start is not None and cfg.eval.get("start_model", "condition") == "blend":
+        row, start = WITHOUT_START.get(row, row), None
+    return condition_final(model, s_star, start, context,
+                           bool(cfg.eval.get("start_chooses", True)), row_localisation(cfg, row))
+
+
+def blend_start(mean: torch.Tensor, start, layout, arm_kind: str) -> torch.Tensor:
+    """The motion ``mean`` (T, D) in raw units moved to begin at the robot's start state
+    ``start`` = (arm (7,), hand (5,)) as the executor connects a motion to where the robot
+    stands (``sim.executor``): the offset at step 0 fades out by minimum jerk over the first
+    ``START_BLEND`` of the steps, for a pose arm as a translation and a rotation about one axis
+    (``blend_from``), for joints and the hand joint by joint (without the executor's clip to
+    the joint limits). What a row with ``eval.start_model=blend`` predicts; float64, CPU."""
+    from sim.executor import START_BLEND, blend_from, start_fade   # the executor's own blend
+    out = mean.detach().double().cpu().clone()
+    arm, hand = layout.slices["arm"], layout.slices["hand"]
+    a0, h0 = (torch.as_tensor(x).detach().double().cpu() for x in start)
+    fade = torch.as_tensor(start_fade(len(out), START_BLEND))[:, None]
+    if arm_kind == "pose":
+        poses = out[:, arm].numpy().copy()
+        poses[:, 3:] /= np.linalg.norm(poses[:, 3:], axis=1, keepdims=True)
+        out[:, arm] = torch.as_tensor(blend_from(poses, a0.numpy(), START_BLEND))
+    else:
+        out[:, arm] += fade * (a0 - out[0, arm])
+    out[:, hand] += fade * (h0 - out[0, hand])
+    return out
 
 
 def condition_job(cfg: DictConfig, scene, row: str, model: TacProMPMixture, demo: torch.Tensor,
                   record, truth: torch.Tensor):
-    """What results row ``row`` does with one test demo: ``(s_star, post, job)``, its final
-    touch (the target), the posterior (conditioned as the row says, :data:`ROWS`) and the
-    keyword arguments of ``sim.executor.execute(scene, **job)`` that execute the posterior mean
-    there (None without a ``scene``: predictions scored, nothing executed).
+    """What results row ``row`` does with one test demo: ``(s_star, post, job, path)``, its
+    final touch (the target), the posterior (conditioned as the row says, :data:`ROWS`,
+    :func:`row_posterior`), the keyword arguments of ``sim.executor.execute(scene, **job)``
+    that execute the posterior mean there (None without a ``scene``: predictions scored,
+    nothing executed) and the motion the row predicts (T, D): the posterior mean, or with
+    ``eval.start_model=blend`` in a row with the start, that mean blended from the start
+    (:func:`blend_start`; the executor, given the start, blends the same way).
 
     ``demo`` is the test demo (T, D) as the model reads it, ``record`` its dataset entry (label,
     seed, recorded arrays) and ``truth`` its resampled trajectory (T, D) in raw units, whose
@@ -188,11 +235,12 @@ def condition_job(cfg: DictConfig, scene, row: str, model: TacProMPMixture, demo
     s_star = demo[-1, tac].to(model.mean)
     start = (truth[0, arm], truth[0, hand]) if use_start else None
     context = demo_context(model, record) if use_context else None
-    # a run's config.yaml from before the key existed (a replay) had the start choosing
-    post = condition_final(model, s_star, start, context,
-                           bool(cfg.eval.get("start_chooses", True)), row_localisation(cfg, row))
+    post = row_posterior(cfg, row, model, s_star, start, context)
+    path = post.mean
+    if start is not None and cfg.eval.get("start_model", "condition") == "blend":
+        path = blend_start(post.mean, start, layout, cfg.data.arm)
     if scene is None:
-        return s_star, post, None
+        return s_star, post, None, path
     from sim.placement import demo_placement  # PyBullet: only when something is executed
     label = int(record.label)
     # the object the test demo grasped: holding another one is a failure
@@ -211,7 +259,7 @@ def condition_job(cfg: DictConfig, scene, row: str, model: TacProMPMixture, demo
                # controller=touch: the final closure towards the anticipated touch
                touch_target=(post.mean[-1, tac].detach().cpu().numpy()
                              if cfg.eval.controller == "touch" else None))
-    return s_star, post, job
+    return s_star, post, job, path
 
 
 def row_localisation(cfg: DictConfig, row: str) -> float | None:
@@ -351,7 +399,8 @@ def evaluate(cfg: DictConfig, models: dict, train_demos, train_labels, test_ds, 
         per_row[name] = entries = []
         for i, demo in enumerate(test_demos):
             record = test_ds.demos[i]
-            s_star, post, job = condition_job(cfg, scene, name, model, demo, record, truth[i])
+            s_star, post, job, path = condition_job(cfg, scene, name, model, demo, record,
+                                                    truth[i])
             label = int(record.label)
             interaction = (maps[model_name].get(int(post.component), -1)
                            if model_name != "promp" else None)
@@ -361,8 +410,8 @@ def evaluate(cfg: DictConfig, models: dict, train_demos, train_labels, test_ds, 
                    "extrapolating": bool(post.extrapolating)}
             entries.append((row, s_star))
             if scene is None:  # score the prediction itself against the test demo
-                row.update(robot_errors(cfg.data.arm, truth[i],
-                                        post.mean.detach().double().cpu(), layout))
+                row.update(robot_errors(cfg.data.arm, truth[i], path.detach().double().cpu(),
+                                        layout))
                 row["failure"] = None
                 continue
             jobs.append(job)

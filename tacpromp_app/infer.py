@@ -28,8 +28,8 @@ from .config import (ConfigError, InferConfig, executor_options, recorded_in, sc
                      validate)
 from .console import Console
 from .datasets import check_user_datasets, dataset_path, read_demos
-from .evaluation import (condition_final, context_groups, demo_context, robot_truth,
-                         row_localisation, score_execution)
+from .evaluation import (blend_start, context_groups, demo_context, robot_truth, row_posterior,
+                         score_execution)
 from .report import MEASURE_NAMES
 from .train import read_checkpoint
 
@@ -138,9 +138,11 @@ def _infer(cfg, model, arm_kind: str, source: Path, ds, demos, run_dir: Path,
         start = (first[arm], first[hand])
     row = ("tacpromp_context" if context is not None else "tacpromp") + \
         ("_start" if start is not None else "")
-    post = condition_final(model, s_star, start, context, bool(cfg.eval.start_chooses),
-                           row_localisation(cfg, row))
-    out = {"mean": post.mean.detach().cpu().numpy(), "variance": post.variance.cpu().numpy(),
+    post = row_posterior(cfg, row, model, s_star, start, context)
+    blended = start is not None and cfg.eval.start_model == "blend"
+    # the motion: the posterior mean, or blended from the start (eval.start_model=blend)
+    path = blend_start(post.mean, start, model.layout, arm_kind) if blended else post.mean
+    out = {"mean": path.detach().cpu().numpy(), "variance": post.variance.cpu().numpy(),
            "component": int(post.component), "mahalanobis": float(post.mahalanobis),
            "extrapolating": bool(post.extrapolating),
            "component_probs": post.component_probs.cpu().numpy(),
@@ -152,7 +154,8 @@ def _infer(cfg, model, arm_kind: str, source: Path, ds, demos, run_dir: Path,
         con.line("object pose (x m, y m, yaw rad): " + "; ".join(
             f"{g} {np.round(c.cpu().numpy(), 4).tolist()}" for g, c in context.items()))
     if start is not None:
-        con.line("start state: the demo's arm pose and hand at step 0")
+        con.line("start state: the demo's arm pose and hand at step 0"
+                 + (", blended into the motion (eval.start_model=blend)" if blended else ""))
     if out["extrapolating"]:
         con.line(f"warning: the desired tactile response lies far outside the training data "
                  f"(Mahalanobis distance {out['mahalanobis']:.3g} under component "
@@ -178,7 +181,9 @@ def _infer(cfg, model, arm_kind: str, source: Path, ds, demos, run_dir: Path,
         target = (scene.interactions[label].object
                   if 0 <= label < len(scene.interactions) else None)
         with con.stage("execute") as say:
-            res = execute(scene, out["mean"][:, arm], out["mean"][:, hand], arm_kind=arm_kind,
+            # the posterior mean; given the start, the executor blends from it (as blend_start)
+            motion = post.mean.detach().cpu().numpy()
+            res = execute(scene, motion[:, arm], motion[:, hand], arm_kind=arm_kind,
                           target=target,
                           sensor_noise=cfg.data.sensor_noise, seed=int(record.seed),
                           **executor_options(cfg), placement=placement or None,

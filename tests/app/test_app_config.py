@@ -31,6 +31,7 @@ def test_bad_configs_and_files_give_clear_errors(tmp_path, make_cfg):
     ("eval.loocv.rule=lowest", "^eval.loocv.rule must be relative or one_se"),
     ("eval.localisation=-0.3", "^eval.localisation must be null or a positive"),
     ("eval.localisation=nan", "^eval.localisation must be null or a positive"),
+    ("eval.start_model=both", "^eval.start_model must be one of condition, blend"),
     ("eval.localised_rows=[tacpromp_begin]", "^eval.localised_rows names unknown rows"),
     ("eval.loocv.max_components=0", "^eval.loocv.max_components"),
     ("eval.loocv.n_init=0", "^eval.loocv.n_init must be an int >= 1"),

@@ -116,6 +116,13 @@ def test_a_tiny_simulated_moved_experiment(tmp_path, compose_cfg):
         assert entry["n_test"] == 2
         for m in ("arm_position_cm", "tactile_N", "arm_position_cm_traj"):
             assert all(math.isfinite(v) for v in entry["all"][m]), (name, m)
+    # eval.start_model=blend (the default): +obj+start is +object's posterior executed from the
+    # same start state (both rows of a moved scene start there), so PyBullet gives the same run
+    by = {(r["model"], r["demo"]): r for r in results["per_demo"]}
+    for d in range(2):
+        a, b = by["tacpromp_context_start", d], by["tacpromp_context", d]
+        for m in ("arm_position_cm_traj", "hand_rad_traj", "tactile_N", "failure"):
+            assert a[m] == b[m], (d, m)
     # infer.py executes the framed context model (start_object) from the demo's start state
     # and scores it as the evaluation scored that row
     out = infer(compose_cfg("+exp=hardness_moved", f"data.root={tmp / 'data'}",

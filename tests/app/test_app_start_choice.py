@@ -137,3 +137,77 @@ def test_the_rows_localised_are_those_the_config_names(compose_cfg):
     assert [r for r in ROWS if row_localisation(cfg, r)] == ["tacpromp_context"]
     old = OmegaConf.create({"eval": {"start_chooses": True}})
     assert row_localisation(old, "tacpromp_start") is None
+
+
+def _min_jerk_fade(T, share):
+    """1 at step 0 falling by minimum jerk to 0 at step round(share (T - 1)), written out."""
+    n = round(share * (T - 1))
+    s = [min(t / n, 1.0) for t in range(T)]
+    return torch.tensor([1 - (10 * x ** 3 - 15 * x ** 4 + 6 * x ** 5) for x in s],
+                        dtype=torch.float64)
+
+
+def test_blend_start_moves_the_motion_to_the_start_as_the_executor_connects_it():
+    """blend_start: the offset to the start fades out by minimum jerk over the first
+    START_BLEND of the steps (positions, hand, joints by the closed form); step 0 is the start
+    (the orientation too, up to the quaternion's sign); after the blend the motion is the mean's."""
+    from sim.executor import START_BLEND
+    from tacpromp_app.evaluation import blend_start
+    from tacpromp_torch.layout import ChannelLayout
+    layout = ChannelLayout(LAYOUT)
+    g = torch.Generator().manual_seed(0)
+    T = 50
+    mean = torch.randn(T, 27, generator=g, dtype=torch.float64)
+    q = torch.randn(4, dtype=torch.float64, generator=g) + \
+        0.05 * torch.randn(T, 4, generator=g, dtype=torch.float64).cumsum(0)   # a smooth turn
+    mean[:, 23:27] = q / q.norm(dim=-1, keepdim=True)
+    q0 = torch.randn(4, generator=g, dtype=torch.float64)
+    start = (torch.cat([torch.randn(3, generator=g, dtype=torch.float64), q0 / q0.norm()]),
+             torch.randn(5, generator=g, dtype=torch.float64))
+    fade = _min_jerk_fade(T, START_BLEND)[:, None]
+    n = round(START_BLEND * (T - 1))
+    for kind in ("pose", "joints"):
+        out = blend_start(mean, start, layout, kind)
+        assert torch.allclose(out[:, HAND], mean[:, HAND] + fade * (start[1] - mean[0, HAND]))
+        assert torch.equal(out[:, TAC], mean[:, TAC])
+        assert torch.allclose(out[n:, :23], mean[n:, :23])
+        # the orientation after the blend: the mean's (a quaternion up to its sign)
+        assert torch.allclose((out[n:, 23:] * mean[n:, 23:]).sum(-1).abs(),
+                              torch.ones(T - n, dtype=torch.float64))
+        if kind == "joints":
+            assert torch.allclose(out[:, ARM], mean[:, ARM] + fade * (start[0] - mean[0, ARM]))
+            assert torch.allclose(out[n:], mean[n:])
+            continue
+        pos = mean[:, 20:23] + fade * (start[0][:3] - mean[0, 20:23])
+        assert torch.allclose(out[:, 20:23], pos)
+        assert torch.isclose(abs(out[0, 23:] @ start[0][3:]), torch.tensor(1.0).double())
+        assert torch.allclose(out[:, 23:].norm(dim=-1), torch.ones(T, dtype=torch.float64))
+
+
+def test_start_model_blend_conditions_as_the_row_without_the_start(compose_cfg):
+    """eval.start_model=blend (the default): tacpromp_start's posterior is tacpromp's and
+    tacpromp_context_start's is tacpromp_context's (with its localisation), whatever the start;
+    condition: the start conditions them (localised)."""
+    from tacpromp_app.evaluation import row_posterior
+    model, demos, _ = _model_and_demos()
+    model.fit(demos)
+    traj = _resampled(model, demos)
+    s_star, start = traj[3, -1, TAC], (traj[11, 0, ARM], traj[11, 0, HAND])
+    blend, cond = compose_cfg(), compose_cfg("eval.start_model=condition")
+    assert blend.eval.start_model == "blend"                    # the default
+    a = row_posterior(blend, "tacpromp_start", model, s_star, start)
+    assert torch.equal(a.mean, row_posterior(blend, "tacpromp", model, s_star).mean)
+    assert torch.equal(a.mean, condition_final(model, s_star).mean)
+    b = row_posterior(cond, "tacpromp_start", model, s_star, start)
+    assert torch.equal(b.mean, condition_final(model, s_star, start, localisation=0.3).mean)
+    assert not torch.allclose(a.mean[0], b.mean[0])
+    cmodel, demos, _ = _model_and_demos(context={"object": 3})
+    ctx = torch.rand(len(demos), 3, generator=torch.Generator().manual_seed(3),
+                     dtype=torch.float64)
+    cmodel.fit(demos, context={"object": ctx})
+    traj = _resampled(cmodel, demos)
+    s_star, start = traj[2, -1, TAC], (traj[20, 0, ARM], traj[20, 0, HAND])
+    c = row_posterior(blend, "tacpromp_context_start", cmodel, s_star, start, {"object": ctx[5]})
+    want = condition_final(cmodel, s_star, context={"object": ctx[5]}, localisation=0.3)
+    assert torch.equal(c.mean, want.mean)
+    assert int(c.component) == int(want.component)

@@ -12,7 +12,9 @@ each one is most responsible for in the fitted part. Models (``--marginals``): `
 (every component its own marginal of the context), ``shared`` (the context's marginal shared
 by the components: ``shared_marginal=[context groups]``), ``shared_start`` (the context's and
 the start state's: ``+ ["arm", "hand"]``). ``--localise L ...``: the rows that select by touch
-also conditioned on ``model.localised(L, context_phase=--context-phase)``. 1 torch thread;
+also conditioned on ``model.localised(L, context_phase=--context-phase)``. ``--blend``: every
+predicted arm path scored as the executor runs it from the demo's start (``blend_from``, the
+start's offset fading out over ``START_BLEND``). 1 torch thread;
 prints the CPU time of each fit.
 """
 from __future__ import annotations
@@ -42,11 +44,15 @@ def main() -> None:
                          "touch chooses the component)")
     ap.add_argument("--context-phase", type=float, default=1.0,
                     help="where the context sits in the localisation's taper (phase 0-1)")
+    ap.add_argument("--blend", action="store_true",
+                    help="score each predicted arm pose path as the executor runs it from the "
+                         "demo's start: sim.executor.blend_from over START_BLEND")
     args = ap.parse_args()
 
     import torch
     torch.set_num_threads(1)
     warnings.simplefilter("ignore")
+    from sim.executor import START_BLEND, blend_from
     from tacpromp_torch import TacProMPMixture, load_dataset
 
     ds = load_dataset(args.dataset)
@@ -112,8 +118,13 @@ def main() -> None:
                             obs, context=cb, component=chosen, **kw)
                 for name, post in runs.items():
                     pred = torch.tensor([to_label.get(c, -1) for c in post.component.tolist()])
-                    grasp = (post.mean[:, -1, pos] - truth[:, -1, pos]).norm(dim=-1) * 100
-                    whole = (post.mean[..., pos] - truth[..., pos]).norm(dim=-1).mean(-1) * 100
+                    path = post.mean[..., arm]
+                    if args.blend:          # as the executor runs it from the demo's start
+                        path = torch.stack([torch.as_tensor(blend_from(
+                            p.numpy().copy(), t0.numpy(), START_BLEND))
+                            for p, t0 in zip(path, truth[:, 0, arm])])
+                    grasp = (path[:, -1, :3] - truth[:, -1, pos]).norm(dim=-1) * 100
+                    whole = (path[..., :3] - truth[..., pos]).norm(dim=-1).mean(-1) * 100
                     ok = int((pred == labels[b]).sum())
                     print(f"| {rep} | {frame} | {marginal} | {name} | {ok}/{len(b)} | "
                           f"{float(grasp.mean()):.2f} | {float(whole.mean()):.2f} |")

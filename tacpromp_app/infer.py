@@ -10,8 +10,10 @@ RMSE (eq. 12); ``render`` adds pictures of the execution.
 A context model (``tacpromp_context.ckpt`` of a moved-object experiment) is conditioned on the
 object's pose too: ``target.object_pose=[x,y,yaw]`` (metres, radians, world frame; a model with
 several context groups takes ``{group: [x,y,yaw]}``), by default the target demo's measured
-placement; the execution puts the object there. ``target.start=demo`` conditions on the
-demo's start state (arm pose and hand at step 0) and executes from it.
+placement; the execution puts the object there. ``target.start=demo`` takes the demo's
+start state (arm pose and hand at step 0) as the evaluation's rows with the start do
+(``eval.start_model``: the saved mean blended from it, or conditioned on it) and executes
+from it.
 """
 from __future__ import annotations
 

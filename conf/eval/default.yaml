@@ -24,6 +24,12 @@ start_chooses: false        # rows with the start state: does it take part in ch
                             # false: no, the touch chooses (the start is drawn regardless of the interaction)
                             # and the start only conditions the motion; true: everything observed chooses
                             # (the tacpromp_start row before 2026-12-22; README, "The touch chooses")
+start_model: blend          # rows with the start state (tacpromp_start, tacpromp_context_start): blend: the start
+                            # conditions nothing; the posterior is the row's without the start (tacpromp,
+                            # tacpromp_context) and the motion is blended from the start as the executor connects
+                            # every motion to where the robot stands (the offset fading out by minimum jerk over
+                            # the first 40 %); condition: the start conditions the model with the touch
+                            # (localised, below; the default before 2026-12-22 #12; README, "The start by blending")
 localisation: 0.3           # the rows of localised_rows condition the model's covariances localised in phase
                             # (a Gaspari-Cohn taper of this half-width over the basis centres' phase distance,
                             # TacProMPMixture.localised; a context model's context sits at the grasp's phase),

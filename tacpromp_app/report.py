@@ -34,12 +34,13 @@ ROW_LABELS = (("promp", "ProMPs"), ("tacpromp", "TacProMPs"),
               ("tacpromp_start", "TacProMPs+start"), ("tacpromp_context", "TacProMPs+object"),
               ("tacpromp_context_start", "TacProMPs+obj+start"))
 ROW_NOTES = {
-    "tacpromp_start": "TacProMPs+start: also conditioned on the robot's start state (the test "
-                      "demo's arm pose and hand at step 0), executed from that state",
+    "tacpromp_start": "TacProMPs+start: TacProMPs with the robot's start state (the test "
+                      "demo's arm pose and hand at step 0), executed from that state, the motion "
+                      "blended from it (eval.start_model=blend) or conditioned on it (condition)",
     "tacpromp_context": "TacProMPs+object: the context model, conditioned on the final touch "
                         "and the measured placement of the objects",
-    "tacpromp_context_start": "TacProMPs+obj+start: the context model, conditioned on the "
-                              "final touch, the measured placement and the start state"}
+    "tacpromp_context_start": "TacProMPs+obj+start: TacProMPs+object with the start state, "
+                              "taken in the same way"}
 
 
 def rows_of(table: dict) -> list[tuple[str, str]]:

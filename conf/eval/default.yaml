@@ -37,6 +37,7 @@ localisation: 0.3           # the rows of localised_rows condition the model's c
                             # model still chooses the component; null: every row as fitted (the rows before
                             # 2026-12-22 #11; README, "Covariance localisation in the +start rows")
 localised_rows: [tacpromp_start, tacpromp_context, tacpromp_context_start]   # the paper's rows: never by default
+                            # (with start_model=blend a start row conditions as its row without the start)
 controller: position        # position | inverse_dynamics (sim/executor.py) | touch (beyond the paper:
                             # the final closure driven by the anticipated touch)
 execute: null               # run the inferred motions in simulation (else score the predictions);

@@ -5,6 +5,7 @@ eq. (11), interaction recognition and failures.
 """
 from __future__ import annotations
 
+import copy
 import multiprocessing as mp
 import warnings
 
@@ -337,11 +338,55 @@ def _execute_job(job: dict):
     return execute(_SCENE, **job)
 
 
+def same_job(a, b) -> bool:
+    """Whether two execution jobs (or any of their values) are equal value for value: arrays
+    and tensors element for element (a NaN never equals), dicts key for key, sequences item for
+    item, anything else by ``==`` within the same type."""
+    if isinstance(a, np.ndarray) or isinstance(b, np.ndarray):
+        return (isinstance(a, np.ndarray) and isinstance(b, np.ndarray) and a.dtype == b.dtype
+                and a.shape == b.shape and bool(np.array_equal(a, b)))
+    if isinstance(a, torch.Tensor) or isinstance(b, torch.Tensor):
+        return (isinstance(a, torch.Tensor) and isinstance(b, torch.Tensor)
+                and a.dtype == b.dtype and a.shape == b.shape and torch.equal(a, b))
+    if isinstance(a, dict):
+        return isinstance(b, dict) and a.keys() == b.keys() and all(same_job(a[k], b[k])
+                                                                    for k in a)
+    if isinstance(a, (list, tuple)):
+        return type(a) is type(b) and len(a) == len(b) and all(map(same_job, a, b))
+    return type(a) is type(b) and bool(a == b)
+
+
 def execute_all(scene, jobs: list[dict], workers: int = 1, threads: int = 1):
     """``sim.executor.execute(scene, **job)`` of every job, yielded in the order of ``jobs``:
     in this process (``workers=1``) or in ``workers`` processes (``threads`` torch threads
     each). Every execution builds its own world and draws from its own seed, so the results
-    are the same whatever ``workers``."""
+    are the same whatever ``workers``, and a job equal to an earlier one (:func:`same_job`;
+    e.g. a moved scene's ``tacpromp_context_start`` and ``tacpromp_context`` with
+    ``eval.start_model=blend``) is executed once and its result copied."""
+    first, by_seed = [], {}
+    for j, job in enumerate(jobs):
+        seen = by_seed.setdefault(job.get("seed"), [])
+        match = next((u for u in seen if same_job(jobs[u], job)), None)
+        if match is None:
+            seen.append(j)
+        first.append(j if match is None else match)
+    unique = [j for j, f in enumerate(first) if f == j]
+    copied = {f for j, f in enumerate(first) if f != j}
+    kept, results = {}, _execute_each(scene, [jobs[u] for u in unique], workers, threads)
+    for j, f in enumerate(first):
+        if f == j:
+            res = next(results)
+            if j in copied:
+                kept[j] = res
+            yield res
+        else:
+            yield copy.deepcopy(kept[f])
+    for _ in results:            # none left: lets the pool close
+        pass
+
+
+def _execute_each(scene, jobs: list[dict], workers: int, threads: int):
+    """:func:`execute_all` of distinct jobs."""
     workers = max(1, min(int(workers), len(jobs)))
     if workers == 1:
         from sim.executor import execute  # PyBullet is loaded only when something is executed

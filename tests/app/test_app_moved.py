@@ -117,7 +117,8 @@ def test_a_tiny_simulated_moved_experiment(tmp_path, compose_cfg):
         for m in ("arm_position_cm", "tactile_N", "arm_position_cm_traj"):
             assert all(math.isfinite(v) for v in entry["all"][m]), (name, m)
     # eval.start_model=blend (the default): +obj+start is +object's posterior executed from the
-    # same start state (both rows of a moved scene start there), so PyBullet gives the same run
+    # same start state (both rows of a moved scene start there): the same job, the same run
+    # (executed once, execute_all copying it; PyBullet is deterministic per job either way)
     by = {(r["model"], r["demo"]): r for r in results["per_demo"]}
     for d in range(2):
         a, b = by["tacpromp_context_start", d], by["tacpromp_context", d]

@@ -32,7 +32,7 @@ def main() -> None:
     ap.add_argument("--figure", default=None, help="save the mean error per phase step here")
     ap.add_argument("--blend", action="store_true",
                     help="score each predicted arm pose path as the executor runs it from the "
-                         "demo's start: sim.executor.blend_from over START_BLEND (pose arms)")
+                         "demo's start: sim.blend.blend_from over START_BLEND (pose arms)")
     ap.add_argument("--threads", type=int, default=1)
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
@@ -44,7 +44,7 @@ def main() -> None:
     from tacpromp_app.config import model_kwargs
     from tacpromp_app.datasets import read_demos
     from tacpromp_app.evaluation import condition_final
-    from sim.executor import START_BLEND, blend_from
+    from sim.blend import START_BLEND, blend_from
     from tacpromp_torch import TacProMPMixture
 
     conf = Path(__file__).resolve().parents[1] / "conf"

@@ -9,6 +9,7 @@
 - :mod:`sim.scenes`       a scene's world: table, stands, objects of primitive parts, robot
 - :mod:`sim.demonstrator` scripted demonstrations (in place of the paper's glove teleoperation)
 - :mod:`sim.executor`     execution of an arm + hand trajectory, returning the tactile response
+- :mod:`sim.blend`        how a motion is connected to where the robot stands (no PyBullet)
 - :mod:`sim.render`       PNG / GIF pictures (DIRECT mode, TinyRenderer)
 - :mod:`sim.record`       the demonstrations of a dataset split (``generate``)
 """

@@ -19,6 +19,7 @@ import torch
 
 from tacpromp_torch.orientation import make_continuous, xyzw_to_wxyz
 
+from .blend import START_BLEND, blend_from, min_jerk, min_jerk_profile, start_fade  # noqa: F401
 from .config import START_CONNECTS, SceneConfig
 from .kinematics import forward_kinematics, inverse_kinematics
 from .robot import ARM_HOME
@@ -32,9 +33,6 @@ IK_TOL_ROT = 0.05       # rad
 # ... and by more than this, unreachable: the execution stops there and fails
 IK_GIVE_UP_POS = 0.03   # m
 IK_GIVE_UP_ROT = 0.3    # rad
-# a robot started where it stands (``start``) blends into the motion over this share of it
-# (the demonstrations' transit from their random start ends at phase 0.3-0.5) ...
-START_BLEND = 0.4
 CONNECT_JOIN = 1e-3     # rad: the connected track joins the grasp branch's track this close
 CONNECT_ITERS = 30      # pose-correcting IK iterations per waypoint of a connected track
 # execute(guard=True): the transit (the steps before the flange comes within GUARD_REACH of its
@@ -650,8 +648,8 @@ def lift_profile(T: int, first: int, last: int, end: int, ramp: int = None) -> n
     least ``ramp`` steps after ``last``), 0 after."""
     ramp = GUARD_RAMP if ramp is None else ramp
     t = np.arange(T, dtype=float)
-    up = _min_jerk(np.clip(t / max(first, ramp, 1), 0.0, 1.0))
-    down = _min_jerk(np.clip((end - t) / max(end - last, ramp, 1), 0.0, 1.0))
+    up = min_jerk(np.clip(t / max(first, ramp, 1), 0.0, 1.0))
+    down = min_jerk(np.clip((end - t) / max(end - last, ramp, 1), 0.0, 1.0))
     return np.minimum(up, down)
 
 
@@ -682,46 +680,6 @@ def _guard_transit(world: World, poses, q_arm, hand, seed, start, start_blend,
             out.update(q_arm=q2, ik_error=err2, bridged=runs2)
             break
     return out
-
-
-def blend_from(poses: np.ndarray, start: np.ndarray, share: float) -> np.ndarray:
-    """Poses (T, 7) [position, wxyz] moved so that they begin at ``start`` (7,): the offset
-    from ``start`` to the first pose (a translation, and a rotation about one axis) applied
-    in full at step 0 and fading out by minimum jerk to none after ``share`` of the steps."""
-    from tacpromp_torch.orientation import (axis_angle_to_matrix, make_continuous,
-                                            matrix_to_quaternion, matrix_to_rotation_vector,
-                                            quaternion_to_matrix)
-    T = len(poses)
-    fade = start_fade(T, share)
-    R = quaternion_to_matrix(torch.as_tensor(poses[:, 3:], dtype=torch.float64)).numpy()
-    R0 = quaternion_to_matrix(torch.as_tensor(start[3:], dtype=torch.float64)).numpy()
-    rv = matrix_to_rotation_vector(torch.as_tensor(R0 @ R[0].T)).numpy()
-    angle = float(np.linalg.norm(rv))
-    axis = rv / angle if angle > 1e-12 else np.array([0.0, 0.0, 1.0])
-    out = poses.copy()
-    out[:, :3] += fade[:, None] * (start[:3] - poses[0, :3])
-    Rb = np.stack([axis_angle_to_matrix(axis, f * angle) @ Rt for f, Rt in zip(fade, R)])
-    q = make_continuous(matrix_to_quaternion(torch.as_tensor(Rb)).numpy())
-    if np.dot(q[-1], poses[-1, 3:]) < 0:         # the same hemisphere as the given poses
-        q = -q
-    out[:, 3:] = q
-    return out
-
-
-def _min_jerk(s: np.ndarray) -> np.ndarray:
-    """The minimum-jerk profile of the phase ``s`` in [0, 1]."""
-    return 10 * s ** 3 - 15 * s ** 4 + 6 * s ** 5
-
-
-def min_jerk_profile(T: int, n: int) -> np.ndarray:
-    """(T,) 0 at step 0 rising by minimum jerk to 1 at step ``n`` (and after)."""
-    return _min_jerk(np.clip(np.arange(T) / max(int(n), 1), 0.0, 1.0))
-
-
-def start_fade(T: int, share: float) -> np.ndarray:
-    """(T,) 1 at step 0 falling by minimum jerk to 0 after ``share`` of the steps: how much of
-    the difference to the robot's start is left at each step."""
-    return 1.0 - min_jerk_profile(T, max(1, round(share * (T - 1))))
 
 
 def _miss_text(err: np.ndarray) -> str:
@@ -846,4 +804,3 @@ def _track(poses: np.ndarray, seed: int, tries: int = 6, retries: int = 0, start
         if 0 < s < b0:
             consider(torch.cat([forward[1][:s], q_b[s:]]), torch.cat([forward[2][:s], e_b[s:]]))
     return best[1], best[2]
-

@@ -195,11 +195,11 @@ def row_posterior(cfg: DictConfig, row: str, model: TacProMPMixture, s_star: tor
 def blend_start(mean: torch.Tensor, start, layout, arm_kind: str) -> torch.Tensor:
     """The motion ``mean`` (T, D) in raw units moved to begin at the robot's start state
     ``start`` = (arm (7,), hand (5,)) as the executor connects a motion to where the robot
-    stands (``sim.executor``): the offset at step 0 fades out by minimum jerk over the first
+    stands (``sim.blend``): the offset at step 0 fades out by minimum jerk over the first
     ``START_BLEND`` of the steps, for a pose arm as a translation and a rotation about one axis
     (``blend_from``), for joints and the hand joint by joint (without the executor's clip to
     the joint limits). What a row with ``eval.start_model=blend`` predicts; float64, CPU."""
-    from sim.executor import START_BLEND, blend_from, start_fade   # the executor's own blend
+    from sim.blend import START_BLEND, blend_from, start_fade   # the executor's own (no PyBullet)
     out = mean.detach().double().cpu().clone()
     arm, hand = layout.slices["arm"], layout.slices["hand"]
     a0, h0 = (torch.as_tensor(x).detach().double().cpu() for x in start)

@@ -151,7 +151,7 @@ def test_blend_start_moves_the_motion_to_the_start_as_the_executor_connects_it()
     """blend_start: the offset to the start fades out by minimum jerk over the first
     START_BLEND of the steps (positions, hand, joints by the closed form); step 0 is the start
     (the orientation too, up to the quaternion's sign); after the blend the motion is the mean's."""
-    from sim.executor import START_BLEND
+    from sim.blend import START_BLEND
     from tacpromp_app.evaluation import blend_start
     from tacpromp_torch.layout import ChannelLayout
     layout = ChannelLayout(LAYOUT)

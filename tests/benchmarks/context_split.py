@@ -46,13 +46,13 @@ def main() -> None:
                     help="where the context sits in the localisation's taper (phase 0-1)")
     ap.add_argument("--blend", action="store_true",
                     help="score each predicted arm pose path as the executor runs it from the "
-                         "demo's start: sim.executor.blend_from over START_BLEND")
+                         "demo's start: sim.blend.blend_from over START_BLEND")
     args = ap.parse_args()
 
     import torch
     torch.set_num_threads(1)
     warnings.simplefilter("ignore")
-    from sim.executor import START_BLEND, blend_from
+    from sim.blend import START_BLEND, blend_from
     from tacpromp_torch import TacProMPMixture, load_dataset
 
     ds = load_dataset(args.dataset)

@@ -23,6 +23,17 @@ def _resampled(model, demos):
     return model.preprocess(demos)[0]            # (N, T, D) raw units, the model's steps
 
 
+def _context_model_and_target():
+    """A context model fitted on random placements, demo 2's final touch and demo 20's start:
+    (model, context (N, 3), s_star, start)."""
+    cmodel, demos, _ = _model_and_demos(context={"object": 3})
+    ctx = torch.rand(len(demos), 3, generator=torch.Generator().manual_seed(3),
+                     dtype=torch.float64)
+    cmodel.fit(demos, context={"object": ctx})
+    traj = _resampled(cmodel, demos)
+    return cmodel, ctx, traj[2, -1, TAC], (traj[20, 0, ARM], traj[20, 0, HAND])
+
+
 def test_without_start_chooses_the_touch_alone_picks_the_component():
     """start_chooses=False: the component is the touch-only row's for every pairing of a touch
     with a start (also one drawn from another interaction's demo); the motion is still
@@ -99,12 +110,7 @@ def test_localisation_conditions_the_localised_model_on_the_fitted_choice():
         assert int(alone.component) == int(touch_only.component)
         assert torch.equal(alone.mean, loc.condition({"tactile": s_star}, at={"tactile": -1},
                                                      component=touch_only.component).mean)
-    cmodel, demos, _ = _model_and_demos(context={"object": 3})
-    ctx = torch.rand(len(demos), 3, generator=torch.Generator().manual_seed(3),
-                     dtype=torch.float64)
-    cmodel.fit(demos, context={"object": ctx})
-    traj = _resampled(cmodel, demos)
-    s_star, start = traj[2, -1, TAC], (traj[20, 0, ARM], traj[20, 0, HAND])
+    cmodel, ctx, s_star, start = _context_model_and_target()
     b = condition_final(cmodel, s_star, start, {"object": ctx[5]})
     own = cmodel.condition({"tactile": s_star, "arm": start[0], "hand": start[1]},
                            at={"tactile": -1, "arm": 0, "hand": 0}, context={"object": ctx[5]},
@@ -201,12 +207,7 @@ def test_start_model_blend_conditions_as_the_row_without_the_start(compose_cfg):
     b = row_posterior(cond, "tacpromp_start", model, s_star, start)
     assert torch.equal(b.mean, condition_final(model, s_star, start, localisation=0.3).mean)
     assert not torch.allclose(a.mean[0], b.mean[0])
-    cmodel, demos, _ = _model_and_demos(context={"object": 3})
-    ctx = torch.rand(len(demos), 3, generator=torch.Generator().manual_seed(3),
-                     dtype=torch.float64)
-    cmodel.fit(demos, context={"object": ctx})
-    traj = _resampled(cmodel, demos)
-    s_star, start = traj[2, -1, TAC], (traj[20, 0, ARM], traj[20, 0, HAND])
+    cmodel, ctx, s_star, start = _context_model_and_target()
     c = row_posterior(blend, "tacpromp_context_start", cmodel, s_star, start, {"object": ctx[5]})
     want = condition_final(cmodel, s_star, context={"object": ctx[5]}, localisation=0.3)
     assert torch.equal(c.mean, want.mean)

@@ -251,8 +251,11 @@ def condition_job(cfg: DictConfig, scene, row: str, model: TacProMPMixture, demo
     # motion's own first state (as the paper's rows), its start being a pose
     if (use_start or scene.moved) and "arm_joints" in record.arrays:
         at_start = (record.arrays["arm_joints"][0], record.arrays["hand"][0])
-    job = dict(arm=post.mean[:, arm].detach().cpu().numpy(),
-               hand=post.mean[:, hand].detach().cpu().numpy(),
+    # given the start joints the executor blends from them; without (a demo that recorded its
+    # start as a pose only) a blended row's motion itself begins there
+    motion = post.mean if at_start is not None else path
+    job = dict(arm=motion[:, arm].detach().cpu().numpy(),
+               hand=motion[:, hand].detach().cpu().numpy(),
                arm_kind=cfg.data.arm, sensor_noise=cfg.data.sensor_noise,
                seed=int(record.seed), **executor_options(cfg),
                target=target, placement=demo_placement(record.arrays, scene),

@@ -46,3 +46,41 @@ def test_equal_jobs_are_executed_once_in_order(monkeypatch):
     assert out[2] == out[0] and out[2] is not out[0]         # a copy, not the same object
     assert out[4] == out[1] and out[3] != out[0]
     assert list(execute_all(None, [], workers=2)) == []
+
+
+def test_a_blended_row_without_start_joints_executes_from_the_start_pose(compose_cfg, tmp_path,
+                                                                        monkeypatch):
+    """eval.start_model=blend on test demos that recorded no joints (the start a pose only):
+    tacpromp_start executes its posterior mean blended from the demo's start pose (its own
+    first state: the executor gets no start), not tacpromp's motion again."""
+    import sim.executor
+    from sim.executor import ExecutionResult
+    from tacpromp_app.config import validate
+    from tacpromp_app.console import Console
+    from tacpromp_app.evaluation import blend_start, evaluate
+    from tests.app.conftest import synthetic_evaluation
+    jobs = []
+
+    def fake_execute(scene, arm, hand, **kw):
+        jobs.append(dict(kw, arm=arm, hand=hand))
+        t = len(arm)
+        return ExecutionResult(np.zeros((t, 15)), np.zeros((t, 5)), np.zeros((t, 7)),
+                               np.tile(arm[:1], (t, 1)), True, None, {})
+    monkeypatch.setattr(sim.executor, "execute", fake_execute)
+    demos, labels, test, test_demos, models = synthetic_evaluation()
+    cfg = validate(compose_cfg("+exp=hardness", "model.num_steps=30", "progress_bar=false",
+                               "eval.workers=1", "eval.rows=[tacpromp,tacpromp_start]"))
+    with Console(tmp_path / "eval.log", verbose=False, progress=False) as con:
+        evaluate(cfg, models, demos, labels, test, test_demos, con)
+    n = len(test_demos)
+    assert len(jobs) == 2 * n and all(j["start"] is None for j in jobs)
+    model = models["tacpromp"]
+    truth = model.preprocess(test_demos)[0]
+    for i in range(n):
+        plain, blended = jobs[i], jobs[n + i]
+        post = model.condition({"tactile": test_demos[i][-1, :15]}, at=-1)
+        want = blend_start(post.mean, (truth[i, 0, 20:], truth[i, 0, 15:20]), model.layout,
+                           "pose")
+        np.testing.assert_allclose(blended["arm"], want[:, 20:].numpy())
+        np.testing.assert_allclose(blended["arm"][0, :3], truth[i, 0, 20:23].numpy())
+        assert not np.allclose(plain["arm"][0, :3], blended["arm"][0, :3])

@@ -155,12 +155,11 @@ def validate(cfg: DictConfig, schema: type = TrainConfig) -> DictConfig:
         except ValueError as e:
             raise ConfigError(f"eval.localisation must be null or a positive half-width: "
                               f"{e}") from None
-    from .evaluation import ROWS
+    from .evaluation import ROWS, START_MODELS
     unknown = sorted(set(typed.eval.localised_rows) - set(ROWS))
     if unknown:
         raise ConfigError(f"eval.localised_rows names unknown rows {unknown}; rows: "
                           f"{', '.join(ROWS)}")
-    from .evaluation import START_MODELS
     if typed.eval.start_model not in START_MODELS:
         raise ConfigError(f"eval.start_model must be one of {', '.join(START_MODELS)}, got "
                           f"{typed.eval.start_model!r}")

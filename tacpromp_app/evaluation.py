@@ -174,6 +174,12 @@ WITHOUT_START = {"tacpromp_start": "tacpromp", "tacpromp_context_start": "tacpro
 START_MODELS = ("condition", "blend")
 
 
+def blends_start(cfg: DictConfig) -> bool:
+    """Whether the rows with the start state blend from it (``eval.start_model=blend``) rather
+    than condition on it; a replayed run's config.yaml from before the key: no."""
+    return cfg.eval.get("start_model", "condition") == "blend"
+
+
 def row_posterior(cfg: DictConfig, row: str, model: TacProMPMixture, s_star: torch.Tensor,
                   start=None, context=None):
     """The posterior of results row ``row`` (:data:`ROWS`) given the final touch ``s_star``, the
@@ -186,7 +192,7 @@ def row_posterior(cfg: DictConfig, row: str, model: TacProMPMixture, s_star: tor
     with the touch (:func:`condition_final`, with the row's localisation). A replayed run's
     config.yaml from before the key: condition (and, before ``eval.start_chooses``, the start
     choosing)."""
-    if start is not None and cfg.eval.get("start_model", "condition") == "blend":
+    if start is not None and blends_start(cfg):
         row, start = WITHOUT_START.get(row, row), None
     return condition_final(model, s_star, start, context,
                            bool(cfg.eval.get("start_chooses", True)), row_localisation(cfg, row))
@@ -238,7 +244,7 @@ def condition_job(cfg: DictConfig, scene, row: str, model: TacProMPMixture, demo
     context = demo_context(model, record) if use_context else None
     post = row_posterior(cfg, row, model, s_star, start, context)
     path = post.mean
-    if start is not None and cfg.eval.get("start_model", "condition") == "blend":
+    if start is not None and blends_start(cfg):
         path = blend_start(post.mean, start, layout, cfg.data.arm)
     if scene is None:
         return s_star, post, None, path

@@ -30,8 +30,8 @@ from .config import (ConfigError, InferConfig, executor_options, recorded_in, sc
                      validate)
 from .console import Console
 from .datasets import check_user_datasets, dataset_path, read_demos
-from .evaluation import (blend_start, context_groups, demo_context, robot_truth, row_posterior,
-                         score_execution)
+from .evaluation import (blend_start, blends_start, context_groups, demo_context, robot_truth,
+                         row_posterior, score_execution)
 from .report import MEASURE_NAMES
 from .train import read_checkpoint
 
@@ -141,7 +141,7 @@ def _infer(cfg, model, arm_kind: str, source: Path, ds, demos, run_dir: Path,
     row = ("tacpromp_context" if context is not None else "tacpromp") + \
         ("_start" if start is not None else "")
     post = row_posterior(cfg, row, model, s_star, start, context)
-    blended = start is not None and cfg.eval.start_model == "blend"
+    blended = start is not None and blends_start(cfg)
     # the motion: the posterior mean, or blended from the start (eval.start_model=blend)
     path = blend_start(post.mean, start, model.layout, arm_kind) if blended else post.mean
     out = {"mean": path.detach().cpu().numpy(), "variance": post.variance.cpu().numpy(),

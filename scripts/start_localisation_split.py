@@ -7,11 +7,16 @@ and without covariance localisation. No test demo is read.
     python scripts/start_localisation_split.py --exp hardness \\
         --dataset data/hardness-train-7adb2e3ac4 --components 7 --half-widths 0.25,0.3,0.35
     ... --half-widths 0.3 --figure docs/img/start_localisation.png     # the error per phase
+    ... --blend --blend-lengths 0.2,0.3,0.4,0.5,0.6 --exact-grasp      # the blend from the start
 
 Prints per variant (touch only; touch + start as fitted; touch + start localised at each
 half-width): the arm position error of the posterior mean against the held-out demo over the
 trajectory, at the grasp (the last step) and per tenth of the phase (cm), the final hand error
-(rad), and in how many predictions the component differs from the touch-only one.
+(rad), and in how many predictions the component differs from the touch-only one. With
+``--blend-lengths`` also the touch-only path blended from the start over each phase length (the
+executor's ``START_BLEND`` is 0.4); with ``--exact-grasp`` that blended path with its grasp
+error taken out (what is left is the transit's own error, to compare with the demonstrator's
+random timing and bends, ``scripts/demonstrator_floor.py``).
 """
 from __future__ import annotations
 
@@ -33,6 +38,14 @@ def main() -> None:
     ap.add_argument("--blend", action="store_true",
                     help="score each predicted arm pose path as the executor runs it from the "
                          "demo's start: sim.blend.blend_from over START_BLEND (pose arms)")
+    ap.add_argument("--blend-lengths", default=None,
+                    help="also score the touch-only posterior blended from the start over each "
+                         "of these phase lengths (comma-separated; the executor's START_BLEND "
+                         "is one of them): how long the connection from the start should be")
+    ap.add_argument("--exact-grasp", action="store_true",
+                    help="also score the blended touch-only path with its grasp error taken "
+                         "out (the offset of its last position from the demo's, added in by "
+                         "the blend's own minimum-jerk profile): what is left is the transit")
     ap.add_argument("--threads", type=int, default=1)
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
@@ -44,7 +57,7 @@ def main() -> None:
     from tacpromp_app.config import model_kwargs
     from tacpromp_app.datasets import read_demos
     from tacpromp_app.evaluation import condition_final
-    from sim.blend import START_BLEND, blend_from
+    from sim.blend import START_BLEND, blend_from, start_fade
     from tacpromp_torch import TacProMPMixture
 
     conf = Path(__file__).resolve().parents[1] / "conf"
@@ -53,6 +66,7 @@ def main() -> None:
     _, demos = read_demos(args.dataset, dict(cfg.model.layout), cfg.data.arm)
     kw = model_kwargs(cfg)
     widths = [float(x) for x in args.half_widths.split(",")]
+    lengths = [float(x) for x in args.blend_lengths.split(",")] if args.blend_lengths else []
     n = len(demos)
     perm = np.random.default_rng(0).permutation(n)
     res: dict[str, dict[str, list]] = {}
@@ -70,11 +84,22 @@ def main() -> None:
             posts = [("touch", ref), ("start", condition_final(model, s, start))] + \
                 [(f"start, L={w}", condition_final(model, s, start, localisation=w))
                  for w in widths]
-            for name, post in posts:
+            extra = [(f"touch, blend {b}", ref) for b in lengths]
+            if args.exact_grasp:
+                extra.append(("touch, blend, exact grasp", ref))
+            for name, post in posts + extra:
                 path = post.mean[:, sl["arm"]]
-                if args.blend:
+                exact = name == "touch, blend, exact grasp"
+                length = START_BLEND if exact or args.blend else None
+                if name.startswith("touch, blend "):
+                    length = float(name.split()[-1])
+                if length is not None:
                     path = torch.as_tensor(blend_from(path.numpy().copy(),
-                                                      truth[0, sl["arm"]].numpy(), START_BLEND))
+                                                      truth[0, sl["arm"]].numpy(), length))
+                if exact:
+                    rise = torch.as_tensor(1 - start_fade(len(path), START_BLEND))[:, None]
+                    path = path.clone()
+                    path[:, :3] += rise * (truth[-1, pos] - path[-1, :3])
                 e = (path[:, :3] - truth[:, pos]).norm(dim=-1) * 100
                 r = res.setdefault(name, {k: [] for k in ("traj", "grasp", "hand", "other",
                                                           "tenths", "steps")})

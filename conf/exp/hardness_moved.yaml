@@ -17,9 +17,15 @@ scene:
 model:
   context: {toy: 3}            # the toy's measured planar pose (x, y, yaw)
   frame_context: toy           # arm_frame=object / start_object: the frame is the toy's
-  # Chosen on splits of the TRAIN demos (tests/benchmarks/context_split.py, README "Moved
+  # Chosen on splits of the TRAIN demos (tests/benchmarks/context_split.py, docs/results.md "Moved
   # objects"): the placement and the start state are drawn independently of the interaction,
   # so they do not choose it (eq. 10 on the touch), they only condition the motion; the arm
   # is modelled in the frame blending from the robot's start to the toy.
   arm_frame: start_object
   independent: [toy, arm, hand]
+eval:
+  # every row's commanded transit checked against the objects (where motion capture has them)
+  # and lifted clear where it hits one (sim.executor.execute(guard=True)); the default of the
+  # moved scenes since 2026-12-22 #13, by a rule written before its fresh-seed runs
+  # (docs/results.md, *The transit guard on the moved scenes*); the fixed scenes keep it off
+  transit_guard: true

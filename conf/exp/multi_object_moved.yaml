@@ -15,13 +15,18 @@ scene:
 model:
   context: {bottle: 3, carton: 3, mug: 3, bar: 3}
   frame_context: [bottle, carton, mug, bar]   # arm_frame=object: each component's own object
-  # Chosen on splits of the TRAIN demos (tests/benchmarks/context_split.py, README "Moved
+  # Chosen on splits of the TRAIN demos (tests/benchmarks/context_split.py, docs/results.md "Moved
   # objects"): the placements and the start state do not choose the interaction (eq. 10 on the
   # touch), they only condition the motion; each component's arm in its object's frame (both
   # before any test run); 12 components: the lowest grasp error on the train split among
-  # 7, 8, 10, 12, 14 and 16 (swept after the test runs of 7 and 8, which are in the README).
+  # 7, 8, 10, 12, 14 and 16 (swept after the test runs of 7 and 8, which are in docs/results.md).
   n_components: 12
   arm_frame: object
   independent: [bottle, carton, mug, bar, arm, hand]
 eval:
   loocv: {enabled: false}      # the number of components is given (above)
+  # every row's commanded transit checked against the objects (where motion capture has them)
+  # and lifted clear where it hits one (sim.executor.execute(guard=True)); the default of the
+  # moved scenes since 2026-12-22 #13, by a rule written before its fresh-seed runs
+  # (docs/results.md, *The transit guard on the moved scenes*); the fixed scenes keep it off
+  transit_guard: true

@@ -59,6 +59,18 @@ def test_the_default_limit_is_the_configs(compose_cfg):
     assert cfg.eval.max_joint_speed == 6.0 and cfg.eval.transit_guard is False
 
 
+@pytest.mark.parametrize("exp,guard", [("hardness", False), ("multi_object", False),
+                                       ("hardness_moved", True), ("multi_object_moved", True)])
+def test_the_moved_scenes_guard_the_transit_and_the_fixed_ones_do_not(compose_cfg, exp, guard):
+    """The moved experiments (motion capture measures the objects) execute every row with the
+    transit guard; the paper's fixed scenes without it; an override still wins."""
+    from tacpromp_app.config import executor_options, validate
+    cfg = validate(compose_cfg(f"+exp={exp}"))
+    assert cfg.eval.transit_guard is guard and executor_options(cfg)["guard"] is guard
+    off = validate(compose_cfg(f"+exp={exp}", f"eval.transit_guard={str(not guard).lower()}"))
+    assert executor_options(off)["guard"] is (not guard)
+
+
 @pytest.mark.parametrize("how", ["fade", "nullspace"])
 def test_every_execution_gets_the_start_connection_and_joined_ones_are_counted(
         compose_cfg, tmp_path, monkeypatch, how):

@@ -5,7 +5,7 @@ Each component's weight covariance is estimated from the few demonstrations of o
 noise: within an interaction the scripted demonstrator draws the start pose independently of
 the grasp, yet with 20 demos and 12 start values the fitted covariance regresses the grasp on
 the start, and conditioning on the robot's start state moves the predicted grasp (measured on
-the train splits: README, *Covariance localisation in the `+start` rows*). Ensemble Kalman
+the train splits: docs/results.md, *Covariance localisation in the `+start` rows*). Ensemble Kalman
 filters meet the same problem with covariances estimated from a few ensemble members and solve
 it by *localisation*: the sample covariance is multiplied entry by entry (a Schur product) by a
 compactly supported correlation function of the distance between the two variables (Houtekamer

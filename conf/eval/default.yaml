@@ -23,19 +23,19 @@ start_connect: fade         # from the robot's start state into the motion (rows
 start_chooses: false        # rows with the start state: does it take part in choosing the component (eq. 10)?
                             # false: no, the touch chooses (the start is drawn regardless of the interaction)
                             # and the start only conditions the motion; true: everything observed chooses
-                            # (the tacpromp_start row before 2026-12-22; README, "The touch chooses")
+                            # (the tacpromp_start row before 2026-12-22; docs/results.md, "The touch chooses")
 start_model: blend          # rows with the start state (tacpromp_start, tacpromp_context_start): blend: the start
                             # conditions nothing; the posterior is the row's without the start (tacpromp,
                             # tacpromp_context) and the motion is blended from the start as the executor connects
                             # every motion to where the robot stands (the offset fading out by minimum jerk over
                             # the first 40 %); condition: the start conditions the model with the touch
-                            # (localised, below; the default before 2026-12-22 #12; README, "The start by blending")
+                            # (localised, below; the default before 2026-12-22 #12; docs/results.md, "The start by blending")
 localisation: 0.3           # the rows of localised_rows condition the model's covariances localised in phase
                             # (a Gaspari-Cohn taper of this half-width over the basis centres' phase distance,
                             # TacProMPMixture.localised; a context model's context sits at the grasp's phase),
                             # so an observed start shapes the transit and no longer the grasp; the fitted
                             # model still chooses the component; null: every row as fitted (the rows before
-                            # 2026-12-22 #11; README, "Covariance localisation in the +start rows")
+                            # 2026-12-22 #11; docs/results.md, "Covariance localisation in the +start rows")
 localised_rows: [tacpromp_start, tacpromp_context, tacpromp_context_start]   # the paper's rows: never by default
                             # (with start_model=blend a start row conditions as its row without the start)
 controller: position        # position | inverse_dynamics (sim/executor.py) | touch (beyond the paper:

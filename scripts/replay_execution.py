@@ -12,8 +12,10 @@ executor options, seed, placement and start), executes it in a world built here 
 * the IK's worst miss and the bridged stretches;
 * the arm joints that did not reach their command at the end (commanded minus executed);
 * the robot's contacts at the end: robot link, other body, summed normal force [N];
-* per tenth of the phase, the distance [cm] between the commanded flange (FK of the commanded
-  joints) and the executed one.
+* per tenth of the executed steps, the distance [cm] between the commanded flange (FK of the
+  commanded joints) and the executed one, both at every executed step (before 2026-12-22 #13 a
+  motion slowed by the joint speed limit was compared at mismatched steps, which showed gaps
+  of several cm that were not there).
 
 Pose runs (``data.arm=pose``) of the simulated scenes only.
 """
@@ -78,11 +80,8 @@ def replay(run_dir: str | Path, row: str, demo: int) -> dict:
     finally:
         world.close()
     commanded = np.asarray(res.extra["arm_command"])
-    fk_cmd = forward_kinematics(torch.as_tensor(commanded)).numpy()[:, :3]
     executed = res.arm_pose[:, :3]
-    n = min(len(fk_cmd), len(executed))
-    gap = np.linalg.norm(fk_cmd[:n] - executed[:n], axis=1) * 100
-    tenths = [float(g.mean()) for g in np.array_split(gap, 10)]
+    tenths = command_gap_tenths(res)
     ik = np.asarray(res.extra["ik_error"])
     logged = next((d for d in results["per_demo"] if d["model"] == row and d["demo"] == demo),
                   None)
@@ -100,6 +99,23 @@ def replay(run_dir: str | Path, row: str, demo: int) -> dict:
         "contacts_at_end_N": contacts,
         "command_to_execution_cm_per_tenth": tenths,
     }
+
+
+def command_gap_tenths(res) -> list[float]:
+    """Mean distance [cm] between the commanded flange (FK of the commanded joints) and the
+    executed one, per tenth of the executed steps. The command and the arm are compared at
+    every executed step: a motion slowed by the joint speed limit has more executed steps than
+    motion steps, and ``res.arm_joints`` is read at the motion's steps only."""
+    from sim.kinematics import forward_kinematics
+    commanded = np.asarray(res.extra["arm_command"])
+    retimed = res.extra.get("retimed")
+    joints = np.asarray(retimed["arm_joints"]) if retimed else np.asarray(res.arm_joints)
+    if len(joints) != len(commanded):
+        raise ValueError(f"{len(commanded)} commanded steps but {len(joints)} executed ones")
+    fk_cmd = forward_kinematics(torch.as_tensor(commanded)).numpy()[:, :3]
+    fk_run = forward_kinematics(torch.as_tensor(joints)).numpy()[:, :3]
+    gap = np.linalg.norm(fk_cmd - fk_run, axis=1) * 100
+    return [float(g.mean()) for g in np.array_split(gap, 10)]
 
 
 def main(argv=None) -> dict:

@@ -288,8 +288,8 @@ def execute(scene: SceneConfig | dict, arm, hand, arm_kind: str = "pose", sensor
             target: str | None = None, placement=None, start=None,
             start_blend: float = START_BLEND, touch_target=None,
             touch_hold: str = "force", guard: bool = False,
-            max_joint_speed: float | None = None, start_connect: str = "fade"
-            ) -> ExecutionResult:
+            max_joint_speed: float | None = None, start_connect: str = "fade",
+            max_joint_accel: float | None = None) -> ExecutionResult:
     """Execute arm trajectory ``arm`` (T, 7) and hand trajectory ``hand`` (T, 5) in ``scene``
     (a SceneConfig or its dict; ``world``: an already built world of it to reuse).
 
@@ -342,8 +342,16 @@ def execute(scene: SceneConfig | dict, arm, hand, arm_kind: str = "pose", sensor
     reached each step of the motion (its last row is the execution's last step), and
     ``extra["retimed"]`` tells the executed steps and each motion step's executed step
     (``extra``'s own arrays and ``touch_artefacts`` stay in executed steps; ``object_moved``
-    is given in the motion's steps).
+    is given in the motion's steps). ``max_joint_accel`` [rad/s^2] (with ``max_joint_speed``;
+    None: no limit): no joint is commanded to accelerate faster either (:func:`retime_accel`:
+    the joint path made C2 by a cubic spline through its waypoints and timed along it; the
+    motion then starts and ends at rest), so that a path that turns sharply in joint space is
+    slowed there rather than commanded as a jump of speed the arm's servos cannot follow
+    (docs/sim.md, *Execution*).
     """
+    if max_joint_accel is not None and max_joint_speed is None:
+        raise ValueError("execute: max_joint_accel needs max_joint_speed (the speed limit the "
+                         "acceleration-limited timing keeps too)")
     if start_connect not in START_CONNECTS:
         raise ValueError(f"execute: start_connect must be one of {START_CONNECTS}, got "
                          f"{start_connect!r}")
@@ -419,7 +427,10 @@ def execute(scene: SceneConfig | dict, arm, hand, arm_kind: str = "pose", sensor
                 q_arm = guarded["q_arm"]
                 extra["ik_error"], extra["bridged"] = guarded["ik_error"], guarded["bridged"]
         path_of = None               # with max_joint_speed: each executed step's place on the path
-        if max_joint_speed is not None:      # (a touch closure then runs on the slowed hand)
+        if max_joint_accel is not None:      # speed and acceleration limited, on a C2 path
+            q_arm, hand, path_of = retime_accel(q_arm, hand, max_joint_speed, max_joint_accel,
+                                                world.dt * world.substeps)
+        elif max_joint_speed is not None:    # (a touch closure then runs on the slowed hand)
             q_arm, hand, path_of = retime(q_arm, hand, max_joint_speed,
                                           world.dt * world.substeps)
         world.reset(q_arm[0], hand[0])
@@ -447,6 +458,8 @@ def execute(scene: SceneConfig | dict, arm, hand, arm_kind: str = "pose", sensor
             at = np.searchsorted(path_of, np.arange(len(arm)) - 1e-9)
             extra["retimed"] = {"executed_steps": len(path_of), "step_of": at.tolist(),
                                 "max_joint_speed": float(max_joint_speed),
+                                "max_joint_accel": (None if max_joint_accel is None
+                                                    else float(max_joint_accel)),
                                 "arm_joints": rec["arm_joints"], "tactile": rec["tactile"]}
             extra["object_moved"] = {k: int(np.floor(path_of[t] + 1e-9))
                                      for k, t in extra["object_moved"].items()}
@@ -511,6 +524,112 @@ def retime(q: np.ndarray, hand: np.ndarray, max_speed: float, dt: float
     q2 = np.stack([at(q, s) for s in places])
     h2 = np.stack([at(hand, s) for s in places])
     q2[-1], h2[-1] = q[-1], hand[-1]
+    return q2, h2, places
+
+
+def retime_accel(q: np.ndarray, hand: np.ndarray, max_speed: float, max_accel: float,
+                 dt: float, grid: int = 8) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`retime` with a joint acceleration limit too: the joint path ``q`` (T, 7) and the
+    hand commands ``hand`` (T, 5) followed along the same path, never faster than
+    ``max_speed`` [rad/s], never accelerating a joint by more than ``max_accel`` [rad/s^2] and
+    never ahead of the motion's own timing (at most one of its steps per executed step of
+    ``dt`` [s]). The motion starts and ends at rest.
+
+    The arm's path is the cubic spline through the waypoints (C2: a polyline's corners would
+    need an infinite acceleration however slowly they were passed); the hand follows the same
+    place on its own polyline. The timing is a time-optimal path parameterisation by the
+    forward-backward passes of time-optimal path following (e.g. Pham & Pham, "A new approach
+    to time-optimal path parametrization based on reachability analysis", IEEE T-RO 2018) on a
+    grid of ``grid`` points per waypoint: with s the place on the path [waypoints] and u =
+    (ds/dt)^2, a joint moves at q'(s) sqrt(u) and accelerates at q'(s) s'' + q''(s) u; the
+    speeds bound u at each grid point, and the accelerations bound s'' = (u_next - u) / (2 ds)
+    between two: the backward pass gives the largest u from which the rest of the path can
+    still be followed, the forward pass accelerates as much as allowed under it. Where the path
+    turns sharply in joint space (a joint reverses) the arm slows down there instead of being
+    commanded an acceleration no servo follows. The executed steps sample s(t) every ``dt``.
+    Returns (q (T', 7), hand (T', 5), place (T',)) as :func:`retime`."""
+    from scipy.interpolate import CubicSpline
+    if not (np.isfinite(max_speed) and max_speed > 0):
+        raise ValueError(f"max_joint_speed must be a positive number [rad/s], got {max_speed!r}")
+    if not (np.isfinite(max_accel) and max_accel > 0):
+        raise ValueError(f"max_joint_accel must be a positive number [rad/s^2], got "
+                         f"{max_accel!r}")
+    q = np.asarray(q, dtype=float)
+    hand = np.asarray(hand, dtype=float)
+    T = len(q)
+    if T < 3:
+        return retime(q, hand, max_speed, dt)
+    spline = CubicSpline(np.arange(T, dtype=float), q, axis=0)
+    h = 1.0 / grid
+    s_grid = np.arange(0, (T - 1) * grid + 1) * h
+    d1, d2 = spline(s_grid, 1), spline(s_grid, 2)                # q'(s), q''(s): (n, 7)
+    n, a, eps = len(s_grid), max_accel, 1e-12
+    moving = np.abs(d1) > eps
+    inv = np.where(moving, 1.0 / np.where(moving, np.abs(d1), 1.0), 0.0)      # 1 / |q'|
+    beta = np.where(moving, -d2 / np.where(moving, d1, 1.0), 0.0)
+    # s'' lies in [max_j (-a/|q'_j| + beta_j u), min_j (a/|q'_j| + beta_j u)] (the moving j);
+    # the largest u at each point: the speeds, the motion's own timing, the joints that do not
+    # move there (their acceleration is q'' u alone) and that interval not being empty
+    u_max = np.full(n, 1.0 / dt ** 2)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        u_max = np.minimum(u_max, np.where(moving, (max_speed * inv) ** 2, np.inf).min(1))
+        u_max = np.minimum(u_max, np.where(~moving & (np.abs(d2) > eps),
+                                           a / np.abs(d2), np.inf).min(1))
+        diff = beta[:, :, None] - beta[:, None, :]
+        room = a * (inv[:, :, None] + inv[:, None, :])
+        pair = moving[:, :, None] & moving[:, None, :] & (diff > eps)
+        u_max = np.minimum(u_max, np.where(pair, room / np.where(pair, diff, 1.0),
+                                           np.inf).min((1, 2)))
+
+    def bounds(i: int, u: float) -> tuple[float, float]:
+        m = moving[i]
+        if not m.any():
+            return -np.inf, np.inf
+        return (-a * inv[i, m] + beta[i, m] * u).max(), (a * inv[i, m] + beta[i, m] * u).min()
+
+    # backward: the largest u_i from which u_{i+1} <= K_{i+1} is reachable (u + 2 h s'' <= K with
+    # s'' at its lowest) and u_{i+1} >= 0 stays reachable (u + 2 h s'' >= 0 at its highest)
+    K = np.zeros(n)
+    for i in range(n - 2, -1, -1):
+        m = moving[i]
+        u = u_max[i]
+        if m.any():
+            g = 1 + 2 * h * beta[i, m]
+            w = 2 * h * a * inv[i, m]
+            with np.errstate(divide="ignore", invalid="ignore"):
+                u = min(u, np.where(g > eps, (K[i + 1] + w) / np.where(g > eps, g, 1.0),
+                                    np.inf).min(),
+                        np.where(g < -eps, w / np.where(g < -eps, -g, 1.0), np.inf).min())
+        else:
+            u = min(u, K[i + 1])
+        K[i] = max(u, 0.0)
+    # forward: from rest, accelerate as much as allowed while staying under K
+    U = np.zeros(n)
+    for i in range(n - 1):
+        lo, hi = bounds(i, U[i])
+        nxt = K[i + 1] if not np.isfinite(hi) else U[i] + 2 * h * hi
+        if np.isfinite(lo):
+            nxt = max(nxt, U[i] + 2 * h * lo)
+        U[i + 1] = min(max(nxt, 0.0), K[i + 1])
+    speed = np.sqrt(U)
+    with np.errstate(divide="ignore"):
+        seg = 2 * h / (speed[:-1] + speed[1:])           # time from one grid point to the next
+    seg = np.maximum(np.where(np.isfinite(seg), seg, h * dt), h * dt)
+    times = np.concatenate([[0.0], np.cumsum(seg)])
+    steps = int(np.ceil(times[-1] / dt - 1e-9)) + 1
+    # s(t) within each piece at its constant s'' = (u_{i+1} - u_i) / (2 h): a place linear in
+    # time would change the speed in jumps at the grid points, accelerations the limit forbids
+    t = np.arange(steps) * dt
+    k = np.clip(np.searchsorted(times, t, side="right") - 1, 0, n - 2)
+    tau = np.minimum(t - times[k], seg[k])
+    acc = (U[k + 1] - U[k]) / (2 * h)
+    places = np.minimum(s_grid[k] + speed[k] * tau + 0.5 * acc * tau ** 2, s_grid[k + 1])
+    places = np.maximum.accumulate(np.clip(places, 0.0, T - 1.0))
+    places[-1] = T - 1.0
+    q2 = spline(places)
+    idx = np.minimum(np.floor(places).astype(int), T - 2)
+    h2 = hand[idx] + (places - idx)[:, None] * (hand[idx + 1] - hand[idx])
+    q2[0], q2[-1], h2[-1] = q[0], q[-1], hand[-1]
     return q2, h2, places
 
 

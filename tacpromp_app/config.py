@@ -70,6 +70,7 @@ class EvalConfig:
     controller: str = "position"
     transit_guard: bool = False        # lift an executed transit clear of the objects (every row)
     max_joint_speed: Optional[float] = 6.0    # rad/s: the arm never commanded faster (every row)
+    max_joint_accel: Optional[float] = None   # rad/s^2: nor accelerated faster (None: no limit)
     start_connect: str = "fade"          # from the robot's start into the motion: fade | nullspace
     start_chooses: bool = False          # the start state in eq. (10) (rows with the start)
     start_model: str = "blend"           # rows with the start: blend from it | condition on it
@@ -277,6 +278,7 @@ def executor_options(cfg: DictConfig) -> dict:
     controller, transit guard, joint speed limit, start connection (the same for every row)."""
     return dict(controller=cfg.eval.controller, guard=bool(cfg.eval.get("transit_guard")),
                 max_joint_speed=cfg.eval.get("max_joint_speed"),
+                max_joint_accel=cfg.eval.get("max_joint_accel"),
                 start_connect=cfg.eval.get("start_connect") or "fade")
 
 

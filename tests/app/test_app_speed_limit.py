@@ -121,3 +121,17 @@ def test_an_unknown_start_connection_is_a_config_error(compose_cfg):
     with pytest.raises(ConfigError, match="eval.start_connect"):
         validate(compose_cfg("+exp=hardness", "eval.start_connect=teleport"))
     assert validate(compose_cfg("+exp=hardness")).eval.start_connect == "fade"
+
+
+def test_the_acceleration_limit_reaches_every_execution_or_is_refused(compose_cfg):
+    """``eval.max_joint_accel`` goes to the executor's options (none by default); a limit the
+    executor cannot use is refused there, naming it."""
+    from sim.executor import execute
+    from sim.robot import ARM_HOME
+    from tacpromp_app.config import executor_options, validate
+    assert executor_options(validate(compose_cfg("+exp=hardness")))["max_joint_accel"] is None
+    cfg = validate(compose_cfg("+exp=hardness", "eval.max_joint_accel=25"))
+    assert executor_options(cfg)["max_joint_accel"] == 25.0
+    q = np.tile(ARM_HOME, (5, 1))
+    with pytest.raises(ValueError, match="max_joint_accel needs max_joint_speed"):
+        execute({}, q, np.zeros((5, 5)), arm_kind="joints", max_joint_accel=25.0)

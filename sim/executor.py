@@ -581,36 +581,41 @@ def retime_accel(q: np.ndarray, hand: np.ndarray, max_speed: float, max_accel: f
         u_max = np.minimum(u_max, np.where(pair, room / np.where(pair, diff, 1.0),
                                            np.inf).min((1, 2)))
 
-    def bounds(i: int, u: float) -> tuple[float, float]:
-        m = moving[i]
-        if not m.any():
-            return -np.inf, np.inf
-        return (-a * inv[i, m] + beta[i, m] * u).max(), (a * inv[i, m] + beta[i, m] * u).min()
-
+    # per grid point, the moving joints' terms (the passes below are sequential: small arrays)
+    g = 1 + 2 * h * beta                     # u_next = u (1 + 2 h beta) + 2 h (s'' terms)
+    w = 2 * h * a * inv
+    any_moving = moving.any(1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        # reaching u_next >= 0 at the highest s'' bounds u where g < 0, whatever comes next
+        cap = np.minimum(u_max, np.where(moving & (g < -eps), w / np.where(g < -eps, -g, 1.0),
+                                         np.inf).min(1))
+    down = moving & (g > eps)
+    dec = [list(zip(w[i][down[i]].tolist(), g[i][down[i]].tolist())) for i in range(n)]
+    lin = [list(zip((a * inv[i][moving[i]]).tolist(), beta[i][moving[i]].tolist()))
+           for i in range(n)]
+    cap, any_moving = cap.tolist(), any_moving.tolist()
     # backward: the largest u_i from which u_{i+1} <= K_{i+1} is reachable (u + 2 h s'' <= K with
     # s'' at its lowest) and u_{i+1} >= 0 stays reachable (u + 2 h s'' >= 0 at its highest)
-    K = np.zeros(n)
+    K = [0.0] * n
     for i in range(n - 2, -1, -1):
-        m = moving[i]
-        u = u_max[i]
-        if m.any():
-            g = 1 + 2 * h * beta[i, m]
-            w = 2 * h * a * inv[i, m]
-            with np.errstate(divide="ignore", invalid="ignore"):
-                u = min(u, np.where(g > eps, (K[i + 1] + w) / np.where(g > eps, g, 1.0),
-                                    np.inf).min(),
-                        np.where(g < -eps, w / np.where(g < -eps, -g, 1.0), np.inf).min())
+        if any_moving[i]:
+            k = K[i + 1]
+            u = min([cap[i]] + [(k + wj) / gj for wj, gj in dec[i]])
         else:
-            u = min(u, K[i + 1])
+            u = min(cap[i], K[i + 1])
         K[i] = max(u, 0.0)
     # forward: from rest, accelerate as much as allowed while staying under K
-    U = np.zeros(n)
+    U = [0.0] * n
     for i in range(n - 1):
-        lo, hi = bounds(i, U[i])
-        nxt = K[i + 1] if not np.isfinite(hi) else U[i] + 2 * h * hi
-        if np.isfinite(lo):
-            nxt = max(nxt, U[i] + 2 * h * lo)
+        u = U[i]
+        if any_moving[i]:
+            hi = min([aj + bj * u for aj, bj in lin[i]])
+            lo = max([bj * u - aj for aj, bj in lin[i]])
+            nxt = max(u + 2 * h * hi, u + 2 * h * lo)
+        else:
+            nxt = K[i + 1]
         U[i + 1] = min(max(nxt, 0.0), K[i + 1])
+    U = np.array(U)
     speed = np.sqrt(U)
     with np.errstate(divide="ignore"):
         seg = 2 * h / (speed[:-1] + speed[1:])           # time from one grid point to the next

@@ -114,7 +114,7 @@ def score_execution(arm_kind: str, want: torch.Tensor, s_star: torch.Tensor, res
         out["guard"] = res.extra["guard"]
     if "start_connect" in res.extra:          # eval.start_connect=nullspace: joined at, or fade
         out["start_connect"] = res.extra["start_connect"]
-    if "retimed" in res.extra:                # eval.max_joint_speed: how many steps it took
+    if "retimed" in res.extra:                # eval.max_joint_speed/_accel: how many steps it took
         out["executed_steps_retimed"] = res.extra["retimed"]["executed_steps"]
     if "ik_error" in res.extra:
         finite = res.extra["ik_error"][np.isfinite(res.extra["ik_error"]).all(axis=1)]

@@ -132,7 +132,8 @@ def results_markdown(results: dict) -> str:
                          + " | ".join(f"{t[k].get('touch_artefacts', 0)}/{t[k]['n_test']}"
                                       for k, _ in rows) + " |" + (" | |" if paper else ""))
         if any(t[k].get("slowed") for k, _ in rows):
-            lines.append("| executions slowed by the joint speed limit (eval.max_joint_speed) | | "
+            lines.append("| executions slowed by the joint speed (and acceleration) limit "
+                         "(eval.max_joint_speed, eval.max_joint_accel) | | "
                          + " | ".join(f"{t[k].get('slowed', 0)}/{t[k]['n_test']}"
                                       for k, _ in rows) + " |" + (" | |" if paper else ""))
         if any("start_connected" in t[k] for k, _ in rows):

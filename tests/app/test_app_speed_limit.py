@@ -50,7 +50,7 @@ def test_every_execution_gets_the_limit_and_slowed_ones_are_counted(compose_cfg,
     results = {"experiment": "x", "n_components": 3, "n_components_rule": "given",
                "table": ev["table"], "per_demo": ev["per_demo"], "scored": ev["scored"],
                "paper": None, "loocv": {"n_components": []}}
-    assert ("slowed by the joint speed limit" in results_markdown(results)) == bool(slowed)
+    assert ("slowed by the joint speed" in results_markdown(results)) == bool(slowed)
 
 
 def test_the_default_limit_is_the_configs(compose_cfg):

@@ -3,7 +3,7 @@
 Fits TacProMPs (``--components`` components, the experiment's model config) on the train split,
 conditions on each test demo's final touch and its start state (the ``tacpromp_start`` row),
 executes the posterior mean from the test demo's start (the evaluation's options: noise, joint
-speed limit, ``--start-connect``) and prints, per test demo and per tenth of the phase, the flange
+speed and acceleration limits, ``--start-connect``) and prints, per test demo and per tenth of the phase, the flange
 position distance [cm] between prediction and test demo (``pd``), execution and test demo
 (``ed``, what the results table's whole-trajectory Delta_a^p measures) and execution and
 prediction (``ep``: what the executor adds), with how the start was connected.
@@ -67,6 +67,7 @@ def main(argv=None) -> dict:
                          placement=demo_placement(rec.arrays, scene),
                          start=(rec.arrays["arm_joints"][0], rec.arrays["hand"][0]),
                          max_joint_speed=cfg.eval.get("max_joint_speed"),
+                         max_joint_accel=cfg.eval.get("max_joint_accel"),
                          start_connect=args.start_connect))
     acc = {"pd": [], "ed": [], "ep": []}
     for i, res in enumerate(execute_all(scene, jobs, workers=args.workers)):

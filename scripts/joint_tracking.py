@@ -8,6 +8,8 @@ speed limit) two joint paths per joint, the other joints held at ``ARM_HOME``: *
 joint moving from rest at 6 rad/s (0.1 rad per recorded step at 60 Hz) until it has turned
 ``--amplitude`` rad; *smooth*, the same turn by minimum jerk over 0.5 s. Prints per joint the
 largest distance [rad] between the joint's command and where it was at each motion step.
+The joint acceleration limit (``eval.max_joint_accel``) is not applied: what is measured is
+the servo's answer to the jump itself, which that limit is there to keep from being commanded.
 """
 from __future__ import annotations
 

@@ -206,6 +206,8 @@ def _infer(cfg, model, arm_kind: str, source: Path, ds, demos, run_dir: Path,
             say.append(f"{len(res.arm_joints)} steps in simulation"
                        + (f", slowed to {slowed} by the joint speed limit "
                           f"({cfg.eval.max_joint_speed:g} rad/s)"
+                          + (f" and acceleration limit ({cfg.eval.max_joint_accel:g} rad/s^2)"
+                             if cfg.eval.get("max_joint_accel") is not None else "")
                           if slowed > len(res.arm_joints) else ""))
         if len(res.arm_joints):
             out["executed_tactile_mN"] = res.tactile

@@ -16,9 +16,11 @@ transit_guard: false        # check the executed transit against the objects bef
 max_joint_speed: 6.0        # rad/s: never command the arm faster on any joint, the motion slowed along its own
                             # path where it would be (sim.executor.retime); null: as inferred; every row alike.
                             # 6: the 99.9th percentile of the training demos' own joint speeds (6.3-6.9 rad/s)
-max_joint_accel: null       # rad/s^2: nor accelerate a joint faster (sim.executor.retime_accel: the joint path
+max_joint_accel: 25.0       # rad/s^2: nor accelerate a joint faster (sim.executor.retime_accel: the joint path
                             # made C2 by a spline and timed along it, slowing where it turns sharply); null: no
-                            # limit; every row alike (docs/results.md, "An acceleration limit in the executor")
+                            # limit (the default until 2026-12-22 #14); every row alike. 25: above the 99th
+                            # percentile of the training demos' own joint accelerations (9-22 rad/s^2)
+                            # (docs/results.md, "An acceleration limit in the executor")
 start_connect: fade         # from the robot's start state into the motion (rows with the start, moved scenes):
                             # fade: the joint difference fades out (the flange leaves the poses meanwhile);
                             # nullspace: the poses tracked from the start posture, which migrates onto the

@@ -124,14 +124,18 @@ def test_an_unknown_start_connection_is_a_config_error(compose_cfg):
 
 
 def test_the_acceleration_limit_reaches_every_execution_or_is_refused(compose_cfg):
-    """``eval.max_joint_accel`` goes to the executor's options (none by default); a limit the
-    executor cannot use is refused there, naming it."""
+    """``eval.max_joint_accel`` goes to the executor's options (25 rad/s^2 by default, in every
+    experiment; ``null`` turns it off); a limit the executor cannot use is refused there,
+    naming it."""
     from sim.executor import execute
     from sim.robot import ARM_HOME
     from tacpromp_app.config import executor_options, validate
-    assert executor_options(validate(compose_cfg("+exp=hardness")))["max_joint_accel"] is None
-    cfg = validate(compose_cfg("+exp=hardness", "eval.max_joint_accel=25"))
-    assert executor_options(cfg)["max_joint_accel"] == 25.0
+    for exp in ("hardness", "multi_object", "hardness_moved", "multi_object_moved"):
+        assert executor_options(validate(compose_cfg(f"+exp={exp}")))["max_joint_accel"] == 25.0
+    off = validate(compose_cfg("+exp=hardness", "eval.max_joint_accel=null"))
+    assert executor_options(off)["max_joint_accel"] is None
+    cfg = validate(compose_cfg("+exp=hardness", "eval.max_joint_accel=10"))
+    assert executor_options(cfg)["max_joint_accel"] == 10.0
     q = np.tile(ARM_HOME, (5, 1))
     with pytest.raises(ValueError, match="max_joint_accel needs max_joint_speed"):
         execute({}, q, np.zeros((5, 5)), arm_kind="joints", max_joint_accel=25.0)

@@ -44,6 +44,9 @@ GUARD_MARGIN = 0.015    # m
 GUARD_EVERY = 2
 GUARD_LIFTS = (0.04, 0.08, 0.12, 0.16, 0.20)   # m
 GUARD_RAMP = 10
+# execute(posture=...): a forward track from the start is kept only if it ends this close to the
+# posture asked for on every joint [rad]
+POSTURE_TOL = 0.8
 
 _TOL = np.array([IK_TOL_POS, IK_TOL_ROT])
 _GIVE_UP = np.array([IK_GIVE_UP_POS, IK_GIVE_UP_ROT])
@@ -289,7 +292,7 @@ def execute(scene: SceneConfig | dict, arm, hand, arm_kind: str = "pose", sensor
             start_blend: float = START_BLEND, touch_target=None,
             touch_hold: str = "force", guard: bool = False,
             max_joint_speed: float | None = None, start_connect: str = "fade",
-            max_joint_accel: float | None = None) -> ExecutionResult:
+            max_joint_accel: float | None = None, posture=None) -> ExecutionResult:
     """Execute arm trajectory ``arm`` (T, 7) and hand trajectory ``hand`` (T, 5) in ``scene``
     (a SceneConfig or its dict; ``world``: an already built world of it to reuse).
 
@@ -348,10 +351,21 @@ def execute(scene: SceneConfig | dict, arm, hand, arm_kind: str = "pose", sensor
     motion then starts and ends at rest), so that a path that turns sharply in joint space is
     slowed there rather than commanded as a jump of speed the arm's servos cannot follow
     (docs/sim.md, *Execution*).
+
+    ``posture`` (7,) arm joints (pose trajectories; None: the rest posture): the IK branch the
+    motion should end on, e.g. the demonstrations' grasp posture. The grasp is solved from it
+    and the solution nearest to it kept, the path tracked backwards from there; a forward track
+    from ``start`` is kept only if it ends within ``POSTURE_TOL`` rad of it on every joint.
     """
     if max_joint_accel is not None and max_joint_speed is None:
         raise ValueError("execute: max_joint_accel needs max_joint_speed (the speed limit the "
                          "acceleration-limited timing keeps too)")
+    if posture is not None:
+        posture = np.asarray(posture.detach().cpu() if hasattr(posture, "detach") else posture,
+                             dtype=float)
+        if posture.shape != (7,) or not np.isfinite(posture).all():
+            raise ValueError(f"execute: posture wants 7 finite arm joints, got shape "
+                             f"{posture.shape}")
     if start_connect not in START_CONNECTS:
         raise ValueError(f"execute: start_connect must be one of {START_CONNECTS}, got "
                          f"{start_connect!r}")
@@ -396,7 +410,8 @@ def execute(scene: SceneConfig | dict, arm, hand, arm_kind: str = "pose", sensor
                 poses = blend_from(poses, forward_kinematics(torch.as_tensor(start[0]))
                                    .numpy(), start_blend)
             q_arm, ik_err, runs, failure, message = _joint_path(poses, seed, start, start_blend,
-                                                                world, start_connect, extra)
+                                                                world, start_connect, extra,
+                                                                posture)
             extra["ik_error"] = ik_err
             missed = (ik_err > _TOL).any(axis=1)
             if strict and missed.any():
@@ -421,7 +436,7 @@ def execute(scene: SceneConfig | dict, arm, hand, arm_kind: str = "pose", sensor
         if guard and arm_kind == "pose" and failure is None:
             # steer clear of the objects on the way (before the rollout, kinematically)
             guarded = _guard_transit(world, poses, q_arm, hand, seed, start, start_blend,
-                                     start_connect)
+                                     start_connect, posture)
             extra["guard"] = guarded.pop("info")
             if guarded:
                 q_arm = guarded["q_arm"]
@@ -646,7 +661,7 @@ def _fade_in(q: np.ndarray, start: np.ndarray, share: float, robot) -> np.ndarra
 
 
 def _joint_path(poses: np.ndarray, seed: int, start, start_blend: float, world: World,
-                start_connect: str = "fade", info: dict | None = None):
+                start_connect: str = "fade", info: dict | None = None, posture=None):
     """The joints that track ``poses`` (T, 7) in ``execute``: (q_arm (T, 7) or None when the
     first waypoint is already out of reach, ik_err (T, 2), bridged runs, failure, message).
 
@@ -657,7 +672,8 @@ def _joint_path(poses: np.ndarray, seed: int, start, start_blend: float, world: 
     and pulled onto the path's own track in the arm's null space (:func:`connect_track`),
     the fade kept where that does not join (``info["start_connect"]``: the step it joined at,
     "fade", or "own" where the track begins at the start posture and needs no connection)."""
-    q_arm, ik_err = _track(poses, seed, start=None if start is None else start[0])
+    q_arm, ik_err = _track(poses, seed, start=None if start is None else start[0],
+                           posture=posture)
     failure = message = None
     runs = _runs(np.flatnonzero((ik_err > _GIVE_UP).any(axis=1)))
     if runs and runs[-1][1] == len(poses):
@@ -778,7 +794,7 @@ def lift_profile(T: int, first: int, last: int, end: int, ramp: int = None) -> n
 
 
 def _guard_transit(world: World, poses, q_arm, hand, seed, start, start_blend,
-                   start_connect: str = "fade") -> dict:
+                   start_connect: str = "fade", posture=None) -> dict:
     """``execute(guard=True)``: {"info": ...} and, where a lift cleared the path, its q_arm,
     ik_error and bridged runs."""
     end = transit_end(poses[:, :3])
@@ -794,7 +810,7 @@ def _guard_transit(world: World, poses, q_arm, hand, seed, start, start_blend,
         lifted = poses.copy()
         lifted[:, 2] += h * lift_profile(len(poses), hits[0], hits[-1], end)
         q2, err2, runs2, failure, _ = _joint_path(lifted, seed, start, start_blend, world,
-                                                    start_connect)
+                                                    start_connect, None, posture)
         if q2 is None or failure is not None:
             continue
         if start is not None:
@@ -852,8 +868,8 @@ def _runs(steps: np.ndarray) -> list[tuple[int, int]]:
     return runs
 
 
-def _track(poses: np.ndarray, seed: int, tries: int = 6, retries: int = 0, start=None
-           ) -> tuple[np.ndarray, np.ndarray]:
+def _track(poses: np.ndarray, seed: int, tries: int = 6, retries: int = 0, start=None,
+           posture=None) -> tuple[np.ndarray, np.ndarray]:
     """Waypoint IK of ``poses`` (T, 7), warm-started waypoint by waypoint, best effort.
 
     Returns joints (T, 7) and each waypoint's IK miss (T, 2) [m, rad]. The IK branch is chosen at
@@ -871,7 +887,8 @@ def _track(poses: np.ndarray, seed: int, tries: int = 6, retries: int = 0, start
     few degrees outside what the joint limits allow even where every demonstration reached its
     own). ``retries`` (restarts around a stuck waypoint, see ``inverse_kinematics``) are off by
     default: what they find may lie on another branch, which the arm would swing to within one
-    step (2.2 rad, measured on a multi_object test motion)."""
+    step (2.2 rad, measured on a multi_object test motion). ``posture`` (7,): the grasp
+    posture to stay near instead of the rest posture (see :func:`execute`)."""
     kw = dict(margin=0.0, tol_pos=IK_TOL_POS, tol_rot=IK_TOL_ROT, retries=retries,
               on_miss="nearest", return_error=True, seed=seed)
     best = None
@@ -891,10 +908,13 @@ def _track(poses: np.ndarray, seed: int, tries: int = 6, retries: int = 0, start
     if start is not None:
         # from where the robot stands, forward on its own branch: kept if it reaches everything
         q_s, e_s = inverse_kinematics(torch.as_tensor(poses), torch.as_tensor(start), **kw)
-        if consider(q_s, e_s):
+        if consider(q_s, e_s) and (posture is None or
+                                   np.abs(q_s[-1].numpy() - posture).max() <= POSTURE_TOL):
             return best[1], best[2]
-    # the branch nearest the rest posture, as the demonstrator picks its grasp posture
-    home = torch.as_tensor(ARM_HOME)
+    # the branch nearest the rest posture, as the demonstrator picks its grasp posture (or
+    # nearest the posture asked for)
+    home = (torch.as_tensor(ARM_HOME) if posture is None
+            else torch.as_tensor(posture, dtype=torch.float64))
     grasp = dict(restarts=24, seed=seed, restart_scale=0.6, prefer=home, on_miss="nearest",
                  return_error=True)
     qT, eT = inverse_kinematics(torch.as_tensor(poses[-1:]), home, **grasp)

@@ -347,6 +347,28 @@ def _execute_job(job: dict):
     return execute(_SCENE, **job)
 
 
+def grasp_postures(train_ds) -> dict:
+    """``eval.posture_prior``: {interaction label: the medoid of the final arm joints (7,) of
+    the training demos of that interaction, None: of all of them}: the demonstrated grasp
+    posture an execution's IK should end near (``sim.executor.execute(posture=...)``). The
+    medoid (the demo posture with the least summed distance to the others), not the mean: the
+    demos of one interaction may end on more than one IK branch, and a mean of two branches is
+    neither. Refused where the training demos recorded no arm joints."""
+    if train_ds is None or not all("arm_joints" in d.arrays for d in train_ds.demos):
+        raise ValueError("eval.posture_prior needs training demos that recorded arm_joints")
+    finals = np.stack([np.asarray(d.arrays["arm_joints"][-1], dtype=float)
+                       for d in train_ds.demos])
+    labels = np.array([int(d.label) for d in train_ds.demos])
+
+    def medoid(q: np.ndarray) -> np.ndarray:
+        dist = np.abs(q[:, None, :] - q[None, :, :]).max(-1).sum(1)
+        return q[int(np.argmin(dist))]
+    out = {None: medoid(finals)}
+    for lab in sorted(set(labels.tolist())):
+        out[lab] = medoid(finals[labels == lab])
+    return out
+
+
 def same_job(a, b) -> bool:
     """Whether two execution jobs (or any of their values) are equal value for value: arrays
     and tensors element for element (a NaN never equals), dicts key for key, sequences item for
@@ -437,6 +459,8 @@ def evaluate(cfg: DictConfig, models: dict, train_demos, train_labels, test_ds, 
                 for m in models}
     maps = {m: component_interactions(models[m], train_demos, train_labels, contexts.get(m))
             for m in models if m != "promp"}
+    postures = (grasp_postures(train_ds) if cfg.eval.get("posture_prior") and scene is not None
+                else None)
     mapping = maps["tacpromp"]
     truth = models["tacpromp"].preprocess(test_demos)[0]          # (n, T, D) raw, resampled
     # An executed motion is compared with the robot states the test demo reached.
@@ -463,6 +487,8 @@ def evaluate(cfg: DictConfig, models: dict, train_demos, train_labels, test_ds, 
                    "mahalanobis": float(post.mahalanobis),
                    "extrapolating": bool(post.extrapolating)}
             entries.append((row, s_star))
+            if postures is not None:   # the chosen interaction's demonstrated grasp posture
+                job["posture"] = postures.get(interaction, postures[None])
             if scene is None:  # score the prediction itself against the test demo
                 row.update(robot_errors(cfg.data.arm, truth[i], path.detach().double().cpu(),
                                         layout))

@@ -105,8 +105,8 @@ def test_the_executor_connects_or_says_it_faded(scene_dict, monkeypatch):
     import sim.executor as executor
     q_ref, poses = _path()
     start_q = _other_posture(q_ref[0])
-    monkeypatch.setattr(executor, "_track",
-                        lambda poses_, seed, start=None: (q_ref.copy(), np.zeros((T, 2))))
+    monkeypatch.setattr(executor, "_track", lambda poses_, seed, start=None, posture=None:
+                        (q_ref.copy(), np.zeros((T, 2))))
     scene = scene_dict("hardness")
     hand = np.zeros((T, 5))
     got = {}

@@ -71,7 +71,7 @@ class EvalConfig:
     transit_guard: bool = False        # lift an executed transit clear of the objects (every row)
     max_joint_speed: Optional[float] = 6.0    # rad/s: the arm never commanded faster (every row)
     max_joint_accel: Optional[float] = 25.0   # rad/s^2: nor accelerated faster (None: no limit)
-    posture_prior: bool = False        # executions end near the chosen interaction's demo posture
+    posture_prior: bool = True         # executions end near the chosen interaction's demo posture
     start_connect: str = "fade"          # from the robot's start into the motion: fade | nullspace
     start_chooses: bool = False          # the start state in eq. (10) (rows with the start)
     start_model: str = "blend"           # rows with the start: blend from it | condition on it

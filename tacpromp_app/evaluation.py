@@ -353,9 +353,11 @@ def grasp_postures(train_ds) -> dict:
     posture an execution's IK should end near (``sim.executor.execute(posture=...)``). The
     medoid (the demo posture with the least summed distance to the others), not the mean: the
     demos of one interaction may end on more than one IK branch, and a mean of two branches is
-    neither. Refused where the training demos recorded no arm joints."""
-    if train_ds is None or not all("arm_joints" in d.arrays for d in train_ds.demos):
-        raise ValueError("eval.posture_prior needs training demos that recorded arm_joints")
+    neither. None where the training demos (or any of them) recorded no arm joints: there is no
+    demonstrated posture to go by."""
+    if train_ds is None or not train_ds.demos or not all("arm_joints" in d.arrays
+                                                        for d in train_ds.demos):
+        return None
     finals = np.stack([np.asarray(d.arrays["arm_joints"][-1], dtype=float)
                        for d in train_ds.demos])
     labels = np.array([int(d.label) for d in train_ds.demos])
@@ -461,6 +463,9 @@ def evaluate(cfg: DictConfig, models: dict, train_demos, train_labels, test_ds, 
             for m in models if m != "promp"}
     postures = (grasp_postures(train_ds) if cfg.eval.get("posture_prior") and scene is not None
                 else None)
+    if postures is None and cfg.eval.get("posture_prior") and scene is not None:
+        console.line("note: eval.posture_prior: the training demos recorded no arm joints, so "
+                     "the executions end near the rest posture (as with eval.posture_prior=false)")
     mapping = maps["tacpromp"]
     truth = models["tacpromp"].preprocess(test_demos)[0]          # (n, T, D) raw, resampled
     # An executed motion is compared with the robot states the test demo reached.

@@ -21,10 +21,11 @@ max_joint_accel: 25.0       # rad/s^2: nor accelerate a joint faster (sim.execut
                             # limit (the default until 2026-12-22 #14); every row alike. 25: above the 99th
                             # percentile of the training demos' own joint accelerations (9-22 rad/s^2)
                             # (docs/results.md, "An acceleration limit in the executor")
-posture_prior: false        # the IK of every execution ends near the demonstrated grasp posture of the chosen
+posture_prior: true         # the IK of every execution ends near the demonstrated grasp posture of the chosen
                             # component's interaction (the medoid of its training demos' final arm joints; ProMPs:
-                            # of all demos; sim.executor.execute(posture=...)); false: near the rest posture, or
-                            # on the start's own branch (docs/results.md, "The IK's posture")
+                            # of all demos; sim.executor.execute(posture=...)); false (the default until
+                            # 2026-12-22 #14): near the rest posture, or on the start's own branch; every row
+                            # alike (docs/results.md, "The IK's posture")
 start_connect: fade         # from the robot's start state into the motion (rows with the start, moved scenes):
                             # fade: the joint difference fades out (the flange leaves the poses meanwhile);
                             # nullspace: the poses tracked from the start posture, which migrates onto the

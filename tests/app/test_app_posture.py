@@ -1,6 +1,6 @@
 """``eval.posture_prior``: every execution's IK ends near the demonstrated grasp posture of the
 chosen interaction (the medoid of its training demos' final arm joints), passed to
-``sim.executor.execute(posture=...)``; off by default."""
+``sim.executor.execute(posture=...)``; the default of every experiment since 2026-12-22 #14."""
 from __future__ import annotations
 
 import numpy as np
@@ -43,15 +43,14 @@ def test_the_posture_is_each_interactions_medoid_of_final_joints():
         assert any(np.array_equal(got[lab], x) for x in q)
 
 
-def test_demos_without_joints_are_refused():
+def test_demos_without_joints_give_no_posture():
+    """A user's own demos recorded as poses only: no demonstrated posture (the evaluation then
+    says so and executes as without the prior)."""
     from tacpromp_app.evaluation import grasp_postures
     from tacpromp_torch import Demonstration
     from tacpromp_torch.data import DemoDataset
     ds = DemoDataset([Demonstration({"tactile": np.zeros((4, 15))}, 0, 0)], {})
-    with pytest.raises(ValueError, match="arm_joints"):
-        grasp_postures(ds)
-    with pytest.raises(ValueError, match="arm_joints"):
-        grasp_postures(None)
+    assert grasp_postures(ds) is None and grasp_postures(None) is None
 
 
 def test_a_bad_posture_is_refused_before_anything_runs():
@@ -96,9 +95,43 @@ def test_every_execution_gets_its_interactions_posture(compose_cfg, tmp_path, mo
     if not prior:
         assert all(p is None for p in seen)
         return
+    assert "recorded no arm joints" not in (tmp_path / "eval.log").read_text()
     want = grasp_postures(train)
     rows = [r for r in ev["per_demo"]]
     assert len(rows) == len(seen)
     for r, p in zip(rows, seen):
         key = None if r["model"] == "promp" else r["interaction"]
         assert np.array_equal(p, want.get(key, want[None]))
+
+
+@pytest.mark.parametrize("exp", ["hardness", "multi_object", "hardness_moved", "multi_object_moved"])
+def test_the_prior_is_every_experiments_default(compose_cfg, exp):
+    from tacpromp_app.config import validate
+    assert validate(compose_cfg(f"+exp={exp}")).eval.posture_prior is True
+    assert validate(compose_cfg(f"+exp={exp}", "eval.posture_prior=false")).eval.posture_prior is False
+
+
+def test_without_recorded_joints_the_evaluation_says_so_and_goes_on(compose_cfg, tmp_path,
+                                                                   monkeypatch):
+    import sim.executor
+    from sim.executor import ExecutionResult
+    from sim.kinematics import forward_kinematics
+    from sim.robot import ARM_HOME
+    from tacpromp_app.config import validate
+    from tacpromp_app.console import Console
+    from tacpromp_app.evaluation import evaluate
+    seen = []
+
+    def fake_execute(scene, arm, hand, **kw):
+        seen.append(kw.get("posture"))
+        q = np.tile(ARM_HOME, (len(arm), 1))
+        return ExecutionResult(np.zeros((len(arm), 15)), np.zeros((len(arm), 5)), q,
+                               forward_kinematics(torch.as_tensor(q)).numpy(), True, None, {})
+    monkeypatch.setattr(sim.executor, "execute", fake_execute)
+    demos, labels, test, test_demos, models = synthetic_evaluation()
+    cfg = validate(compose_cfg("+exp=hardness", "model.num_steps=30", "progress_bar=false",
+                               "eval.workers=1"))
+    with Console(tmp_path / "eval.log", verbose=False, progress=False) as con:
+        evaluate(cfg, models, demos, labels, test, test_demos, con, train_ds=test)
+    assert seen and all(p is None for p in seen)
+    assert "recorded no arm joints" in (tmp_path / "eval.log").read_text()

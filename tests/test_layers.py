@@ -18,8 +18,9 @@ STDLIB = set(sys.stdlib_module_names) | {"__future__"}
 
 # third-party packages each layer may import (besides the standard library and its own package)
 MODEL = {"torch", "numpy", "tqdm"}
-WORLD = MODEL | {"pybullet", "pybullet_data", "pybullet_utils", "pytorch_kinematics", "yaml", "imageio",
-                 "scipy"}      # scipy: the executor's C2 joint path (sim.executor.retime_accel)
+# scipy: the executor's C2 joint path (sim.executor.retime_accel)
+WORLD = MODEL | {"pybullet", "pybullet_data", "pybullet_utils", "pytorch_kinematics", "yaml",
+                 "imageio", "scipy"}
 # what the world may use of the model: the dataset format and the one rotation module
 WORLD_FROM_MODEL = {"tacpromp_torch", "tacpromp_torch.data", "tacpromp_torch.orientation"}
 

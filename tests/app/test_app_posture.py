@@ -104,11 +104,13 @@ def test_every_execution_gets_its_interactions_posture(compose_cfg, tmp_path, mo
         assert np.array_equal(p, want.get(key, want[None]))
 
 
-@pytest.mark.parametrize("exp", ["hardness", "multi_object", "hardness_moved", "multi_object_moved"])
+@pytest.mark.parametrize("exp", ["hardness", "multi_object", "hardness_moved",
+                                 "multi_object_moved"])
 def test_the_prior_is_every_experiments_default(compose_cfg, exp):
     from tacpromp_app.config import validate
     assert validate(compose_cfg(f"+exp={exp}")).eval.posture_prior is True
-    assert validate(compose_cfg(f"+exp={exp}", "eval.posture_prior=false")).eval.posture_prior is False
+    off = validate(compose_cfg(f"+exp={exp}", "eval.posture_prior=false"))
+    assert off.eval.posture_prior is False
 
 
 def test_without_recorded_joints_the_evaluation_says_so_and_goes_on(compose_cfg, tmp_path,

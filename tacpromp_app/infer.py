@@ -182,6 +182,10 @@ def _infer(cfg, model, arm_kind: str, source: Path, ds, demos, run_dir: Path,
         label = int(record.label)                      # -1: no interaction recorded
         target = (scene.interactions[label].object
                   if 0 <= label < len(scene.interactions) else None)
+        if cfg.eval.get("posture_prior"):
+            con.line("note: eval.posture_prior is not applied here (it needs the training "
+                     "demos' joints, which a checkpoint does not carry): the IK ends near the "
+                     "rest posture or on the start's own branch, as with eval.posture_prior=false")
         with con.stage("execute") as say:
             # the posterior mean; given the start, the executor blends from it (as blend_start)
             motion = post.mean.detach().cpu().numpy()

@@ -65,12 +65,13 @@ def replay(run_dir: str | Path, row: str, demo: int) -> dict:
     # the evaluation's own job; the world is built here (where the objects stood) to read it
     _, post, job, _ = condition_job(cfg, scene, row, model, test_demos[demo], record, truth[demo])
     if cfg.eval.get("posture_prior"):       # as the evaluation: the interaction's grasp posture
-        from tacpromp_app.evaluation import grasp_postures
+        from tacpromp_app.evaluation import grasp_postures, posture_of
         train_ds, _ = read_demos(results["train_dataset"], tac_model.layout.sizes, cfg.data.arm)
         postures = grasp_postures(train_ds)
-        logged_row = next(d for d in results["per_demo"] if d["model"] == row and d["demo"] == demo)
-        key = None if ROWS[row][0] == "promp" else logged_row.get("interaction")
-        job["posture"] = postures.get(key, postures[None])
+        if postures is not None:
+            logged_row = next(d for d in results["per_demo"]
+                              if d["model"] == row and d["demo"] == demo)
+            job["posture"] = posture_of(postures, logged_row.get("interaction"))
     placement = job.pop("placement")
     label = int(record.label)
     world = World.build(placed_scene(scene, placement) if placement else scene)

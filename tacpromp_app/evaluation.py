@@ -371,6 +371,13 @@ def grasp_postures(train_ds) -> dict:
     return out
 
 
+def posture_of(postures: dict, interaction) -> np.ndarray:
+    """The grasp posture of :func:`grasp_postures` an execution of a component mapped to
+    ``interaction`` ends near: that interaction's, or all demos' (ProMPs: None; a component
+    mapped to no interaction: -1)."""
+    return postures.get(interaction, postures[None])
+
+
 def same_job(a, b) -> bool:
     """Whether two execution jobs (or any of their values) are equal value for value: arrays
     and tensors element for element (a NaN never equals), dicts key for key, sequences item for
@@ -461,11 +468,13 @@ def evaluate(cfg: DictConfig, models: dict, train_demos, train_labels, test_ds, 
                 for m in models}
     maps = {m: component_interactions(models[m], train_demos, train_labels, contexts.get(m))
             for m in models if m != "promp"}
-    postures = (grasp_postures(train_ds) if cfg.eval.get("posture_prior") and scene is not None
-                else None)
-    if postures is None and cfg.eval.get("posture_prior") and scene is not None:
-        console.line("note: eval.posture_prior: the training demos recorded no arm joints, so "
-                     "the executions end near the rest posture (as with eval.posture_prior=false)")
+    postures = None
+    if cfg.eval.get("posture_prior") and scene is not None:
+        postures = grasp_postures(train_ds)
+        if postures is None:
+            console.line("note: eval.posture_prior: the training demos recorded no arm joints, "
+                         "so the executions end near the rest posture (as with "
+                         "eval.posture_prior=false)")
     mapping = maps["tacpromp"]
     truth = models["tacpromp"].preprocess(test_demos)[0]          # (n, T, D) raw, resampled
     # An executed motion is compared with the robot states the test demo reached.
@@ -493,7 +502,7 @@ def evaluate(cfg: DictConfig, models: dict, train_demos, train_labels, test_ds, 
                    "extrapolating": bool(post.extrapolating)}
             entries.append((row, s_star))
             if postures is not None:   # the chosen interaction's demonstrated grasp posture
-                job["posture"] = postures.get(interaction, postures[None])
+                job["posture"] = posture_of(postures, interaction)
             if scene is None:  # score the prediction itself against the test demo
                 row.update(robot_errors(cfg.data.arm, truth[i], path.detach().double().cpu(),
                                         layout))

@@ -22,6 +22,24 @@ def _dataset(finals, labels):
     return DemoDataset(demos, {})
 
 
+def _record_postures(monkeypatch) -> list:
+    """The executor replaced by one that holds at the rest posture and records each job's
+    ``posture``: the list it records into."""
+    import sim.executor
+    from sim.executor import ExecutionResult
+    from sim.kinematics import forward_kinematics
+    from sim.robot import ARM_HOME
+    seen = []
+
+    def fake_execute(scene, arm, hand, **kw):
+        seen.append(kw.get("posture"))
+        q = np.tile(ARM_HOME, (len(arm), 1))
+        return ExecutionResult(np.zeros((len(arm), 15)), np.zeros((len(arm), 5)), q,
+                               forward_kinematics(torch.as_tensor(q)).numpy(), True, None, {})
+    monkeypatch.setattr(sim.executor, "execute", fake_execute)
+    return seen
+
+
 def test_the_posture_is_each_interactions_medoid_of_final_joints():
     """Brute force: the demo posture with the least summed max-joint distance to the others of
     its interaction (and of all demos, under None); a mean of two IK branches would be
@@ -67,23 +85,11 @@ def test_every_execution_gets_its_interactions_posture(compose_cfg, tmp_path, mo
                                                        prior):
     """With the prior each job carries the posture of the interaction its component maps to
     (ProMPs: of all demos); without, none."""
-    import sim.executor
-    from sim.executor import ExecutionResult
-    from sim.kinematics import forward_kinematics
-    from sim.robot import ARM_HOME
     from tacpromp_app.config import validate
     from tacpromp_app.console import Console
     from tacpromp_app.evaluation import evaluate, grasp_postures
 
-    seen = []
-
-    def fake_execute(scene, arm, hand, **kw):
-        seen.append(kw.get("posture"))
-        t = len(arm)
-        q = np.tile(ARM_HOME, (t, 1))
-        return ExecutionResult(np.zeros((t, 15)), np.zeros((t, 5)), q,
-                               forward_kinematics(torch.as_tensor(q)).numpy(), True, None, {})
-    monkeypatch.setattr(sim.executor, "execute", fake_execute)
+    seen = _record_postures(monkeypatch)
     demos, labels, test, test_demos, models = synthetic_evaluation()
     rng = np.random.default_rng(1)
     train = _dataset(rng.normal(size=(len(labels), 7)), labels)
@@ -115,21 +121,10 @@ def test_the_prior_is_every_experiments_default(compose_cfg, exp):
 
 def test_without_recorded_joints_the_evaluation_says_so_and_goes_on(compose_cfg, tmp_path,
                                                                    monkeypatch):
-    import sim.executor
-    from sim.executor import ExecutionResult
-    from sim.kinematics import forward_kinematics
-    from sim.robot import ARM_HOME
     from tacpromp_app.config import validate
     from tacpromp_app.console import Console
     from tacpromp_app.evaluation import evaluate
-    seen = []
-
-    def fake_execute(scene, arm, hand, **kw):
-        seen.append(kw.get("posture"))
-        q = np.tile(ARM_HOME, (len(arm), 1))
-        return ExecutionResult(np.zeros((len(arm), 15)), np.zeros((len(arm), 5)), q,
-                               forward_kinematics(torch.as_tensor(q)).numpy(), True, None, {})
-    monkeypatch.setattr(sim.executor, "execute", fake_execute)
+    seen = _record_postures(monkeypatch)
     demos, labels, test, test_demos, models = synthetic_evaluation()
     cfg = validate(compose_cfg("+exp=hardness", "model.num_steps=30", "progress_bar=false",
                                "eval.workers=1"))

@@ -169,9 +169,11 @@ def resample_demos(demos: list[Tensor], num_steps: int) -> Tensor:
     return below.mul_(1 - frac).add_(above.mul_(frac))     # below (1 - frac) + above frac
 
 
-def weight_span(centred: Tensor, max_rank: int | None = None) -> tuple[Tensor, Tensor]:
-    """Orthonormal basis U (P, r) of the row span of centred weights (N, P), and the variance per
-    dimension of what a rank limit discards (0 when r is the full rank).
+def weight_span(centred: Tensor, max_rank: int | None = None
+                ) -> tuple[Tensor, Tensor, Tensor | None]:
+    """Orthonormal basis U (P, r) of the row span of centred weights (N, P), the variance per
+    dimension of what a rank limit discards (0 when r is the full rank), and the coordinates
+    z = centred U (N, r) where the SVD gives them (None from the randomised one).
 
     With ``max_rank`` below the rank only the leading directions are kept, as in probabilistic
     PCA; the discarded variance is spread over the other P - r directions.
@@ -187,8 +189,12 @@ def weight_span(centred: Tensor, max_rank: int | None = None) -> tuple[Tensor, T
         r = rank = int((s > s.max() * 1e-12).sum())
         s, vh = s[:r], vh[:r]
         extra = ((centred ** 2).sum() - (s ** 2).sum()).clamp_min(0) / (n * max(p - r, 1))
-        return vh.T.contiguous(), extra
-    _, s, vh = torch.linalg.svd(centred, full_matrices=False)
+        return vh.T.contiguous(), extra, None
+    if n < p:   # the same factors from the tall transpose, which LAPACK does 2x faster here
+        v, s, uh = torch.linalg.svd(centred.T, full_matrices=False)
+        vh, u = v.T, uh.T
+    else:
+        u, s, vh = torch.linalg.svd(centred, full_matrices=False)
     tol = s.max().clamp_min(1e-300) * max(centred.shape) * torch.finfo(centred.dtype).eps
     rank = int((s > tol).sum())
     r = rank if max_rank is None else min(rank, max_rank)
@@ -196,8 +202,8 @@ def weight_span(centred: Tensor, max_rank: int | None = None) -> tuple[Tensor, T
     if r == 0:  # every demo identical: keep one direction so shapes stay valid
         u = torch.zeros(p, 1, dtype=centred.dtype, device=centred.device)
         u[0, 0] = 1.0
-        return u, extra
-    return vh[:r].T.contiguous(), extra
+        return u, extra, None
+    return vh[:r].T.contiguous(), extra, u[:, :r] * s[:r]   # z = centred V = U S: no product
 
 
 @dataclass
@@ -958,8 +964,9 @@ class TacProMPMixture(nn.Module):
         """Coordinates of weights (N, P) in their span (exact up to ``max_rank``)."""
         mu0 = w.mean(0)
         centred = w - mu0
-        factor, extra = weight_span(centred, self.max_rank)
-        z = centred @ factor
+        factor, extra, z = weight_span(centred, self.max_rank)
+        if z is None:
+            z = centred @ factor
         sigma2 = self.reg + float(extra)
         resid = float(((centred ** 2).sum(-1) - (z ** 2).sum(-1)).clamp_min(0).mean())
         p, r = factor.shape

@@ -397,7 +397,10 @@ def test_no_context_model_is_bit_identical_to_the_library_before_context(tmp_pat
     changes of 2026-12-16 (the weights by one matmul and solve; db9a89f's SVD of the (N, P)
     weights): they moved it in the last bits (the span's factor by 1e-13, the component
     covariances by 1e-12 of 16, the means by 2e-11 of 1e4; found 2026-12-22, when this slow
-    test was run again after a week out of CI)."""
+    test was run again after a week out of CI). Since 2026-12-22 #15 the span's SVD is taken of
+    the tall transpose (twice as fast): its directions may come with the other sign, so the
+    reference's factor columns and core covariances are taken in the signs of today's span
+    (U D and D C D, D = diag(+-1): the same model) before they are compared."""
     root = Path(__file__).resolve().parents[2]
     ref = tmp_path / "ref"
     ref.mkdir()
@@ -416,6 +419,11 @@ def test_no_context_model_is_bit_identical_to_the_library_before_context(tmp_pat
                         str(Path(__file__).parent)], check=True, env=env, cwd=tmp_path)
         results[name] = torch.load(tmp_path / f"{name}.pt")
     assert sorted(results["before"]) == sorted(results["now"])
+    before, now = results["before"], results["now"]
+    signs = torch.sign((before["factor"] * now["factor"]).sum(0))           # (r,): +-1
+    assert bool((signs != 0).all())
+    before["factor"] = before["factor"] * signs
+    before["core"] = before["core"] * signs[:, None] * signs[None, :]
     for k, v in results["before"].items():
         # the posterior is computed in the span since, the fit rounds otherwise since
         # 2026-12-16: equal to 1e-12 of each array's magnitude (posterior variances cancel:

@@ -378,6 +378,43 @@ def posture_of(postures: dict, interaction) -> np.ndarray:
     return postures.get(interaction, postures[None])
 
 
+def checkpoint_postures(model: TacProMPMixture, train_demos, train_labels, train_ds,
+                        by_interaction: bool = True, context=None) -> dict | None:
+    """The grasp postures a checkpoint carries for ``eval.posture_prior`` (``infer.py``
+    executes with them, as the evaluation does): ``{"all": [7 joints], "by_component":
+    {"c": [7 joints]}}``, each component's the posture of the interaction it maps to
+    (:func:`component_interactions`, :func:`posture_of`: the evaluation's own rule);
+    ``by_interaction=False`` (ProMPs) leaves ``by_component`` empty, every execution ends near
+    ``all``. None where the training demos recorded no arm joints."""
+    postures = grasp_postures(train_ds)
+    if postures is None:
+        return None
+    out = {"all": [float(v) for v in postures[None]], "by_component": {}}
+    if by_interaction:
+        mapping = component_interactions(model, train_demos, train_labels, context)
+        out["by_component"] = {str(c): [float(v) for v in posture_of(postures, mapping.get(c, -1))]
+                               for c in range(model.n_components)}
+    return out
+
+
+def posture_from_checkpoint(extra: dict, component: int) -> np.ndarray | None:
+    """The grasp posture (7,) of :func:`checkpoint_postures` that an execution of ``component``
+    ends near, None where the checkpoint carries none (written before 2026-12-22 #15, or its
+    training demos recorded no arm joints). Raises ValueError naming what is malformed."""
+    saved = extra.get("grasp_postures")
+    if saved is None:
+        return None
+    if not isinstance(saved, dict) or "all" not in saved or \
+            not isinstance(saved.get("by_component", {}), dict):
+        raise ValueError("the checkpoint's grasp_postures must be {'all': [7 joints], "
+                         "'by_component': {component: [7 joints]}}")
+    q = np.asarray(saved.get("by_component", {}).get(str(component), saved["all"]), dtype=float)
+    if q.shape != (7,) or not np.isfinite(q).all():
+        raise ValueError(f"the checkpoint's grasp posture of component {component} must be 7 "
+                         f"finite joint angles, got shape {q.shape}")
+    return q
+
+
 def same_job(a, b) -> bool:
     """Whether two execution jobs (or any of their values) are equal value for value: arrays
     and tensors element for element (a NaN never equals), dicts key for key, sequences item for

@@ -13,7 +13,8 @@ several context groups takes ``{group: [x,y,yaw]}``), by default the target demo
 placement; the execution puts the object there. ``target.start=demo`` takes the demo's
 start state (arm pose and hand at step 0) as the evaluation's rows with the start do
 (``eval.start_model``: the saved mean blended from it, or conditioned on it) and executes
-from it.
+from it. Under ``eval.posture_prior`` (the default) the execution's IK ends near the grasp
+posture the checkpoint carries for the chosen component, as the evaluation's does.
 """
 from __future__ import annotations
 
@@ -30,8 +31,8 @@ from .config import (ConfigError, InferConfig, executor_options, recorded_in, sc
                      validate)
 from .console import Console
 from .datasets import check_user_datasets, dataset_path, read_demos
-from .evaluation import (blend_start, blends_start, context_groups, demo_context, robot_truth,
-                         row_posterior, score_execution)
+from .evaluation import (blend_start, blends_start, context_groups, demo_context,
+                         posture_from_checkpoint, robot_truth, row_posterior, score_execution)
 from .report import MEASURE_NAMES
 from .train import read_checkpoint
 
@@ -78,7 +79,7 @@ def infer(cfg: DictConfig) -> dict:
     run_dir = infer_directory(cfg)
     run_dir.mkdir(parents=True, exist_ok=True)
     with Console(run_dir / "infer.log", cfg.verbose, cfg.progress_bar) as con:
-        return _infer(cfg, model, arm_kind, source, ds, demos, run_dir, con)
+        return _infer(cfg, model, extra, arm_kind, source, ds, demos, run_dir, con)
 
 
 def object_poses(cfg, model, demo) -> dict | None:
@@ -125,7 +126,7 @@ def object_poses(cfg, model, demo) -> dict | None:
     return out
 
 
-def _infer(cfg, model, arm_kind: str, source: Path, ds, demos, run_dir: Path,
+def _infer(cfg, model, extra: dict, arm_kind: str, source: Path, ds, demos, run_dir: Path,
            con: Console) -> dict:
     i = cfg.target.index
     tac, hand, arm = (model.layout.slices[g] for g in ("tactile", "hand", "arm"))
@@ -182,10 +183,18 @@ def _infer(cfg, model, arm_kind: str, source: Path, ds, demos, run_dir: Path,
         label = int(record.label)                      # -1: no interaction recorded
         target = (scene.interactions[label].object
                   if 0 <= label < len(scene.interactions) else None)
+        posture = None
         if cfg.eval.get("posture_prior"):
-            con.line("note: eval.posture_prior is not applied here (it needs the training "
-                     "demos' joints, which a checkpoint does not carry): the IK ends near the "
-                     "rest posture or on the start's own branch, as with eval.posture_prior=false")
+            # the grasp posture the evaluation's execution of this component ends near
+            try:
+                posture = posture_from_checkpoint(extra, int(post.component))
+            except ValueError as e:
+                raise ConfigError(f"{cfg.checkpoint}: {e}") from None
+            if posture is None:
+                con.line("note: eval.posture_prior is not applied here: the checkpoint carries "
+                         "no grasp postures (written before 2026-12-22 #15, or its training "
+                         "demos recorded no arm joints), so the IK ends near the rest posture or "
+                         "on the start's own branch, as with eval.posture_prior=false")
         with con.stage("execute") as say:
             # the posterior mean; given the start, the executor blends from it (as blend_start)
             motion = post.mean.detach().cpu().numpy()
@@ -194,7 +203,7 @@ def _infer(cfg, model, arm_kind: str, source: Path, ds, demos, run_dir: Path,
                           sensor_noise=cfg.data.sensor_noise, seed=int(record.seed),
                           **executor_options(cfg), placement=placement or None,
                           start=((record.arrays["arm_joints"][0], record.arrays["hand"][0])
-                                 if start is not None else None),
+                                 if start is not None else None), posture=posture,
                           # controller=touch: the final closure towards the anticipated touch
                           touch_target=(out["mean"][-1, tac]
                                         if cfg.eval.controller == "touch" else None))

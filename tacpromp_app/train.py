@@ -137,6 +137,24 @@ def fit_context(cfg: DictConfig, model: TacProMPMixture, demos, train_ds) -> Tac
     return model.fit(demos, context=context)
 
 
+def checkpoint_extra(cfg: DictConfig, name: str, model: TacProMPMixture, demos, train_ds,
+                     train_path) -> dict:
+    """What a model's checkpoint carries besides the model: the run's experiment, arm kind,
+    layout, data and config, and the grasp postures ``infer.py`` executes with under
+    ``eval.posture_prior`` (:func:`~tacpromp_app.evaluation.checkpoint_postures`; absent where
+    the training demos recorded no arm joints)."""
+    from .evaluation import checkpoint_postures, dataset_context
+    extra = {"experiment": cfg.experiment, "arm": cfg.data.arm,
+             "layout": dict(cfg.model.layout), "n_demos": len(demos),
+             "dataset": str(train_path), "config": checkpoint_config(cfg)}
+    postures = checkpoint_postures(model, demos, train_ds.labels, train_ds,
+                                   by_interaction=name != "promp",
+                                   context=dataset_context(model, train_ds))
+    if postures is not None:
+        extra["grasp_postures"] = postures
+    return extra
+
+
 def check_resume(cfg: DictConfig, run_dir: Path) -> None:
     """``resume=true`` continues the run in ``run_dir`` only with the config its checkpoints
     were made with: a value of :data:`~tacpromp_app.config.CHECKPOINT_KEYS` that differs from
@@ -264,10 +282,8 @@ def experiment(cfg: DictConfig, run_dir: Path, con: Console) -> dict:
                 say.append(f"{MODELS[name]} reused from {ckpt.name}")
                 continue
             models[name], loggers[name] = fit(cfg, build_model(cfg, n), demos, run_dir, name, say)
-            save_model(models[name], ckpt, {"experiment": cfg.experiment, "arm": cfg.data.arm,
-                                            "layout": dict(cfg.model.layout),
-                                            "n_demos": len(demos), "dataset": str(train_path),
-                                            "config": checkpoint_config(cfg)})
+            save_model(models[name], ckpt, checkpoint_extra(cfg, name, models[name], demos,
+                                                            train_ds, train_path))
             k = models[name].n_iter_
             say.append(f"{MODELS[name]} {n} component{'s' * (n > 1)}, "
                        f"{k} EM iteration{'s' * (k != 1)}")
@@ -282,12 +298,8 @@ def experiment(cfg: DictConfig, run_dir: Path, con: Console) -> dict:
             else:
                 models[name] = fit_context(cfg, build_model(cfg, n_components, context=True),
                                            demos, train_ds)
-                save_model(models[name], ckpt, {"experiment": cfg.experiment,
-                                                "arm": cfg.data.arm,
-                                                "layout": dict(cfg.model.layout),
-                                                "n_demos": len(demos),
-                                                "dataset": str(train_path),
-                                                "config": checkpoint_config(cfg)})
+                save_model(models[name], ckpt, checkpoint_extra(cfg, name, models[name], demos,
+                                                                train_ds, train_path))
                 k = models[name].n_iter_
                 say.append(f"{MODELS[name]} ({', '.join(cfg.model.context)}; arm frame "
                            f"{cfg.model.get('arm_frame') or 'world'}), "

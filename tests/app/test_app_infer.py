@@ -71,3 +71,76 @@ def test_infer_with_the_touch_closure_aims_at_the_posteriors_final_touch(trained
     with np.load(out["output"], allow_pickle=False) as z:
         np.testing.assert_array_equal(np.asarray(seen["touch_target"]), z["mean"][-1, :15])
     assert "arm_position_cm" in out["errors"] or out["errors"]["failure"]
+
+
+def _spy_execute(monkeypatch) -> dict:
+    """sim.executor.execute, run as it is, recording the keyword arguments of its last call."""
+    import sim.executor
+    seen = {}
+    real = sim.executor.execute
+
+    def spy(*args, **kwargs):
+        seen.update(kwargs)
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(sim.executor, "execute", spy)
+    return seen
+
+
+def _medoid(q: np.ndarray) -> np.ndarray:
+    """Brute force: the posture with the least summed max-joint distance to the others."""
+    costs = [sum(np.abs(a - b).max() for b in q) for a in q]
+    return q[int(np.argmin(costs))]
+
+
+def test_infer_executes_towards_the_checkpoints_grasp_posture(trained, make_cfg, monkeypatch):
+    """eval.posture_prior (the default): the checkpoint carries the grasp postures, and infer's
+    execution ends near the chosen component's, as the evaluation's does: the medoid of the
+    final arm joints of the training demos of the interaction that component maps to (the map
+    of results.json, written by the evaluation); ProMPs: of all training demos."""
+    from tacpromp_torch.data import load_dataset
+    tmp, _, results, _ = trained
+    train = load_dataset(results["train_dataset"])
+    finals = np.stack([np.asarray(d.arrays["arm_joints"][-1], dtype=float) for d in train.demos])
+    labels = np.array([int(d.label) for d in train.demos])
+    for name in ("tacpromp", "promp"):
+        seen = _spy_execute(monkeypatch)
+        cfg = make_cfg(tmp, f"checkpoint={tmp / 'run' / f'{name}.ckpt'}", "target.index=0",
+                       "execute=true", f"run_dir={tmp / f'posture-{name}'}", config="infer")
+        out = infer(cfg)
+        if name == "promp":
+            want = _medoid(finals)
+        else:
+            interaction = results["component_interactions"][str(out["component"])]
+            want = _medoid(finals[labels == interaction])
+        np.testing.assert_array_equal(np.asarray(seen["posture"]), want)
+        assert "not applied here" not in (tmp / f"posture-{name}" / "infer.log").read_text()
+
+
+def test_a_checkpoint_without_postures_executes_without_them_and_says_so(trained, make_cfg,
+                                                                        monkeypatch, capsys):
+    """A checkpoint written before the postures were saved (or from demos without recorded
+    joints) executes as with eval.posture_prior=false and says so; a malformed entry is an
+    error that names it, before anything is executed."""
+    import pytest
+    from tacpromp_app.config import ConfigError
+    from tacpromp_torch.checkpoint import load_checkpoint, save_model
+    tmp, _, _, _ = trained
+    model, extra = load_checkpoint(tmp / "run" / "tacpromp.ckpt")
+    old = dict(extra)
+    old.pop("grasp_postures")
+    save_model(model, tmp / "old.ckpt", old)
+    seen = _spy_execute(monkeypatch)
+    cfg = make_cfg(tmp, f"checkpoint={tmp / 'old.ckpt'}", "target.index=0", "execute=true",
+                   f"run_dir={tmp / 'posture-old'}", config="infer")
+    infer(cfg)
+    assert seen["posture"] is None
+    assert "posture_prior is not applied here" in capsys.readouterr().out
+    bad = dict(extra, grasp_postures={"all": [0.0] * 6, "by_component": {}})
+    save_model(model, tmp / "bad.ckpt", bad)
+    seen.clear()
+    cfg = make_cfg(tmp, f"checkpoint={tmp / 'bad.ckpt'}", "target.index=0", "execute=true",
+                   f"run_dir={tmp / 'posture-bad'}", config="infer")
+    with pytest.raises(ConfigError, match="grasp posture"):
+        infer(cfg)
+    assert not seen

@@ -190,7 +190,10 @@ def _infer(cfg, model, extra: dict, arm_kind: str, source: Path, ds, demos, run_
                 posture = posture_from_checkpoint(extra, int(post.component))
             except ValueError as e:
                 raise ConfigError(f"{cfg.checkpoint}: {e}") from None
-            if posture is None:
+            if posture is not None:
+                con.line(f"grasp posture: the IK ends near component {int(post.component)}'s "
+                         f"demonstrated one (eval.posture_prior, from the checkpoint)")
+            else:
                 con.line("note: eval.posture_prior is not applied here: the checkpoint carries "
                          "no grasp postures (written before 2026-12-22 #15, or its training "
                          "demos recorded no arm joints), so the IK ends near the rest posture or "

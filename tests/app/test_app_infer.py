@@ -114,7 +114,8 @@ def test_infer_executes_towards_the_checkpoints_grasp_posture(trained, make_cfg,
             interaction = results["component_interactions"][str(out["component"])]
             want = _medoid(finals[labels == interaction])
         np.testing.assert_array_equal(np.asarray(seen["posture"]), want)
-        assert "not applied here" not in (tmp / f"posture-{name}" / "infer.log").read_text()
+        log = (tmp / f"posture-{name}" / "infer.log").read_text()
+        assert "not applied here" not in log and "grasp posture: the IK ends near" in log
 
 
 def test_a_checkpoint_without_postures_executes_without_them_and_says_so(trained, make_cfg,

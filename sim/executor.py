@@ -292,7 +292,8 @@ def execute(scene: SceneConfig | dict, arm, hand, arm_kind: str = "pose", sensor
             start_blend: float = START_BLEND, touch_target=None,
             touch_hold: str = "force", guard: bool = False,
             max_joint_speed: float | None = None, start_connect: str = "fade",
-            max_joint_accel: float | None = None, posture=None) -> ExecutionResult:
+            max_joint_accel: float | None = None, posture=None,
+            guard_static: bool = False) -> ExecutionResult:
     """Execute arm trajectory ``arm`` (T, 7) and hand trajectory ``hand`` (T, 5) in ``scene``
     (a SceneConfig or its dict; ``world``: an already built world of it to reuse).
 
@@ -336,7 +337,9 @@ def execute(scene: SceneConfig | dict, arm, hand, arm_kind: str = "pose", sensor
     untouched) and tracked again; the first lift that clears every object is executed, else the
     motion as inferred. ``extra["guard"]`` tells the transit's end, the steps that hit, the lift
     used [m] and whether the path was cleared. The guard knows the objects where the world
-    holds them (the measured placement of a real cell), never which one is the target.
+    holds them (the measured placement of a real cell), never which one is the target. With
+    ``guard_static`` it also checks that the robot does not penetrate a static body (the table,
+    the objects' stands), as the demonstrator's transit check does.
 
     ``max_joint_speed`` [rad/s] (None: as inferred): the arm is never commanded faster than
     this on any joint. The joint path and the hand commands are followed in order along the
@@ -436,7 +439,7 @@ def execute(scene: SceneConfig | dict, arm, hand, arm_kind: str = "pose", sensor
         if guard and arm_kind == "pose" and failure is None:
             # steer clear of the objects on the way (before the rollout, kinematically)
             guarded = _guard_transit(world, poses, q_arm, hand, seed, start, start_blend,
-                                     start_connect, posture)
+                                     start_connect, posture, guard_static)
             extra["guard"] = guarded.pop("info")
             if guarded:
                 q_arm = guarded["q_arm"]
@@ -768,16 +771,20 @@ def transit_end(positions: np.ndarray, reach: float = None) -> int:
 
 
 def path_hits(world: World, q_arm: np.ndarray, hand: np.ndarray, steps: range,
-              margin: float = None) -> list[int]:
+              margin: float = None, static: bool = False) -> list[int]:
     """The steps of ``steps`` at which the robot, put at ``q_arm[t]`` / ``hand[t]``, comes
-    closer than ``margin`` to any object (PyBullet's closest points; nothing is simulated; the
-    robot is left wherever the last check put it)."""
+    closer than ``margin`` to any object or, with ``static``, penetrates a static body (the
+    table, the objects' stands: the demonstrator's own transit check, ``sim.demonstrator``)
+    (PyBullet's closest points; nothing is simulated; the robot is left wherever the last
+    check put it)."""
     margin = GUARD_MARGIN if margin is None else margin
     r, bodies = world.robot, [o.body for o in world.objects.values()]
+    stands = list(world.extra.get("static", [])) if static else []
     out = []
     for t in steps:
         r.reset(q_arm[t], hand[t])
-        if any(world.p.getClosestPoints(r.body, b, margin) for b in bodies):
+        if any(world.p.getClosestPoints(r.body, b, margin) for b in bodies) or \
+                any(world.p.getClosestPoints(r.body, b, 0.0) for b in stands):
             out.append(int(t))
     return out
 
@@ -794,13 +801,13 @@ def lift_profile(T: int, first: int, last: int, end: int, ramp: int = None) -> n
 
 
 def _guard_transit(world: World, poses, q_arm, hand, seed, start, start_blend,
-                   start_connect: str = "fade", posture=None) -> dict:
+                   start_connect: str = "fade", posture=None, static: bool = False) -> dict:
     """``execute(guard=True)``: {"info": ...} and, where a lift cleared the path, its q_arm,
     ik_error and bridged runs."""
     end = transit_end(poses[:, :3])
     steps = range(1, end, GUARD_EVERY)
     world.p.restoreState(world.state_id)        # the objects where the world placed them
-    hits = path_hits(world, q_arm, hand, steps)
+    hits = path_hits(world, q_arm, hand, steps, static=static)
     info = {"transit_end": end, "hits": hits[:3], "n_hits": len(hits), "lift_m": 0.0,
             "cleared": not hits}
     out = {"info": info}
@@ -815,7 +822,7 @@ def _guard_transit(world: World, poses, q_arm, hand, seed, start, start_blend,
             continue
         if start is not None:
             q2[0] = start[0]
-        if not path_hits(world, q2, hand, steps):
+        if not path_hits(world, q2, hand, steps, static=static):
             info.update(lift_m=h, cleared=True)
             out.update(q_arm=q2, ik_error=err2, bridged=runs2)
             break

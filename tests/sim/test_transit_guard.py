@@ -132,3 +132,41 @@ def test_execute_with_a_joint_speed_limit(world, first_demo):
     assert (np.diff(step_of) >= 1).all()
     assert len(slow.extra["arm_command"]) == info["executed_steps"]
     assert (np.abs(np.diff(slow.extra["arm_command"], axis=0)) * 60 <= fast / 3 + 1e-9).all()
+
+
+def test_the_static_check_flags_a_robot_in_the_table_and_nothing_else(world):
+    """``path_hits(static=True)``: a configuration whose hand is pushed into the table is
+    flagged (PyBullet's own contact detection says it penetrates the table), one clear of
+    everything is not, and without ``static`` the table is not looked at (as before)."""
+    from sim.executor import path_hits
+    from sim.robot import ARM_HOME
+    from sim.kinematics import forward_kinematics
+    import torch
+    p, r = world.p, world.robot
+    table = world.extra["table"]
+    clear = np.asarray(ARM_HOME, dtype=float)
+    # bend the shoulder and elbow down until PyBullet puts the robot into the table
+    low = None
+    for k in np.linspace(0.0, 1.5, 31):
+        q = clear.copy()
+        q[1] += k
+        q[3] = min(q[3] + k, -0.07)
+        r.reset(q, np.zeros(5))
+        p.performCollisionDetection()
+        if any(c[8] < -0.005 for c in p.getClosestPoints(r.body, table, 0.0)):
+            low = q
+            break
+    assert low is not None, "no bend of the arm reached the table"
+    assert forward_kinematics(torch.as_tensor(low)).numpy()[2] < \
+        forward_kinematics(torch.as_tensor(clear)).numpy()[2]
+    q = np.stack([clear, low])
+    hand = np.zeros((2, 5))
+    r.reset(clear, np.zeros(5))
+    assert not any(p.getClosestPoints(r.body, b, 0.015) for b in
+                   [o.body for o in world.objects.values()] + list(world.extra["static"]))
+    r.reset(low, np.zeros(5))
+    low_near_object = any(p.getClosestPoints(r.body, o.body, 0.015)
+                          for o in world.objects.values())
+    assert path_hits(world, q, hand, range(2), static=True) == [1]
+    assert path_hits(world, q, hand, range(2)) == ([1] if low_near_object else [])
+    world.reset()

@@ -53,16 +53,8 @@ def test_infer_with_the_touch_closure_aims_at_the_posteriors_final_touch(trained
                                                                          monkeypatch):
     """eval.controller=touch: infer executes with the final closure driven towards the
     anticipated touch, the posterior mean's final 15 tactile values (what it wrote)."""
-    import sim.executor
     tmp, _, _, _ = trained
-    seen = {}
-    real = sim.executor.execute
-
-    def spy(*args, **kwargs):
-        seen.update(kwargs)
-        return real(*args, **kwargs)
-
-    monkeypatch.setattr(sim.executor, "execute", spy)
+    seen = _spy_execute(monkeypatch)
     cfg = make_cfg(tmp, f"checkpoint={tmp / 'run' / 'tacpromp.ckpt'}", "target.index=0",
                    "output=touch.npz", "execute=true", "eval.controller=touch",
                    f"run_dir={tmp / 'touch'}", config="infer")

@@ -203,7 +203,8 @@ def weight_span(centred: Tensor, max_rank: int | None = None
         u = torch.zeros(p, 1, dtype=centred.dtype, device=centred.device)
         u[0, 0] = 1.0
         return u, extra, None
-    return vh[:r].T.contiguous(), extra, u[:, :r] * s[:r]   # z = centred V = U S: no product
+    # z = centred U = L S (L: the left singular vectors): no (N, P) x (P, r) product
+    return vh[:r].T.contiguous(), extra, u[:, :r] * s[:r]
 
 
 @dataclass

@@ -26,10 +26,12 @@ def fit_minmax(trajectories: Tensor, channels: list[int], eps: float = 1e-9,
             picked = trajectories[..., first:first + len(channels)]
         else:
             picked = trajectories[..., channels]
-        flat = picked.reshape(-1, len(channels))
-        # min and max are exact whatever the order; these reductions over dim 0 run about twice
-        # as fast as torch.aminmax's on this layout (CPU, float64, 12 000 x 15: 0.30 vs 0.62 ms)
-        lo, hi = flat.min(dim=0).values, flat.max(dim=0).values
+        # min and max are exact whatever the order: each channel's values made contiguous
+        # once, (C, N T), and reduced along the last dim, which runs about twice as fast on CPU
+        # as min / max over dim 0 of (N T, C) (float64, 12 000 x 15: 0.23 vs 0.43 ms; a strided
+        # view reduced in place, or aminmax, is slower still)
+        rows = picked.reshape(-1, len(channels)).T.contiguous()
+        lo, hi = rows.amin(dim=-1), rows.amax(dim=-1)
         span = hi - lo
         width = torch.where(span > eps * (1 + hi.abs()), span, torch.ones_like(span))
         scale[channels] = width / (b - a)          # exact for [0, 1]: width / 1, lo - 0

@@ -44,6 +44,9 @@ GUARD_MARGIN = 0.015    # m
 GUARD_EVERY = 2
 GUARD_LIFTS = (0.04, 0.08, 0.12, 0.16, 0.20)   # m
 GUARD_RAMP = 10
+# execute(guard_bridges=True): where a guarded path that was faded in from the start still hits,
+# joint-space bridges from the start posture reaching the track at these shares of the motion
+GUARD_BRIDGES = (0.2, 0.3, 0.4, 0.5)
 # execute(posture=...): a forward track from the start is kept only if it ends this close to the
 # posture asked for on every joint [rad]
 POSTURE_TOL = 0.8
@@ -293,7 +296,7 @@ def execute(scene: SceneConfig | dict, arm, hand, arm_kind: str = "pose", sensor
             touch_hold: str = "force", guard: bool = False,
             max_joint_speed: float | None = None, start_connect: str = "fade",
             max_joint_accel: float | None = None, posture=None,
-            guard_static: bool = False) -> ExecutionResult:
+            guard_static: bool = False, guard_bridges: bool = False) -> ExecutionResult:
     """Execute arm trajectory ``arm`` (T, 7) and hand trajectory ``hand`` (T, 5) in ``scene``
     (a SceneConfig or its dict; ``world``: an already built world of it to reuse).
 
@@ -339,7 +342,15 @@ def execute(scene: SceneConfig | dict, arm, hand, arm_kind: str = "pose", sensor
     used [m] and whether the path was cleared. The guard knows the objects where the world
     holds them (the measured placement of a real cell), never which one is the target. With
     ``guard_static`` it also checks that the robot does not penetrate a static body (the table,
-    the objects' stands), as the demonstrator's transit check does.
+    the objects' stands), as the demonstrator's transit check does. With ``guard_bridges``, a
+    path that hits and was faded in from ``start`` (the start on another IK branch than the
+    track) first tries other connections from the start instead: joint-space bridges by minimum
+    jerk from the start posture onto the track (:func:`bridge_in`, reaching it at each share of
+    ``GUARD_BRIDGES``), then the lifts, each lifted path with the same bridges where its fade
+    hits; of the connections that clear, the one whose flange stays nearest the poses is kept
+    (``extra["guard"]["connect"]``: "fade" or the bridge's share). The fade's joint
+    interpolation ignores the poses, and the lifts cannot move it (docs/results.md, *The
+    guard and the table*).
 
     ``max_joint_speed`` [rad/s] (None: as inferred): the arm is never commanded faster than
     this on any joint. The joint path and the hand commands are followed in order along the
@@ -416,6 +427,7 @@ def execute(scene: SceneConfig | dict, arm, hand, arm_kind: str = "pose", sensor
                                                                 world, start_connect, extra,
                                                                 posture)
             extra["ik_error"] = ik_err
+            track = extra.pop("_track", None)     # the track a fade was applied to, if one was
             missed = (ik_err > _TOL).any(axis=1)
             if strict and missed.any():
                 t = int(np.flatnonzero(missed)[0])
@@ -439,11 +451,13 @@ def execute(scene: SceneConfig | dict, arm, hand, arm_kind: str = "pose", sensor
         if guard and arm_kind == "pose" and failure is None:
             # steer clear of the objects on the way (before the rollout, kinematically)
             guarded = _guard_transit(world, poses, q_arm, hand, seed, start, start_blend,
-                                     start_connect, posture, guard_static)
+                                     start_connect, posture, guard_static,
+                                     track if guard_bridges else None)
             extra["guard"] = guarded.pop("info")
             if guarded:
                 q_arm = guarded["q_arm"]
-                extra["ik_error"], extra["bridged"] = guarded["ik_error"], guarded["bridged"]
+                if "ik_error" in guarded:        # a lifted path (a bridge keeps the track's)
+                    extra["ik_error"], extra["bridged"] = guarded["ik_error"], guarded["bridged"]
         path_of = None               # with max_joint_speed: each executed step's place on the path
         if max_joint_accel is not None:      # speed and acceleration limited, on a C2 path
             q_arm, hand, path_of = retime_accel(q_arm, hand, max_joint_speed, max_joint_accel,
@@ -705,6 +719,8 @@ def _joint_path(poses: np.ndarray, seed: int, start, start_blend: float, world: 
             joined = connect_track(poses, start[0], q_arm, start_blend)
         if info is not None and start_connect != "fade":
             info["start_connect"] = "own" if own else "fade" if joined is None else joined[1]
+        if joined is None and not own and info is not None:
+            info["_track"] = q_arm.copy()       # the track before the fade (the guard's bridges)
         q_arm = joined[0] if joined is not None else _fade_in(q_arm, start[0], start_blend,
                                                                world.robot)
     return q_arm, ik_err, runs, failure, message
@@ -800,10 +816,29 @@ def lift_profile(T: int, first: int, last: int, end: int, ramp: int = None) -> n
     return np.minimum(up, down)
 
 
+def bridge_in(track: np.ndarray, start: np.ndarray, share: float) -> np.ndarray:
+    """Joints (T, 7): from the posture ``start`` (7,) by minimum jerk in joint space onto the
+    joint path ``track`` (T, 7), reaching it after ``share`` of the steps, ``track`` after (a
+    joint move onto the track, where the fade of ``_fade_in`` blends the two over the way)."""
+    out = track.copy()
+    n = max(1, round(share * (len(track) - 1)))
+    s = min_jerk(np.arange(n + 1) / n)[:, None]
+    out[:n + 1] = start + s * (track[n] - start)
+    return out
+
+
+def _off_poses(q: np.ndarray, poses: np.ndarray) -> float:
+    """The largest distance [m] between the flange of joints ``q`` (T, 7) and ``poses``' positions."""
+    fk = forward_kinematics(torch.as_tensor(q)).numpy()[:, :3]
+    return float(np.linalg.norm(fk - poses[:, :3], axis=1).max())
+
+
 def _guard_transit(world: World, poses, q_arm, hand, seed, start, start_blend,
-                   start_connect: str = "fade", posture=None, static: bool = False) -> dict:
-    """``execute(guard=True)``: {"info": ...} and, where a lift cleared the path, its q_arm,
-    ik_error and bridged runs."""
+                   start_connect: str = "fade", posture=None, static: bool = False,
+                   track: np.ndarray | None = None) -> dict:
+    """``execute(guard=True)``: {"info": ...} and, where a lift or a bridge cleared the path,
+    its q_arm, ik_error and bridged runs. ``track``: the joint path the start was faded into
+    (``guard_bridges``), whose bridges are tried where the faded path hits."""
     end = transit_end(poses[:, :3])
     steps = range(1, end, GUARD_EVERY)
     world.p.restoreState(world.state_id)        # the objects where the world placed them
@@ -813,11 +848,27 @@ def _guard_transit(world: World, poses, q_arm, hand, seed, start, start_blend,
     out = {"info": info}
     if not hits:
         return out
+
+    def bridged(track_, poses_):
+        """The clear bridge of ``track_`` whose flange stays nearest ``poses_``, or None."""
+        if track_ is None or start is None:
+            return None
+        clear = [(share, bridge_in(track_, start[0], share)) for share in GUARD_BRIDGES]
+        clear = [(share, q) for share, q in clear
+                 if not path_hits(world, q, hand, steps, static=static)]
+        return min(clear, key=lambda c: _off_poses(c[1], poses_)) if clear else None
+
+    got = bridged(track, poses)
+    if got is not None:
+        info.update(cleared=True, connect=got[0])
+        out.update(q_arm=got[1])
+        return out
     for h in GUARD_LIFTS:
         lifted = poses.copy()
         lifted[:, 2] += h * lift_profile(len(poses), hits[0], hits[-1], end)
+        seen = {}
         q2, err2, runs2, failure, _ = _joint_path(lifted, seed, start, start_blend, world,
-                                                    start_connect, None, posture)
+                                                    start_connect, seen, posture)
         if q2 is None or failure is not None:
             continue
         if start is not None:
@@ -825,6 +876,11 @@ def _guard_transit(world: World, poses, q_arm, hand, seed, start, start_blend,
         if not path_hits(world, q2, hand, steps, static=static):
             info.update(lift_m=h, cleared=True)
             out.update(q_arm=q2, ik_error=err2, bridged=runs2)
+            break
+        got = bridged(seen.get("_track") if track is not None else None, lifted)
+        if got is not None:
+            info.update(lift_m=h, cleared=True, connect=got[0])
+            out.update(q_arm=got[1], ik_error=err2, bridged=runs2)
             break
     return out
 

@@ -70,6 +70,7 @@ class EvalConfig:
     controller: str = "position"
     transit_guard: bool = False        # lift an executed transit clear of the objects (every row)
     guard_static: bool = False         # ... and out of the table and the stands (with transit_guard)
+    guard_bridges: bool = False        # ... and a faded start that hits: joint bridges tried first
     max_joint_speed: Optional[float] = 6.0    # rad/s: the arm never commanded faster (every row)
     max_joint_accel: Optional[float] = 25.0   # rad/s^2: nor accelerated faster (None: no limit)
     posture_prior: bool = True         # executions end near the chosen interaction's demo posture
@@ -280,6 +281,7 @@ def executor_options(cfg: DictConfig) -> dict:
     controller, transit guard, joint speed limit, start connection (the same for every row)."""
     return dict(controller=cfg.eval.controller, guard=bool(cfg.eval.get("transit_guard")),
                 guard_static=bool(cfg.eval.get("guard_static")),
+                guard_bridges=bool(cfg.eval.get("guard_bridges")),
                 max_joint_speed=cfg.eval.get("max_joint_speed"),
                 max_joint_accel=cfg.eval.get("max_joint_accel"),
                 start_connect=cfg.eval.get("start_connect") or "fade")

@@ -823,7 +823,7 @@ def bridge_in(track: np.ndarray, start: np.ndarray, share: float) -> np.ndarray:
     out = track.copy()
     n = max(1, round(share * (len(track) - 1)))
     s = min_jerk(np.arange(n + 1) / n)[:, None]
-    out[:n + 1] = start + s * (track[n] - start)
+    out[:n] = start + s[:n] * (track[n] - start)          # step n on: the track, exactly
     return out
 
 

@@ -125,3 +125,77 @@ def test_the_executor_connects_or_says_it_faded(scene_dict, monkeypatch):
     with pytest.raises(ValueError, match="start_connect"):
         executor.execute(scene, poses, hand, arm_kind="pose", start=(start_q, np.zeros(5)),
                          start_connect="teleport")
+
+
+def test_bridge_in_moves_by_minimum_jerk_from_the_start_onto_the_track():
+    """``bridge_in``: starts at the start posture, is the track itself from the step it reaches
+    it on, and in between the start plus the minimum-jerk share 10 s^3 - 15 s^4 + 6 s^5 of the
+    way to that step's track posture (closed form)."""
+    from sim.executor import bridge_in
+    q_ref, _ = _path()
+    start = q_ref[0] + np.array([0.4, -0.3, 0.2, 0.5, -0.6, 0.3, 1.0])
+    for share in (0.2, 0.5):
+        q = bridge_in(q_ref, start, share)
+        n = round(share * (T - 1))
+        np.testing.assert_array_equal(q[0], start)
+        np.testing.assert_array_equal(q[n:], q_ref[n:])
+        s = np.arange(n + 1) / n
+        m = 10 * s ** 3 - 15 * s ** 4 + 6 * s ** 5
+        np.testing.assert_allclose(q[:n], start + m[:n, None] * (q_ref[n] - start),
+                                   rtol=0, atol=1e-12)
+        assert np.all(np.diff(m) >= 0)                       # monotone: no overshoot
+
+
+def test_the_guard_bridges_a_faded_start_that_hits(scene_dict, monkeypatch):
+    """``execute(guard=True, guard_bridges=True)`` with a start on another posture than the
+    track (the executor's track replaced by a known one, as above) and a virtual obstacle (a
+    sphere the flange must keep out of, in place of PyBullet's closest points) put where the
+    fade passes: without bridges the guard cannot clear it (lifting the poses does not move the
+    fade); with them the executed command is the bridge of a share of ``GUARD_BRIDGES`` that
+    keeps the flange out of the sphere over the transit (forward kinematics of the command),
+    the nearest to the poses among the bridges that do, and the step-0 posture is the start."""
+    pytest.importorskip("pybullet")
+    import sim.executor as executor
+    from sim.blend import blend_from
+    from sim.executor import GUARD_BRIDGES, GUARD_EVERY, bridge_in, transit_end
+    q_ref, poses = _path()
+    start_q = q_ref[0] + np.array([0.0, 0.5, 0.0, -0.6, 0.0, 0.4, 0.0])
+    flange = lambda q: forward_kinematics(torch.as_tensor(q)).numpy()[..., :3]  # noqa: E731
+    fade = _fade_in(q_ref.copy(), start_q, START_BLEND, _Limits)
+    end = transit_end(poses[:, :3])
+    steps = list(range(1, end, GUARD_EVERY))
+    centre = flange(fade[steps[len(steps) // 3]])
+    near = {s: np.linalg.norm(flange(bridge_in(q_ref, start_q, s))[steps] - centre, axis=1).min()
+            for s in GUARD_BRIDGES}
+    radius = 0.5 * max(near.values())
+    assert radius > 0.005, near                      # some bridge keeps away from the sphere
+    clear = [s for s in GUARD_BRIDGES if near[s] > radius]
+
+    def sphere_hits(world, q_arm, hand, steps_, margin=None, static=False):
+        return [int(t) for t in steps_
+                if np.linalg.norm(flange(q_arm[t]) - centre) < radius]
+
+    monkeypatch.setattr(executor, "_track", lambda poses_, seed, start=None, posture=None:
+                        (q_ref.copy(), np.zeros((T, 2))))
+    monkeypatch.setattr(executor, "path_hits", sphere_hits)
+    scene = scene_dict("hardness")
+    hand = np.zeros((T, 5))
+    run = dict(arm_kind="pose", sensor_noise="zero", start=(start_q, np.zeros(5)),
+               max_joint_speed=None, guard=True)
+    plain = executor.execute(scene, poses, hand, **run)
+    assert plain.extra["guard"]["n_hits"] > 0 and not plain.extra["guard"]["cleared"]
+    assert "connect" not in plain.extra["guard"]
+    np.testing.assert_allclose(plain.extra["arm_command"], fade, atol=1e-12)
+    res = executor.execute(scene, poses, hand, guard_bridges=True, **run)
+    info = res.extra["guard"]
+    assert info["cleared"] and info["connect"] in clear and info["lift_m"] == 0.0
+    cmd = res.extra["arm_command"]
+    np.testing.assert_allclose(cmd, bridge_in(q_ref, start_q, info["connect"]), atol=1e-12)
+    assert np.linalg.norm(flange(cmd[1:end]) - centre, axis=1).min() >= radius
+    blended = blend_from(poses.copy(), forward_kinematics(torch.as_tensor(start_q)).numpy(),
+                         START_BLEND)
+    off = {s: np.linalg.norm(flange(bridge_in(q_ref, start_q, s)) - blended[:, :3], axis=1).max()
+           for s in clear}
+    assert off[info["connect"]] == min(off.values())
+    np.testing.assert_allclose(cmd[0], start_q, atol=1e-12)
+    assert "_track" not in res.extra and "_track" not in plain.extra

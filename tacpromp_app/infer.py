@@ -37,6 +37,22 @@ from .report import MEASURE_NAMES
 from .train import read_checkpoint
 
 
+def guard_text(info: dict) -> str:
+    """What the transit guard (``extra["guard"]`` of ``sim.executor.execute``) found and did,
+    in words for the console."""
+    if not info.get("n_hits"):
+        return "transit guard: the commanded transit keeps clear"
+    done = []
+    if info.get("connect") is not None:
+        done.append(f"the start bridged onto the motion's IK track at {info['connect']:.0%} of it")
+    if info.get("lift_m"):
+        done.append(f"the transit lifted by {info['lift_m'] * 100:.0f} cm")
+    what = (" and ".join(done) + " to clear it") if info.get("cleared") else \
+        "nothing tried cleared it: executed as inferred"
+    return (f"transit guard: {info['n_hits']} checked steps of the transit came too near an "
+            f"object (or into the table, with eval.guard_static); {what}")
+
+
 def infer_directory(cfg: DictConfig) -> Path:
     """``cfg.run_dir``, else ``infer-<checkpoint stem>-<target.index>`` beside the checkpoint."""
     if cfg.run_dir:
@@ -219,6 +235,8 @@ def _infer(cfg, model, extra: dict, arm_kind: str, source: Path, ds, demos, run_
                 say.append({"own": "the start on the motion's own IK track",
                             "fade": "the start on another IK branch: faded in"}.get(
                     how, f"the start joined the motion's IK track at step {how}"))
+            if "guard" in res.extra:                  # eval.transit_guard
+                say.append(guard_text(res.extra["guard"]))
             say.append(f"{len(res.arm_joints)} steps in simulation"
                        + (f", slowed to {slowed} by the joint speed limit "
                           f"({cfg.eval.max_joint_speed:g} rad/s)"

@@ -137,3 +137,22 @@ def test_a_checkpoint_without_postures_executes_without_them_and_says_so(trained
     with pytest.raises(ConfigError, match="grasp posture"):
         infer(cfg)
     assert not seen
+
+
+def test_the_console_says_what_the_transit_guard_did():
+    """``guard_text``: each of the guard's outcomes (``sim.executor.execute``'s
+    ``extra["guard"]``) in words: clear, lifted, bridged, both, nothing cleared."""
+    from tacpromp_app.infer import guard_text
+    base = {"transit_end": 60, "hits": [], "n_hits": 0, "lift_m": 0.0, "cleared": True}
+    assert guard_text(base) == "transit guard: the commanded transit keeps clear"
+    hit = {**base, "hits": [12, 14], "n_hits": 2}
+    lifted = guard_text({**hit, "lift_m": 0.08})
+    assert "2 checked steps" in lifted and "lifted by 8 cm to clear it" in lifted
+    assert "bridged" not in lifted
+    bridged = guard_text({**hit, "connect": 0.3})
+    assert "bridged onto the motion's IK track at 30% of it to clear it" in bridged
+    assert "lifted" not in bridged
+    both = guard_text({**hit, "connect": 0.2, "lift_m": 0.12})
+    assert "at 20% of it and the transit lifted by 12 cm to clear it" in both
+    failed = guard_text({**hit, "cleared": False})
+    assert "nothing tried cleared it: executed as inferred" in failed

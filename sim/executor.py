@@ -296,7 +296,7 @@ def execute(scene: SceneConfig | dict, arm, hand, arm_kind: str = "pose", sensor
             touch_hold: str = "force", guard: bool = False,
             max_joint_speed: float | None = None, start_connect: str = "fade",
             max_joint_accel: float | None = None, posture=None,
-            guard_static: bool = False, guard_bridges: bool = False) -> ExecutionResult:
+            guard_static: bool = False, guard_bridges: bool = True) -> ExecutionResult:
     """Execute arm trajectory ``arm`` (T, 7) and hand trajectory ``hand`` (T, 5) in ``scene``
     (a SceneConfig or its dict; ``world``: an already built world of it to reuse).
 
@@ -342,7 +342,8 @@ def execute(scene: SceneConfig | dict, arm, hand, arm_kind: str = "pose", sensor
     used [m] and whether the path was cleared. The guard knows the objects where the world
     holds them (the measured placement of a real cell), never which one is the target. With
     ``guard_static`` it also checks that the robot does not penetrate a static body (the table,
-    the objects' stands), as the demonstrator's transit check does. With ``guard_bridges``, a
+    the objects' stands), as the demonstrator's transit check does. With ``guard_bridges`` (the
+    default; False: the guard as before session #16), a
     path that hits and was faded in from ``start`` (the start on another IK branch than the
     track) first tries other connections from the start instead: joint-space bridges by minimum
     jerk from the start posture onto the track (:func:`bridge_in`, reaching it at each share of

@@ -70,7 +70,7 @@ class EvalConfig:
     controller: str = "position"
     transit_guard: bool = False        # lift an executed transit clear of the objects (every row)
     guard_static: bool = False         # ... and out of the table and the stands (with transit_guard)
-    guard_bridges: bool = False        # ... and a faded start that hits: joint bridges tried first
+    guard_bridges: bool = True         # ... and a faded start that hits: joint bridges tried first
     max_joint_speed: Optional[float] = 6.0    # rad/s: the arm never commanded faster (every row)
     max_joint_accel: Optional[float] = 25.0   # rad/s^2: nor accelerated faster (None: no limit)
     posture_prior: bool = True         # executions end near the chosen interaction's demo posture

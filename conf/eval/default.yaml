@@ -15,8 +15,9 @@ transit_guard: false        # check the executed transit against the objects bef
                             # it clear where it hits one (sim.executor.execute(guard=...)); every row alike
 guard_static: false         # with transit_guard: also keep the robot out of the table and the objects' stands
                             # (penetration), as the demonstrator's own transit check (execute(guard_static=...))
-guard_bridges: false        # with transit_guard: where a start faded in from another IK branch hits, joint
-                            # bridges from the start onto the track are tried first (execute(guard_bridges=...))
+guard_bridges: true         # with transit_guard: where a start faded in from another IK branch hits, joint
+                            # bridges from the start onto the track are tried first (execute(guard_bridges=...);
+                            # the default since session #16: docs/results.md, *Bridges from the start*)
 max_joint_speed: 6.0        # rad/s: never command the arm faster on any joint, the motion slowed along its own
                             # path where it would be (sim.executor.retime); null: as inferred; every row alike.
                             # 6: the 99.9th percentile of the training demos' own joint speeds (6.3-6.9 rad/s)

@@ -69,6 +69,12 @@ def test_the_moved_scenes_guard_the_transit_and_the_fixed_ones_do_not(compose_cf
     assert cfg.eval.transit_guard is guard and executor_options(cfg)["guard"] is guard
     off = validate(compose_cfg(f"+exp={exp}", f"eval.transit_guard={str(not guard).lower()}"))
     assert executor_options(off)["guard"] is (not guard)
+    # the guard's bridges from a faded start (session #16) are on wherever the guard is, and
+    # an override turns them off; the static check stays opt-in
+    assert executor_options(cfg)["guard_bridges"] is True
+    assert executor_options(cfg)["guard_static"] is False
+    nob = validate(compose_cfg(f"+exp={exp}", "eval.guard_bridges=false"))
+    assert executor_options(nob)["guard_bridges"] is False
 
 
 @pytest.mark.parametrize("how", ["fade", "nullspace"])

@@ -147,10 +147,10 @@ def test_bridge_in_moves_by_minimum_jerk_from_the_start_onto_the_track():
 
 
 def test_the_guard_bridges_a_faded_start_that_hits(scene_dict, monkeypatch):
-    """``execute(guard=True, guard_bridges=True)`` with a start on another posture than the
+    """``execute(guard=True)`` (``guard_bridges`` on, the default) with a start on another posture than the
     track (the executor's track replaced by a known one, as above) and a virtual obstacle (a
     sphere the flange must keep out of, in place of PyBullet's closest points) put where the
-    fade passes: without bridges the guard cannot clear it (lifting the poses does not move the
+    fade passes: without bridges (``guard_bridges=False``) the guard cannot clear it (lifting the poses does not move the
     fade); with them the executed command is the bridge of a share of ``GUARD_BRIDGES`` that
     keeps the flange out of the sphere over the transit (forward kinematics of the command),
     the nearest to the poses among the bridges that do, and the step-0 posture is the start."""
@@ -182,11 +182,11 @@ def test_the_guard_bridges_a_faded_start_that_hits(scene_dict, monkeypatch):
     hand = np.zeros((T, 5))
     run = dict(arm_kind="pose", sensor_noise="zero", start=(start_q, np.zeros(5)),
                max_joint_speed=None, guard=True)
-    plain = executor.execute(scene, poses, hand, **run)
+    plain = executor.execute(scene, poses, hand, guard_bridges=False, **run)
     assert plain.extra["guard"]["n_hits"] > 0 and not plain.extra["guard"]["cleared"]
     assert "connect" not in plain.extra["guard"]
     np.testing.assert_allclose(plain.extra["arm_command"], fade, atol=1e-12)
-    res = executor.execute(scene, poses, hand, guard_bridges=True, **run)
+    res = executor.execute(scene, poses, hand, **run)
     info = res.extra["guard"]
     assert info["cleared"] and info["connect"] in clear and info["lift_m"] == 0.0
     cmd = res.extra["arm_command"]

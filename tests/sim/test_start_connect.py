@@ -178,6 +178,8 @@ def test_the_guard_bridges_a_faded_start_that_hits(scene_dict, monkeypatch):
     monkeypatch.setattr(executor, "_track", lambda poses_, seed, start=None, posture=None:
                         (q_ref.copy(), np.zeros((T, 2))))
     monkeypatch.setattr(executor, "path_hits", sphere_hits)
+    # the shares tried in the reverse order: the first clear one is then not the nearest
+    monkeypatch.setattr(executor, "GUARD_BRIDGES", tuple(reversed(GUARD_BRIDGES)))
     scene = scene_dict("hardness")
     hand = np.zeros((T, 5))
     run = dict(arm_kind="pose", sensor_noise="zero", start=(start_q, np.zeros(5)),
@@ -197,5 +199,6 @@ def test_the_guard_bridges_a_faded_start_that_hits(scene_dict, monkeypatch):
     off = {s: np.linalg.norm(flange(bridge_in(q_ref, start_q, s)) - blended[:, :3], axis=1).max()
            for s in clear}
     assert off[info["connect"]] == min(off.values())
+    assert len(clear) > 1 and info["connect"] != max(clear)    # not merely the first that clears
     np.testing.assert_allclose(cmd[0], start_q, atol=1e-12)
     assert "_track" not in res.extra and "_track" not in plain.extra

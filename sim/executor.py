@@ -343,15 +343,14 @@ def execute(scene: SceneConfig | dict, arm, hand, arm_kind: str = "pose", sensor
     holds them (the measured placement of a real cell), never which one is the target. With
     ``guard_static`` it also checks that the robot does not penetrate a static body (the table,
     the objects' stands), as the demonstrator's transit check does. With ``guard_bridges`` (the
-    default; False: the guard as before session #16), a
-    path that hits and was faded in from ``start`` (the start on another IK branch than the
-    track) first tries other connections from the start instead: joint-space bridges by minimum
-    jerk from the start posture onto the track (:func:`bridge_in`, reaching it at each share of
-    ``GUARD_BRIDGES``), then the lifts, each lifted path with the same bridges where its fade
-    hits; of the connections that clear, the one whose flange stays nearest the poses is kept
-    (``extra["guard"]["connect"]``: "fade" or the bridge's share). The fade's joint
-    interpolation ignores the poses, and the lifts cannot move it (docs/results.md, *The
-    guard and the table*).
+    default; False: the guard as before session #16), a path that hits and was faded in from
+    ``start`` (the start on another IK branch than the track) first tries other connections
+    from the start: joint-space bridges by minimum jerk from the start posture onto the track
+    (:func:`bridge_in`, reaching it at each share of ``GUARD_BRIDGES``), then the lifts, each
+    lifted path with the same bridges where its fade hits; of the bridges that clear, the one
+    whose flange stays nearest the poses is kept (``extra["guard"]["connect"]``: its share,
+    present only where a bridge was used). The fade's joint interpolation ignores the poses,
+    and the lifts cannot move it (docs/results.md, *Bridges from the start*).
 
     ``max_joint_speed`` [rad/s] (None: as inferred): the arm is never commanded faster than
     this on any joint. The joint path and the hand commands are followed in order along the
@@ -839,7 +838,8 @@ def _guard_transit(world: World, poses, q_arm, hand, seed, start, start_blend,
                    track: np.ndarray | None = None) -> dict:
     """``execute(guard=True)``: {"info": ...} and, where a lift or a bridge cleared the path,
     its q_arm, ik_error and bridged runs. ``track``: the joint path the start was faded into
-    (``guard_bridges``), whose bridges are tried where the faded path hits."""
+    (given with ``guard_bridges``), whose bridges are tried where the faded path hits; None: no
+    bridges, for the lifted paths either (also where the unlifted path needed no fade)."""
     end = transit_end(poses[:, :3])
     steps = range(1, end, GUARD_EVERY)
     world.p.restoreState(world.state_id)        # the objects where the world placed them

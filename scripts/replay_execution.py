@@ -67,7 +67,7 @@ def replay(run_dir: str | Path, row: str, demo: int) -> dict:
     if cfg.eval.get("posture_prior"):       # as the evaluation: the interaction's grasp posture
         from tacpromp_app.evaluation import grasp_postures, posture_of
         train_ds, _ = read_demos(results["train_dataset"], tac_model.layout.sizes, cfg.data.arm)
-        postures = grasp_postures(train_ds)
+        postures = grasp_postures(train_ds, branches=bool(cfg.eval.get("guard_grasp")))
         if postures is not None:
             logged_row = next(d for d in results["per_demo"]
                               if d["model"] == row and d["demo"] == demo)

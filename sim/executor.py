@@ -50,6 +50,15 @@ GUARD_BRIDGES = (0.2, 0.3, 0.4, 0.5)
 # execute(posture=...): a forward track from the start is kept only if it ends this close to the
 # posture asked for on every joint [rad]
 POSTURE_TOL = 0.8
+# execute(guard_grasp=True): over the approach and grasp (the steps from the transit's end on,
+# every GUARD_EVERY) the arm's own links (not the hand) are checked for an object closer than
+# GRASP_MARGIN (0: touching or inside; a demo's own forearm may pass within 1 cm of a neighbour);
+# where one is, the motion ends near the demos' other grasp postures (other IK branches), else is
+# turned about the vertical axis of the object the hand grasps by the first of GRASP_TURNS_DEG
+# [deg] that clears (the demonstrator draws the approach's yaw about the object's axis within
+# +-6..15 deg, conf/scene/*.yaml)
+GRASP_MARGIN = 0.0      # m
+GRASP_TURNS_DEG = (4.0, -4.0, 8.0, -8.0, 12.0, -12.0)
 
 _TOL = np.array([IK_TOL_POS, IK_TOL_ROT])
 _GIVE_UP = np.array([IK_GIVE_UP_POS, IK_GIVE_UP_ROT])
@@ -296,7 +305,8 @@ def execute(scene: SceneConfig | dict, arm, hand, arm_kind: str = "pose", sensor
             touch_hold: str = "force", guard: bool = False,
             max_joint_speed: float | None = None, start_connect: str = "fade",
             max_joint_accel: float | None = None, posture=None,
-            guard_static: bool = False, guard_bridges: bool = True) -> ExecutionResult:
+            guard_static: bool = False, guard_bridges: bool = True,
+            guard_grasp: bool = False) -> ExecutionResult:
     """Execute arm trajectory ``arm`` (T, 7) and hand trajectory ``hand`` (T, 5) in ``scene``
     (a SceneConfig or its dict; ``world``: an already built world of it to reuse).
 
@@ -374,12 +384,17 @@ def execute(scene: SceneConfig | dict, arm, hand, arm_kind: str = "pose", sensor
     if max_joint_accel is not None and max_joint_speed is None:
         raise ValueError("execute: max_joint_accel needs max_joint_speed (the speed limit the "
                          "acceleration-limited timing keeps too)")
+    alternatives = np.zeros((0, 7))
     if posture is not None:
         posture = np.asarray(posture.detach().cpu() if hasattr(posture, "detach") else posture,
                              dtype=float)
-        if posture.shape != (7,) or not np.isfinite(posture).all():
-            raise ValueError(f"execute: posture wants 7 finite arm joints, got shape "
+        if posture.ndim not in (1, 2) or posture.shape[-1] != 7 or not len(posture) or \
+                not np.isfinite(posture).all():
+            raise ValueError(f"execute: posture wants 7 finite arm joints (or (k, 7): the "
+                             f"posture, then the alternatives of guard_grasp), got shape "
                              f"{posture.shape}")
+        if posture.ndim == 2:
+            posture, alternatives = posture[0], posture[1:]
     if start_connect not in START_CONNECTS:
         raise ValueError(f"execute: start_connect must be one of {START_CONNECTS}, got "
                          f"{start_connect!r}")
@@ -458,6 +473,17 @@ def execute(scene: SceneConfig | dict, arm, hand, arm_kind: str = "pose", sensor
                 q_arm = guarded["q_arm"]
                 if "ik_error" in guarded:        # a lifted path (a bridge keeps the track's)
                     extra["ik_error"], extra["bridged"] = guarded["ik_error"], guarded["bridged"]
+            if guard_grasp:
+                # and the arm's own links clear of the objects over the approach and grasp
+                turned = _guard_grasp(world, poses, q_arm, hand, seed, start, start_blend,
+                                      start_connect, posture, guard_static, guard_bridges,
+                                      alternatives)
+                arm_info = turned.pop("info")
+                if turned:           # the transit keys then tell the turned (executed) path's
+                    q_arm = turned["q_arm"]
+                    extra["ik_error"], extra["bridged"] = turned["ik_error"], turned["bridged"]
+                    extra["guard"] = {**turned["transit"], "unturned": extra["guard"]}
+                extra["guard"].update(arm_info)
         path_of = None               # with max_joint_speed: each executed step's place on the path
         if max_joint_accel is not None:      # speed and acceleration limited, on a C2 path
             q_arm, hand, path_of = retime_accel(q_arm, hand, max_joint_speed, max_joint_accel,
@@ -883,6 +909,121 @@ def _guard_transit(world: World, poses, q_arm, hand, seed, start, start_blend,
             info.update(lift_m=h, cleared=True, connect=got[0])
             out.update(q_arm=got[1], ik_error=err2, bridged=runs2)
             break
+    return out
+
+
+def arm_links(world: World) -> list[int]:
+    """PyBullet link indices of the arm's own links (``panda_link1`` .. ``panda_link8``; the
+    base, ``panda_link0``, is -1 and stands on the table, away from the objects)."""
+    p, body = world.p, world.robot.body
+    return [j for j in range(p.getNumJoints(body))
+            if p.getJointInfo(body, j)[12].decode().startswith("panda_link")]
+
+
+def arm_hits(world: World, q_arm: np.ndarray, hand: np.ndarray, steps,
+             margin: float = None) -> list[int]:
+    """The steps of ``steps`` at which an arm link (:func:`arm_links`, not the hand), put at
+    ``q_arm[t]``, comes closer than ``margin`` to an object (PyBullet's closest points; nothing
+    is simulated)."""
+    margin = GRASP_MARGIN if margin is None else margin
+    r, links = world.robot, arm_links(world)
+    bodies = [o.body for o in world.objects.values()]
+    out = []
+    for t in steps:
+        r.reset(q_arm[t], hand[t])
+        if any(world.p.getClosestPoints(r.body, b, margin, linkIndexA=k)
+               for b in bodies for k in links):
+            out.append(int(t))
+    return out
+
+
+def grasped_object(world: World, q: np.ndarray, hand: np.ndarray) -> str:
+    """The object nearest the hand (every robot link but the arm's) at joints ``q`` (7,) and hand
+    ``hand`` (5,): the one a grasp there closes on."""
+    r, arm = world.robot, set(arm_links(world))
+    r.reset(q, hand)
+    best, name = np.inf, None
+    for n, o in world.objects.items():
+        for c in world.p.getClosestPoints(r.body, o.body, 1.0):
+            if c[3] not in arm and c[8] < best:
+                best, name = c[8], n
+    if name is None:
+        raise ValueError("grasped_object: no object within 1 m of the hand")
+    return name
+
+
+def turn_about(poses: np.ndarray, pivot: np.ndarray, angle: float, end: int) -> np.ndarray:
+    """Flange poses (T, 7) turned by ``angle`` [rad] about the vertical axis through ``pivot``
+    (2,) [m], by minimum jerk from 0 at step 0 to the whole angle at step ``end`` (at least
+    ``GUARD_RAMP`` steps) and after: the approach and grasp turned rigidly about the object, the
+    transit blending into it from where the motion starts."""
+    from tacpromp_torch.orientation import matrix_to_quaternion, quaternion_to_matrix
+    T = len(poses)
+    w = min_jerk(np.clip(np.arange(T) / max(end, GUARD_RAMP, 1), 0.0, 1.0)) * angle
+    c, s = np.cos(w), np.sin(w)
+    Rz = np.zeros((T, 3, 3))
+    Rz[:, 0, 0], Rz[:, 0, 1], Rz[:, 1, 0], Rz[:, 1, 1], Rz[:, 2, 2] = c, -s, s, c, 1.0
+    out = poses.copy()
+    rel = poses[:, :3].copy()
+    rel[:, :2] -= pivot
+    out[:, :3] = np.einsum("tij,tj->ti", Rz, rel)
+    out[:, :2] += pivot
+    R = quaternion_to_matrix(torch.as_tensor(poses[:, 3:]))
+    q = matrix_to_quaternion(torch.as_tensor(Rz) @ R).numpy()
+    q *= np.where((q * poses[:, 3:]).sum(1, keepdims=True) < 0, -1.0, 1.0)   # the same sign
+    out[:, 3:] = q
+    out[w == 0] = poses[w == 0]               # where nothing turns, exactly the input
+    return out
+
+
+def _guard_grasp(world: World, poses, q_arm, hand, seed, start, start_blend,
+                 start_connect: str = "fade", posture=None, static: bool = False,
+                 bridges: bool = True, alternatives=()) -> dict:
+    """``execute(guard_grasp=True)``: {"info": ...} and, where another grasp posture or a turn
+    cleared the arm, that motion's q_arm, ik_error, bridged runs and transit-guard info. The
+    transit guard has already run on ``q_arm``; each candidate is tracked and guarded afresh:
+    first the motion as inferred ending near each of ``alternatives`` (k, 7) (other grasp
+    postures, e.g. the demonstrations' other IK branches), then the motion turned by each of
+    ``GRASP_TURNS_DEG`` ending near ``posture``; the first that clears is kept."""
+    T = len(poses)
+    end = transit_end(poses[:, :3])
+    steps = sorted(set(range(end, T, GUARD_EVERY)) | {T - 1})
+    world.p.restoreState(world.state_id)
+    hits = arm_hits(world, q_arm, hand, steps)
+    info = {"arm_hits": hits[:3], "n_arm_hits": len(hits), "turn_deg": 0.0,
+            "arm_cleared": not hits}
+    out = {"info": info}
+    if not hits:
+        return out
+    obj = grasped_object(world, q_arm[-1], hand[-1])
+    info["pivot"] = obj
+    pivot = np.asarray(world.objects[obj].base_position[:2], dtype=float)
+    postures = [posture] + [np.asarray(a, dtype=float) for a in alternatives]
+    candidates = [(0.0, k) for k in range(1, len(postures))] + \
+        [(deg, 0) for deg in GRASP_TURNS_DEG]
+    for deg, k in candidates:
+        turned = turn_about(poses, pivot, np.radians(deg), end) if deg else poses
+        seen = {}
+        q2, err2, runs2, failure, _ = _joint_path(turned, seed, start, start_blend, world,
+                                                    start_connect, seen, postures[k])
+        if q2 is None or failure is not None:
+            continue
+        if start is not None:
+            q2[0] = start[0]
+        guarded = _guard_transit(world, turned, q2, hand, seed, start, start_blend,
+                                 start_connect, postures[k], static,
+                                 seen.get("_track") if bridges else None)
+        transit = guarded.pop("info")
+        if not transit["cleared"]:
+            continue
+        q2 = guarded.get("q_arm", q2)
+        if "ik_error" in guarded:
+            err2, runs2 = guarded["ik_error"], guarded["bridged"]
+        if arm_hits(world, q2, hand, steps):
+            continue
+        info.update(turn_deg=deg, posture=k, arm_cleared=True)
+        out.update(q_arm=q2, ik_error=err2, bridged=runs2, transit=transit)
+        break
     return out
 
 

@@ -71,6 +71,7 @@ class EvalConfig:
     transit_guard: bool = False        # lift an executed transit clear of the objects (every row)
     guard_static: bool = False         # ... and out of the table and the stands (with transit_guard)
     guard_bridges: bool = True         # ... and a faded start that hits: joint bridges tried first
+    guard_grasp: bool = False          # ... and the arm's links clear at the approach and grasp (a turn)
     max_joint_speed: Optional[float] = 6.0    # rad/s: the arm never commanded faster (every row)
     max_joint_accel: Optional[float] = 25.0   # rad/s^2: nor accelerated faster (None: no limit)
     posture_prior: bool = True         # executions end near the chosen interaction's demo posture
@@ -282,6 +283,7 @@ def executor_options(cfg: DictConfig) -> dict:
     return dict(controller=cfg.eval.controller, guard=bool(cfg.eval.get("transit_guard")),
                 guard_static=bool(cfg.eval.get("guard_static")),
                 guard_bridges=bool(cfg.eval.get("guard_bridges")),
+                guard_grasp=bool(cfg.eval.get("guard_grasp")),
                 max_joint_speed=cfg.eval.get("max_joint_speed"),
                 max_joint_accel=cfg.eval.get("max_joint_accel"),
                 start_connect=cfg.eval.get("start_connect") or "fade")

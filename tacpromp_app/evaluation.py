@@ -347,14 +347,18 @@ def _execute_job(job: dict):
     return execute(_SCENE, **job)
 
 
-def grasp_postures(train_ds) -> dict:
+def grasp_postures(train_ds, branches: bool = False) -> dict:
     """``eval.posture_prior``: {interaction label: the medoid of the final arm joints (7,) of
     the training demos of that interaction, None: of all of them}: the demonstrated grasp
     posture an execution's IK should end near (``sim.executor.execute(posture=...)``). The
     medoid (the demo posture with the least summed distance to the others), not the mean: the
     demos of one interaction may end on more than one IK branch, and a mean of two branches is
     neither. None where the training demos (or any of them) recorded no arm joints: there is no
-    demonstrated posture to go by."""
+    demonstrated posture to go by.
+
+    ``branches`` (``eval.guard_grasp``): each value is (k, 7) instead: the medoid, then one
+    posture per other IK branch the demos ended on (:func:`posture_branches`), the executor's
+    alternatives where the arm would meet an object at the grasp."""
     if train_ds is None or not train_ds.demos or not all("arm_joints" in d.arrays
                                                         for d in train_ds.demos):
         return None
@@ -362,13 +366,33 @@ def grasp_postures(train_ds) -> dict:
                        for d in train_ds.demos])
     labels = np.array([int(d.label) for d in train_ds.demos])
 
-    def medoid(q: np.ndarray) -> np.ndarray:
-        dist = np.abs(q[:, None, :] - q[None, :, :]).max(-1).sum(1)
-        return q[int(np.argmin(dist))]
-    out = {None: medoid(finals)}
+    pick = posture_branches if branches else _medoid
+    out = {None: pick(finals)}
     for lab in sorted(set(labels.tolist())):
-        out[lab] = medoid(finals[labels == lab])
+        out[lab] = pick(finals[labels == lab])
     return out
+
+
+def _medoid(q: np.ndarray) -> np.ndarray:
+    """The row of ``q`` (n, 7) with the least summed max-joint distance to the others."""
+    dist = np.abs(q[:, None, :] - q[None, :, :]).max(-1).sum(1)
+    return q[int(np.argmin(dist))]
+
+
+def posture_branches(q: np.ndarray, tol: float | None = None) -> np.ndarray:
+    """(k, 7): the medoid of the postures ``q`` (n, 7), then, of the postures farther than
+    ``tol`` [rad] on some joint from every one picked so far (another IK branch; default the
+    executor's ``POSTURE_TOL``), their medoid, until none is left: one representative per
+    branch, the most central first."""
+    if tol is None:
+        from sim.executor import POSTURE_TOL
+        tol = POSTURE_TOL
+    left, picked = np.asarray(q, dtype=float), []
+    while len(left):
+        rep = _medoid(left)
+        picked.append(rep)
+        left = left[np.abs(left - rep).max(-1) > tol]
+    return np.stack(picked)
 
 
 def posture_of(postures: dict, interaction) -> np.ndarray:
@@ -507,7 +531,7 @@ def evaluate(cfg: DictConfig, models: dict, train_demos, train_labels, test_ds, 
             for m in models if m != "promp"}
     postures = None
     if cfg.eval.get("posture_prior") and scene is not None:
-        postures = grasp_postures(train_ds)
+        postures = grasp_postures(train_ds, branches=bool(cfg.eval.get("guard_grasp")))
         if postures is None:
             console.line("note: eval.posture_prior: the training demos recorded no arm joints, "
                          "so the executions end near the rest posture (as with "

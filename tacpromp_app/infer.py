@@ -40,8 +40,15 @@ from .train import read_checkpoint
 def guard_text(info: dict) -> str:
     """What the transit guard (``extra["guard"]`` of ``sim.executor.execute``) found and did,
     in words for the console."""
+    arm = ""
+    if info.get("n_arm_hits"):
+        arm = (f"; the arm came into an object at the approach or grasp ({info['n_arm_hits']} "
+               f"checked steps): " + (f"the motion turned by {info['turn_deg']:+.0f} deg about "
+                                      f"the {info['pivot']}'s axis to clear it"
+                                      if info.get("arm_cleared") else
+                                      "no turn cleared it: executed as inferred"))
     if not info.get("n_hits"):
-        return "transit guard: the commanded transit keeps clear"
+        return "transit guard: the commanded transit keeps clear" + arm
     done = []
     if info.get("connect") is not None:
         done.append(f"the start bridged onto the motion's IK track at {info['connect']:.0%} of it")
@@ -50,7 +57,7 @@ def guard_text(info: dict) -> str:
     what = (" and ".join(done) + " to clear it") if info.get("cleared") else \
         "nothing tried cleared it: executed as inferred"
     return (f"transit guard: {info['n_hits']} checked steps of the transit came too near an "
-            f"object (or into the table, with eval.guard_static); {what}")
+            f"object (or into the table, with eval.guard_static); {what}" + arm)
 
 
 def infer_directory(cfg: DictConfig) -> Path:

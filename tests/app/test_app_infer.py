@@ -156,3 +156,11 @@ def test_the_console_says_what_the_transit_guard_did():
     assert "at 20% of it and the transit lifted by 12 cm to clear it" in both
     failed = guard_text({**hit, "cleared": False})
     assert "nothing tried cleared it: executed as inferred" in failed
+    # eval.guard_grasp: the arm in an object at the approach or grasp, turned or not
+    clear_arm = {**base, "n_arm_hits": 0, "arm_hits": [], "turn_deg": 0.0, "arm_cleared": True}
+    assert guard_text(clear_arm) == guard_text(base)
+    turned = guard_text({**clear_arm, "n_arm_hits": 5, "turn_deg": -8.0, "pivot": "bottle"})
+    assert turned.startswith("transit guard: the commanded transit keeps clear; ")
+    assert "(5 checked steps): the motion turned by -8 deg about the bottle's axis" in turned
+    stuck = guard_text({**hit, "n_arm_hits": 3, "arm_cleared": False, "pivot": "mug"})
+    assert "lifted" not in stuck and stuck.endswith("no turn cleared it: executed as inferred")

@@ -409,25 +409,49 @@ def checkpoint_postures(model: TacProMPMixture, train_demos, train_labels, train
     {"c": [7 joints]}}``, each component's the posture of the interaction it maps to
     (:func:`component_interactions`, :func:`posture_of`: the evaluation's own rule);
     ``by_interaction=False`` (ProMPs) leaves ``by_component`` empty, every execution ends near
-    ``all``. None where the training demos recorded no arm joints."""
+    ``all``. None where the training demos recorded no arm joints. ``"branches"`` holds the
+    same with every posture a list of (k) postures (:func:`posture_branches`: the medoid, then
+    the other IK branches' postures), for ``eval.guard_grasp``."""
     postures = grasp_postures(train_ds)
     if postures is None:
         return None
-    out = {"all": [float(v) for v in postures[None]], "by_component": {}}
+    branches = grasp_postures(train_ds, branches=True)
+    out = {"all": [float(v) for v in postures[None]], "by_component": {},
+           "branches": {"all": branches[None].tolist(), "by_component": {}}}
     if by_interaction:
         mapping = component_interactions(model, train_demos, train_labels, context)
         out["by_component"] = {str(c): [float(v) for v in posture_of(postures, mapping.get(c, -1))]
                                for c in range(model.n_components)}
+        out["branches"]["by_component"] = {
+            str(c): posture_of(branches, mapping.get(c, -1)).tolist()
+            for c in range(model.n_components)}
     return out
 
 
-def posture_from_checkpoint(extra: dict, component: int) -> np.ndarray | None:
+def posture_from_checkpoint(extra: dict, component: int,
+                            branches: bool = False) -> np.ndarray | None:
     """The grasp posture (7,) of :func:`checkpoint_postures` that an execution of ``component``
     ends near, None where the checkpoint carries none (written before 2026-12-22 #15, or its
-    training demos recorded no arm joints). Raises ValueError naming what is malformed."""
+    training demos recorded no arm joints). ``branches`` (``eval.guard_grasp``): (k, 7), the
+    posture and the other branches' postures, where the checkpoint carries them (written since
+    2026-12-25 #17; else the posture alone, (1, 7)). Raises ValueError naming what is
+    malformed."""
     saved = extra.get("grasp_postures")
     if saved is None:
         return None
+    if branches:
+        q = posture_from_checkpoint(extra, component)
+        got = saved.get("branches") if isinstance(saved, dict) else None
+        if not isinstance(got, dict):
+            return q[None]
+        rows = np.asarray(got.get("by_component", {}).get(str(component), got.get("all")),
+                          dtype=float)
+        if rows.ndim != 2 or rows.shape[1] != 7 or not len(rows) or \
+                not np.isfinite(rows).all():
+            raise ValueError(f"the checkpoint's grasp posture branches of component "
+                             f"{component} must be (k, 7) finite joint angles, got shape "
+                             f"{rows.shape}")
+        return rows
     if not isinstance(saved, dict) or "all" not in saved or \
             not isinstance(saved.get("by_component", {}), dict):
         raise ValueError("the checkpoint's grasp_postures must be {'all': [7 joints], "

@@ -210,7 +210,8 @@ def _infer(cfg, model, extra: dict, arm_kind: str, source: Path, ds, demos, run_
         if cfg.eval.get("posture_prior"):
             # the grasp posture the evaluation's execution of this component ends near
             try:
-                posture = posture_from_checkpoint(extra, int(post.component))
+                posture = posture_from_checkpoint(extra, int(post.component),
+                                                  branches=bool(cfg.eval.get("guard_grasp")))
             except ValueError as e:
                 raise ConfigError(f"{cfg.checkpoint}: {e}") from None
             if posture is not None:

@@ -110,6 +110,39 @@ def test_infer_executes_towards_the_checkpoints_grasp_posture(trained, make_cfg,
         assert "not applied here" not in log and "grasp posture: the IK ends near" in log
 
 
+def test_infer_with_guard_grasp_passes_the_interactions_posture_branches(trained, make_cfg,
+                                                                        monkeypatch):
+    """eval.guard_grasp: infer's execution gets the chosen component's posture and the other
+    IK branches' postures of its interaction (``posture_branches`` of the training demos'
+    final joints; the first row the medoid, as without); a checkpoint without the branches
+    (written before them) passes the posture alone."""
+    from tacpromp_app.evaluation import posture_branches
+    from tacpromp_torch.checkpoint import load_checkpoint, save_model
+    from tacpromp_torch.data import load_dataset
+    tmp, _, results, _ = trained
+    train = load_dataset(results["train_dataset"])
+    finals = np.stack([np.asarray(d.arrays["arm_joints"][-1], dtype=float) for d in train.demos])
+    labels = np.array([int(d.label) for d in train.demos])
+    seen = _spy_execute(monkeypatch)
+    cfg = make_cfg(tmp, f"checkpoint={tmp / 'run' / 'tacpromp.ckpt'}", "target.index=0",
+                   "execute=true", "eval.guard_grasp=true", f"run_dir={tmp / 'branches'}",
+                   config="infer")
+    out = infer(cfg)
+    interaction = results["component_interactions"][str(out["component"])]
+    want = posture_branches(finals[labels == interaction])
+    np.testing.assert_array_equal(np.asarray(seen["posture"]), want)
+    np.testing.assert_array_equal(want[0], _medoid(finals[labels == interaction]))
+    model, extra = load_checkpoint(tmp / "run" / "tacpromp.ckpt")
+    older = dict(extra, grasp_postures={k: v for k, v in extra["grasp_postures"].items()
+                                        if k != "branches"})
+    save_model(model, tmp / "older.ckpt", older)
+    seen.clear()
+    cfg = make_cfg(tmp, f"checkpoint={tmp / 'older.ckpt'}", "target.index=0", "execute=true",
+                   "eval.guard_grasp=true", f"run_dir={tmp / 'branches-old'}", config="infer")
+    infer(cfg)
+    np.testing.assert_array_equal(np.asarray(seen["posture"]), want[:1])
+
+
 def test_a_checkpoint_without_postures_executes_without_them_and_says_so(trained, make_cfg,
                                                                         monkeypatch, capsys):
     """A checkpoint written before the postures were saved (or from demos without recorded

@@ -91,3 +91,90 @@ def test_arm_hits_sees_the_arm_not_the_hand_and_grasped_object_the_hand(world, f
     finally:
         p.restoreState(state)
         p.removeState(state)
+
+
+def test_posture_branches_one_per_branch_the_medoid_first():
+    """Three tight clusters of postures far apart (more than the tolerance on some joint): one
+    representative each, the first the medoid of all (the least summed Chebyshev distance,
+    scipy's cdist), every posture within the tolerance of a representative; one cluster: the
+    medoid alone."""
+    from scipy.spatial.distance import cdist
+    from tacpromp_app.evaluation import posture_branches
+    rng = np.random.default_rng(3)
+    centres = np.array([[0.0] * 7, [1.6, -1.2, 1.5, 0, 0, 0, 0], [-1.7, 0.5, -1.4, 0, 0, 0, 0]])
+    q = np.concatenate([c + rng.uniform(-0.1, 0.1, (n, 7)) for c, n in zip(centres, (9, 6, 3))])
+    reps = posture_branches(q, tol=0.8)
+    assert reps.shape == (3, 7)
+    np.testing.assert_array_equal(reps[0], q[np.argmin(cdist(q, q, "chebyshev").sum(1))])
+    own = [int(np.argmin(np.abs(centres - r).max(1))) for r in reps]
+    assert sorted(own) == [0, 1, 2]
+    assert (cdist(q, reps, "chebyshev").min(1) <= 0.8).all()
+    one = posture_branches(q[:9], tol=0.8)
+    np.testing.assert_array_equal(one, q[:9][[np.argmin(cdist(q[:9], q[:9], "chebyshev").sum(1))]])
+
+
+def test_execute_rejects_a_posture_of_the_wrong_shape():
+    from sim.executor import execute
+    arm, hand = np.zeros((5, 7)), np.zeros((5, 5))
+    for bad in (np.zeros(6), np.zeros((2, 6)), np.zeros((0, 7)), np.full(7, np.nan)):
+        with pytest.raises(ValueError, match="posture wants 7 finite arm joints"):
+            execute({}, arm, hand, posture=bad)
+
+
+def test_the_grasp_guard_tries_the_other_postures_then_the_turns(scene_dict, monkeypatch):
+    """The guard's choice among its candidates, with the executor's IK replaced by known tracks
+    and the objects by a virtual one (as tests/sim/test_start_connect.py does): the IK's track
+    ends on joint 0 = the posture asked for plus the poses' turn (read back from their final
+    yaw); the virtual object holds every arm whose final joint 0 is within 0.3 rad of 0.
+    Posture 0 (joint 0 = 0) hits; of the alternatives (0.2: still in it; 0.9: clear) the first
+    that clears is executed; where no alternative is given, the first turn of
+    ``GRASP_TURNS_DEG`` that clears (joint 0 moves 0.05 rad a degree: +-4 deg do not, 8 does); where nothing clears, the motion
+    as inferred. Without ``guard_grasp`` nothing of this runs."""
+    pytest.importorskip("pybullet")
+    import torch
+    import sim.executor as executor
+    from sim.kinematics import forward_kinematics
+    from scipy.spatial.transform import Rotation as R
+    T = 40
+    q_ref = np.tile(np.array([0.0, -0.3, 0.0, -2.2, 0.0, 2.0, 0.785]), (T, 1))
+    q_ref[:, 1] += np.linspace(0.0, 0.4, T)
+    poses = forward_kinematics(torch.as_tensor(q_ref)).numpy()
+    yaw0 = R.from_quat(poses[-1, [4, 5, 6, 3]]).as_euler("ZYX")[0]
+
+    def track(poses_, seed, start=None, posture=None, **kw):
+        turn = R.from_quat(poses_[-1, [4, 5, 6, 3]]).as_euler("ZYX")[0] - yaw0
+        q = q_ref.copy()
+        q[:, 0] += (0.0 if posture is None else posture[0]) + np.degrees(turn) * 0.05
+        return q, np.zeros((T, 2))
+
+    def virtual_hits(world, q_arm, hand, steps, margin=None):
+        return [int(t) for t in steps if abs(q_arm[t, 0]) < 0.3]
+
+    monkeypatch.setattr(executor, "_track", track)
+    monkeypatch.setattr(executor, "arm_hits", virtual_hits)
+    monkeypatch.setattr(executor, "path_hits", lambda *a, **k: [])
+    monkeypatch.setattr(executor, "grasped_object", lambda world, q, hand: "toy")
+    scene = scene_dict("hardness")
+    hand = np.zeros((T, 5))
+    run = dict(arm_kind="pose", sensor_noise="zero", max_joint_speed=None, guard=True)
+    p0 = np.array([0.0, -0.3, 0.0, -2.2, 0.0, 2.0, 0.785])
+    alt = [p0 + [0.2, 0, 0, 0, 0, 0, 0], p0 + [0.9, 0, 0, 0, 0, 0, 0]]
+    plain = executor.execute(scene, poses, hand, posture=np.stack([p0, *alt]), **run)
+    assert "n_arm_hits" not in plain.extra["guard"]
+    assert np.abs(plain.extra["arm_command"][-1, 0]) < 1e-9
+    res = executor.execute(scene, poses, hand, posture=np.stack([p0, *alt]),
+                           guard_grasp=True, **run)
+    info = res.extra["guard"]
+    assert info["n_arm_hits"] > 0 and info["arm_cleared"]
+    assert info["posture"] == 2 and info["turn_deg"] == 0.0 and info["pivot"] == "toy"
+    np.testing.assert_allclose(res.extra["arm_command"][1:, 0], 0.9, atol=1e-9)
+    turned = executor.execute(scene, poses, hand, posture=p0, guard_grasp=True, **run)
+    info = turned.extra["guard"]
+    assert info["arm_cleared"] and info["posture"] == 0
+    assert info["turn_deg"] == 8.0 == next(d for d in executor.GRASP_TURNS_DEG
+                                           if abs(d) * 0.05 >= 0.3)
+    assert abs(turned.extra["arm_command"][-1, 0]) >= 0.3
+    monkeypatch.setattr(executor, "GRASP_TURNS_DEG", (1.0, -1.0))
+    stuck = executor.execute(scene, poses, hand, posture=p0, guard_grasp=True, **run)
+    assert not stuck.extra["guard"]["arm_cleared"] and stuck.extra["guard"]["turn_deg"] == 0.0
+    assert np.abs(stuck.extra["arm_command"][-1, 0]) < 1e-9

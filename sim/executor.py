@@ -58,7 +58,8 @@ POSTURE_TOL = 0.8
 # [deg] that clears (the demonstrator draws the approach's yaw about the object's axis within
 # +-6..15 deg, conf/scene/*.yaml)
 GRASP_MARGIN = 0.0      # m
-GRASP_TURNS_DEG = (4.0, -4.0, 8.0, -8.0, 12.0, -12.0)
+GRASP_POSTURES = 8      # the grasp posture and at most 7 other branches' (the most demonstrated)
+GRASP_TURNS_DEG = (6.0, -6.0, 12.0, -12.0)
 
 _TOL = np.array([IK_TOL_POS, IK_TOL_ROT])
 _GIVE_UP = np.array([IK_GIVE_UP_POS, IK_GIVE_UP_ROT])
@@ -976,6 +977,18 @@ def turn_about(poses: np.ndarray, pivot: np.ndarray, angle: float, end: int) -> 
     return out
 
 
+def _grasp_solution(pose: np.ndarray, posture, seed: int) -> np.ndarray:
+    """(7,) the IK solution of the flange pose ``pose`` (7,) nearest ``posture`` (None: the
+    rest posture), as :func:`_track` solves a motion's grasp (the cheap first look of the
+    grasp guard at a candidate)."""
+    home = (torch.as_tensor(ARM_HOME) if posture is None
+            else torch.as_tensor(posture, dtype=torch.float64))
+    q, _ = inverse_kinematics(torch.as_tensor(pose[None]), home, restarts=24, seed=seed,
+                              restart_scale=0.6, prefer=home, on_miss="nearest",
+                              return_error=True)
+    return q[0].numpy()
+
+
 def _guard_grasp(world: World, poses, q_arm, hand, seed, start, start_blend,
                  start_connect: str = "fade", posture=None, static: bool = False,
                  bridges: bool = True, alternatives=()) -> dict:
@@ -1003,6 +1016,9 @@ def _guard_grasp(world: World, poses, q_arm, hand, seed, start, start_blend,
         [(deg, 0) for deg in GRASP_TURNS_DEG]
     for deg, k in candidates:
         turned = turn_about(poses, pivot, np.radians(deg), end) if deg else poses
+        if arm_hits(world, _grasp_solution(turned[-1], postures[k], seed)[None], hand[-1:],
+                    [0]):
+            continue          # its grasp posture alone is in an object: not worth tracking
         seen = {}
         q2, err2, runs2, failure, _ = _joint_path(turned, seed, start, start_blend, world,
                                                     start_connect, seen, postures[k])
@@ -1010,6 +1026,9 @@ def _guard_grasp(world: World, poses, q_arm, hand, seed, start, start_blend,
             continue
         if start is not None:
             q2[0] = start[0]
+        if arm_hits(world, q2, hand, steps):
+            continue          # in an object after the transit already (the transit guard
+            #                   changes the transit only): not worth guarding
         guarded = _guard_transit(world, turned, q2, hand, seed, start, start_blend,
                                  start_connect, postures[k], static,
                                  seen.get("_track") if bridges else None)

@@ -379,20 +379,28 @@ def _medoid(q: np.ndarray) -> np.ndarray:
     return q[int(np.argmin(dist))]
 
 
-def posture_branches(q: np.ndarray, tol: float | None = None) -> np.ndarray:
-    """(k, 7): the medoid of the postures ``q`` (n, 7), then, of the postures farther than
-    ``tol`` [rad] on some joint from every one picked so far (another IK branch; default the
-    executor's ``POSTURE_TOL``), their medoid, until none is left: one representative per
-    branch, the most central first."""
-    if tol is None:
-        from sim.executor import POSTURE_TOL
-        tol = POSTURE_TOL
-    left, picked = np.asarray(q, dtype=float), []
+def posture_branches(q: np.ndarray, tol: float | None = None,
+                     most: int | None = None) -> np.ndarray:
+    """(k, 7): one representative posture per IK branch the postures ``q`` (n, 7) lie on, the
+    medoid of all first (the posture of ``eval.posture_prior``), then the other branches' by
+    how many of ``q`` they hold, at most ``most`` rows (default the executor's
+    ``GRASP_POSTURES``). The branches: the medoid, then, of the postures farther than ``tol``
+    [rad] on some joint from every one picked so far (default the executor's ``POSTURE_TOL``),
+    their medoid, until none is left; each posture counts for the representative nearest it."""
+    from sim.executor import GRASP_POSTURES, POSTURE_TOL
+    tol = POSTURE_TOL if tol is None else tol
+    most = GRASP_POSTURES if most is None else most
+    q = np.asarray(q, dtype=float)
+    left, picked = q, []
     while len(left):
         rep = _medoid(left)
         picked.append(rep)
         left = left[np.abs(left - rep).max(-1) > tol]
-    return np.stack(picked)
+    reps = np.stack(picked)
+    nearest = np.abs(q[:, None, :] - reps[None]).max(-1).argmin(1)
+    count = np.bincount(nearest, minlength=len(reps))
+    order = [0] + sorted(range(1, len(reps)), key=lambda k: (-count[k], k))
+    return reps[order[:most]]
 
 
 def posture_of(postures: dict, interaction) -> np.ndarray:

@@ -21,7 +21,7 @@ guard_bridges: true         # with transit_guard: where a start faded in from an
 guard_grasp: false          # with transit_guard: also keep the arm's own links (not the hand) clear of the
                             # objects over the approach and grasp; where one is in an object there, the
                             # motion is turned about the grasped object's vertical axis by the smallest of
-                            # +-4/8/12 deg that clears (the demos' approach yaw range; execute(guard_grasp=...))
+                            # +-6/12 deg that clears (the demos' approach yaw range; execute(guard_grasp=...))
 max_joint_speed: 6.0        # rad/s: never command the arm faster on any joint, the motion slowed along its own
                             # path where it would be (sim.executor.retime); null: as inferred; every row alike.
                             # 6: the 99.9th percentile of the training demos' own joint speeds (6.3-6.9 rad/s)

@@ -96,8 +96,9 @@ def test_arm_hits_sees_the_arm_not_the_hand_and_grasped_object_the_hand(world, f
 def test_posture_branches_one_per_branch_the_medoid_first():
     """Three tight clusters of postures far apart (more than the tolerance on some joint): one
     representative each, the first the medoid of all (the least summed Chebyshev distance,
-    scipy's cdist), every posture within the tolerance of a representative; one cluster: the
-    medoid alone."""
+    scipy's cdist), then the others by how many postures they hold, every posture within the
+    tolerance of a representative, ``most`` keeping the first rows; one cluster: the medoid
+    alone."""
     from scipy.spatial.distance import cdist
     from tacpromp_app.evaluation import posture_branches
     rng = np.random.default_rng(3)
@@ -109,6 +110,8 @@ def test_posture_branches_one_per_branch_the_medoid_first():
     own = [int(np.argmin(np.abs(centres - r).max(1))) for r in reps]
     assert sorted(own) == [0, 1, 2]
     assert (cdist(q, reps, "chebyshev").min(1) <= 0.8).all()
+    assert own == [0, 1, 2]                         # the medoid's, then by population
+    np.testing.assert_array_equal(posture_branches(q, tol=0.8, most=2), reps[:2])
     one = posture_branches(q[:9], tol=0.8)
     np.testing.assert_array_equal(one, q[:9][[np.argmin(cdist(q[:9], q[:9], "chebyshev").sum(1))]])
 
@@ -128,7 +131,7 @@ def test_the_grasp_guard_tries_the_other_postures_then_the_turns(scene_dict, mon
     yaw); the virtual object holds every arm whose final joint 0 is within 0.3 rad of 0.
     Posture 0 (joint 0 = 0) hits; of the alternatives (0.2: still in it; 0.9: clear) the first
     that clears is executed; where no alternative is given, the first turn of
-    ``GRASP_TURNS_DEG`` that clears (joint 0 moves 0.05 rad a degree: +-4 deg do not, 8 does); where nothing clears, the motion
+    ``GRASP_TURNS_DEG`` that clears (joint 0 moves 0.04 rad a degree: +-6 deg do not, 12 does); where nothing clears, the motion
     as inferred. Without ``guard_grasp`` nothing of this runs."""
     pytest.importorskip("pybullet")
     import torch
@@ -144,13 +147,16 @@ def test_the_grasp_guard_tries_the_other_postures_then_the_turns(scene_dict, mon
     def track(poses_, seed, start=None, posture=None, **kw):
         turn = R.from_quat(poses_[-1, [4, 5, 6, 3]]).as_euler("ZYX")[0] - yaw0
         q = q_ref.copy()
-        q[:, 0] += (0.0 if posture is None else posture[0]) + np.degrees(turn) * 0.05
+        q[:, 0] += (0.0 if posture is None else posture[0]) + np.degrees(turn) * 0.04
         return q, np.zeros((T, 2))
 
     def virtual_hits(world, q_arm, hand, steps, margin=None):
         return [int(t) for t in steps if abs(q_arm[t, 0]) < 0.3]
 
     monkeypatch.setattr(executor, "_track", track)
+    monkeypatch.setattr(executor, "_grasp_solution",
+                        lambda pose, posture, seed: track(np.tile(pose, (T, 1)), seed,
+                                                          posture=posture)[0][-1])
     monkeypatch.setattr(executor, "arm_hits", virtual_hits)
     monkeypatch.setattr(executor, "path_hits", lambda *a, **k: [])
     monkeypatch.setattr(executor, "grasped_object", lambda world, q, hand: "toy")
@@ -171,8 +177,8 @@ def test_the_grasp_guard_tries_the_other_postures_then_the_turns(scene_dict, mon
     turned = executor.execute(scene, poses, hand, posture=p0, guard_grasp=True, **run)
     info = turned.extra["guard"]
     assert info["arm_cleared"] and info["posture"] == 0
-    assert info["turn_deg"] == 8.0 == next(d for d in executor.GRASP_TURNS_DEG
-                                           if abs(d) * 0.05 >= 0.3)
+    assert info["turn_deg"] == 12.0 == next(d for d in executor.GRASP_TURNS_DEG
+                                           if abs(d) * 0.04 >= 0.3)
     assert abs(turned.extra["arm_command"][-1, 0]) >= 0.3
     monkeypatch.setattr(executor, "GRASP_TURNS_DEG", (1.0, -1.0))
     stuck = executor.execute(scene, poses, hand, posture=p0, guard_grasp=True, **run)

@@ -18,10 +18,11 @@ guard_static: false         # with transit_guard: also keep the robot out of the
 guard_bridges: true         # with transit_guard: where a start faded in from another IK branch hits, joint
                             # bridges from the start onto the track are tried first (execute(guard_bridges=...);
                             # the default since session #16: docs/results.md, *Bridges from the start*)
-guard_grasp: false          # with transit_guard: also keep the arm's own links (not the hand) clear of the
-                            # objects over the approach and grasp; where one is in an object there, the
-                            # motion is turned about the grasped object's vertical axis by the smallest of
-                            # +-6/12 deg that clears (the demos' approach yaw range; execute(guard_grasp=...))
+guard_grasp: false          # with transit_guard: also keep the arm's own links (not the hand) out of the
+                            # objects over the approach and grasp; where one is in an object there, the IK
+                            # ends near the demos' other grasp postures (other IK branches) instead, else the
+                            # motion is turned about the grasped object's vertical axis by +-6/12 deg (the
+                            # demos' approach yaw range); the first that clears (execute(guard_grasp=...))
 max_joint_speed: 6.0        # rad/s: never command the arm faster on any joint, the motion slowed along its own
                             # path where it would be (sim.executor.retime); null: as inferred; every row alike.
                             # 6: the 99.9th percentile of the training demos' own joint speeds (6.3-6.9 rad/s)

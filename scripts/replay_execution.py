@@ -42,7 +42,7 @@ def replay(run_dir: str | Path, row: str, demo: int) -> dict:
     from sim.placement import placed_scene
     from sim.scenes import World
     from sim.executor import execute
-    from tacpromp_app.config import scene_config
+    from tacpromp_app.config import grasp_branches, scene_config
     from tacpromp_app.datasets import read_demos
     from tacpromp_app.evaluation import ROWS, condition_job
     from tacpromp_torch.checkpoint import load_model
@@ -67,7 +67,7 @@ def replay(run_dir: str | Path, row: str, demo: int) -> dict:
     if cfg.eval.get("posture_prior"):       # as the evaluation: the interaction's grasp posture
         from tacpromp_app.evaluation import grasp_postures, posture_of
         train_ds, _ = read_demos(results["train_dataset"], tac_model.layout.sizes, cfg.data.arm)
-        postures = grasp_postures(train_ds, branches=bool(cfg.eval.get("guard_grasp")))
+        postures = grasp_postures(train_ds, branches=grasp_branches(cfg))
         if postures is not None:
             logged_row = next(d for d in results["per_demo"]
                               if d["model"] == row and d["demo"] == demo)

@@ -71,7 +71,8 @@ class EvalConfig:
     transit_guard: bool = False        # lift an executed transit clear of the objects (every row)
     guard_static: bool = False         # ... and out of the table and the stands (with transit_guard)
     guard_bridges: bool = True         # ... and a faded start that hits: joint bridges tried first
-    guard_grasp: bool = False          # ... and the arm's links clear at the approach and grasp (a turn)
+    guard_grasp: bool = True           # ... and the arm's links clear at the approach and grasp
+                                       # (other grasp postures, then turns; default since #17)
     max_joint_speed: Optional[float] = 6.0    # rad/s: the arm never commanded faster (every row)
     max_joint_accel: Optional[float] = 25.0   # rad/s^2: nor accelerated faster (None: no limit)
     posture_prior: bool = True         # executions end near the chosen interaction's demo posture
@@ -275,6 +276,13 @@ def model_kwargs(cfg: DictConfig, context: bool = False) -> dict:
     if cfg.data.arm == "joints":
         kw["orientation"] = None
     return kw
+
+
+def grasp_branches(cfg: DictConfig) -> bool:
+    """Whether executions get the demos' other grasp-posture branches beside the posture
+    (``eval.guard_grasp``, which acts only with ``eval.transit_guard``): else the posture alone,
+    (7,), as before the grasp guard."""
+    return bool(cfg.eval.get("guard_grasp")) and bool(cfg.eval.get("transit_guard"))
 
 
 def executor_options(cfg: DictConfig) -> dict:

@@ -17,7 +17,7 @@ from sim.kinematics import forward_kinematics
 from tacpromp_torch import ExtrapolationWarning, TacProMPMixture
 from tacpromp_torch.metrics import atre, robot_rmse
 
-from .config import executor_options, scene_config
+from .config import executor_options, grasp_branches, scene_config
 from .console import Console
 from .datasets import sources
 
@@ -563,7 +563,7 @@ def evaluate(cfg: DictConfig, models: dict, train_demos, train_labels, test_ds, 
             for m in models if m != "promp"}
     postures = None
     if cfg.eval.get("posture_prior") and scene is not None:
-        postures = grasp_postures(train_ds, branches=bool(cfg.eval.get("guard_grasp")))
+        postures = grasp_postures(train_ds, branches=grasp_branches(cfg))
         if postures is None:
             console.line("note: eval.posture_prior: the training demos recorded no arm joints, "
                          "so the executions end near the rest posture (as with "

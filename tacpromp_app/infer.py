@@ -27,8 +27,8 @@ from omegaconf import DictConfig
 
 from tacpromp_torch.checkpoint import atomic_write
 
-from .config import (ConfigError, InferConfig, executor_options, recorded_in, scene_config,
-                     validate)
+from .config import (ConfigError, InferConfig, executor_options, grasp_branches, recorded_in,
+                     scene_config, validate)
 from .console import Console
 from .datasets import check_user_datasets, dataset_path, read_demos
 from .evaluation import (blend_start, blends_start, context_groups, demo_context,
@@ -211,7 +211,7 @@ def _infer(cfg, model, extra: dict, arm_kind: str, source: Path, ds, demos, run_
             # the grasp posture the evaluation's execution of this component ends near
             try:
                 posture = posture_from_checkpoint(extra, int(post.component),
-                                                  branches=bool(cfg.eval.get("guard_grasp")))
+                                                  branches=grasp_branches(cfg))
             except ValueError as e:
                 raise ConfigError(f"{cfg.checkpoint}: {e}") from None
             if posture is not None:

@@ -18,11 +18,13 @@ guard_static: false         # with transit_guard: also keep the robot out of the
 guard_bridges: true         # with transit_guard: where a start faded in from another IK branch hits, joint
                             # bridges from the start onto the track are tried first (execute(guard_bridges=...);
                             # the default since session #16: docs/results.md, *Bridges from the start*)
-guard_grasp: false          # with transit_guard: also keep the arm's own links (not the hand) out of the
+guard_grasp: true           # with transit_guard: also keep the arm's own links (not the hand) out of the
                             # objects over the approach and grasp; where one is in an object there, the IK
                             # ends near the demos' other grasp postures (other IK branches) instead, else the
                             # motion is turned about the grasped object's vertical axis by +-6/12 deg (the
-                            # demos' approach yaw range); the first that clears (execute(guard_grasp=...))
+                            # demos' approach yaw range); the first that clears (execute(guard_grasp=...);
+                            # the default since session #17: docs/results.md, *Other grasp postures where
+                            # the arm meets an object*)
 max_joint_speed: 6.0        # rad/s: never command the arm faster on any joint, the motion slowed along its own
                             # path where it would be (sim.executor.retime); null: as inferred; every row alike.
                             # 6: the 99.9th percentile of the training demos' own joint speeds (6.3-6.9 rad/s)

@@ -125,7 +125,8 @@ def test_infer_with_guard_grasp_passes_the_interactions_posture_branches(trained
     labels = np.array([int(d.label) for d in train.demos])
     seen = _spy_execute(monkeypatch)
     cfg = make_cfg(tmp, f"checkpoint={tmp / 'run' / 'tacpromp.ckpt'}", "target.index=0",
-                   "execute=true", "eval.guard_grasp=true", f"run_dir={tmp / 'branches'}",
+                   "execute=true", "eval.guard_grasp=true", "eval.transit_guard=true",
+                   f"run_dir={tmp / 'branches'}",
                    config="infer")
     out = infer(cfg)
     interaction = results["component_interactions"][str(out["component"])]
@@ -138,7 +139,8 @@ def test_infer_with_guard_grasp_passes_the_interactions_posture_branches(trained
     save_model(model, tmp / "older.ckpt", older)
     seen.clear()
     cfg = make_cfg(tmp, f"checkpoint={tmp / 'older.ckpt'}", "target.index=0", "execute=true",
-                   "eval.guard_grasp=true", f"run_dir={tmp / 'branches-old'}", config="infer")
+                   "eval.guard_grasp=true", "eval.transit_guard=true",
+                   f"run_dir={tmp / 'branches-old'}", config="infer")
     infer(cfg)
     np.testing.assert_array_equal(np.asarray(seen["posture"]), want[:1])
 

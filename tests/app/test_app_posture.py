@@ -119,6 +119,20 @@ def test_the_prior_is_every_experiments_default(compose_cfg, exp):
     assert off.eval.posture_prior is False
 
 
+@pytest.mark.parametrize("exp,acts", [("hardness", False), ("multi_object", False),
+                                      ("hardness_moved", True), ("multi_object_moved", True)])
+def test_the_grasp_guard_acts_where_the_transit_guard_does(compose_cfg, exp, acts):
+    """eval.guard_grasp is every experiment's default since session #17, and the other
+    grasp-posture branches go to the executions only with the transit guard (the moved
+    scenes): the fixed scenes' executions get the posture alone, as before."""
+    from tacpromp_app.config import executor_options, grasp_branches, validate
+    cfg = validate(compose_cfg(f"+exp={exp}"))
+    assert cfg.eval.guard_grasp is True and executor_options(cfg)["guard_grasp"] is True
+    assert grasp_branches(cfg) is acts and executor_options(cfg)["guard"] is acts
+    off = validate(compose_cfg(f"+exp={exp}", "eval.guard_grasp=false"))
+    assert grasp_branches(off) is False and executor_options(off)["guard_grasp"] is False
+
+
 def test_without_recorded_joints_the_evaluation_says_so_and_goes_on(compose_cfg, tmp_path,
                                                                    monkeypatch):
     from tacpromp_app.config import validate

@@ -72,7 +72,7 @@ class EvalConfig:
     guard_static: bool = False         # ... and out of the table and the stands (with transit_guard)
     guard_bridges: bool = True         # ... and a faded start that hits: joint bridges tried first
     guard_grasp: bool = True           # ... and the arm's links clear at the approach and grasp
-                                       # (other grasp postures, then turns; default since #17)
+                                       # (other grasp postures, then turns; default since #18)
     max_joint_speed: Optional[float] = 6.0    # rad/s: the arm never commanded faster (every row)
     max_joint_accel: Optional[float] = 25.0   # rad/s^2: nor accelerated faster (None: no limit)
     posture_prior: bool = True         # executions end near the chosen interaction's demo posture

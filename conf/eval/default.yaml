@@ -23,7 +23,7 @@ guard_grasp: true           # with transit_guard: also keep the arm's own links 
                             # ends near the demos' other grasp postures (other IK branches) instead, else the
                             # motion is turned about the grasped object's vertical axis by +-6/12 deg (the
                             # demos' approach yaw range); the first that clears (execute(guard_grasp=...);
-                            # the default since session #17: docs/results.md, *Other grasp postures where
+                            # the default since session #18: docs/results.md, *Other grasp postures where
                             # the arm meets an object*)
 max_joint_speed: 6.0        # rad/s: never command the arm faster on any joint, the motion slowed along its own
                             # path where it would be (sim.executor.retime); null: as inferred; every row alike.

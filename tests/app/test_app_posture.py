@@ -122,7 +122,7 @@ def test_the_prior_is_every_experiments_default(compose_cfg, exp):
 @pytest.mark.parametrize("exp,acts", [("hardness", False), ("multi_object", False),
                                       ("hardness_moved", True), ("multi_object_moved", True)])
 def test_the_grasp_guard_acts_where_the_transit_guard_does(compose_cfg, exp, acts):
-    """eval.guard_grasp is every experiment's default since session #17, and the other
+    """eval.guard_grasp is every experiment's default since session #18, and the other
     grasp-posture branches go to the executions only with the transit guard (the moved
     scenes): the fixed scenes' executions get the posture alone, as before."""
     from tacpromp_app.config import executor_options, grasp_branches, validate

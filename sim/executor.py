@@ -922,7 +922,7 @@ def arm_links(world: World) -> list[int]:
 
 
 def arm_hits(world: World, q_arm: np.ndarray, hand: np.ndarray, steps,
-             margin: float = None) -> list[int]:
+             margin: float | None = None) -> list[int]:
     """The steps of ``steps`` at which an arm link (:func:`arm_links`, not the hand), put at
     ``q_arm[t]``, comes closer than ``margin`` to an object (PyBullet's closest points; nothing
     is simulated)."""

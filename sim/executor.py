@@ -47,6 +47,10 @@ GUARD_RAMP = 10
 # execute(guard_bridges=True): where a guarded path that was faded in from the start still hits,
 # joint-space bridges from the start posture reaching the track at these shares of the motion
 GUARD_BRIDGES = (0.2, 0.3, 0.4, 0.5)
+# execute(guard_late_bridges=True): a bridge that joins the track after the transit's end is
+# also kept out of every object (the hand too, the grasped object too: closer than
+# LATE_BRIDGE_MARGIN) from the transit's end to its join, where the transit check no longer looks
+LATE_BRIDGE_MARGIN = 0.0    # m: touching or inside (the approach itself passes within 2 cm)
 # execute(posture=...): a forward track from the start is kept only if it ends this close to the
 # posture asked for on every joint [rad]
 POSTURE_TOL = 0.8
@@ -307,7 +311,7 @@ def execute(scene: SceneConfig | dict, arm, hand, arm_kind: str = "pose", sensor
             max_joint_speed: float | None = None, start_connect: str = "fade",
             max_joint_accel: float | None = None, posture=None,
             guard_static: bool = False, guard_bridges: bool = True,
-            guard_grasp: bool = False) -> ExecutionResult:
+            guard_grasp: bool = False, guard_late_bridges: bool = False) -> ExecutionResult:
     """Execute arm trajectory ``arm`` (T, 7) and hand trajectory ``hand`` (T, 5) in ``scene``
     (a SceneConfig or its dict; ``world``: an already built world of it to reuse).
 
@@ -361,7 +365,12 @@ def execute(scene: SceneConfig | dict, arm, hand, arm_kind: str = "pose", sensor
     lifted path with the same bridges where its fade hits; of the bridges that clear, the one
     whose flange stays nearest the poses is kept (``extra["guard"]["connect"]``: its share,
     present only where a bridge was used). The fade's joint interpolation ignores the poses,
-    and the lifts cannot move it (docs/results.md, *Bridges from the start*).
+    and the lifts cannot move it (docs/results.md, *Bridges from the start*). With
+    ``guard_late_bridges`` a bridge that joins the track after the transit's end (a share of
+    0.4-0.5 of a 200-step motion) must also keep the whole robot out of every object (closer
+    than ``LATE_BRIDGE_MARGIN``) from the transit's end to its join: the bridge leaves the
+    inferred poses there, where the transit check no longer looks (docs/results.md, *Late
+    bridges*).
 
     ``max_joint_speed`` [rad/s] (None: as inferred): the arm is never commanded faster than
     this on any joint. The joint path and the hand commands are followed in order along the
@@ -468,7 +477,7 @@ def execute(scene: SceneConfig | dict, arm, hand, arm_kind: str = "pose", sensor
             # steer clear of the objects on the way (before the rollout, kinematically)
             guarded = _guard_transit(world, poses, q_arm, hand, seed, start, start_blend,
                                      start_connect, posture, guard_static,
-                                     track if guard_bridges else None)
+                                     track if guard_bridges else None, guard_late_bridges)
             extra["guard"] = guarded.pop("info")
             if guarded:
                 q_arm = guarded["q_arm"]
@@ -478,7 +487,7 @@ def execute(scene: SceneConfig | dict, arm, hand, arm_kind: str = "pose", sensor
                 # and the arm's own links clear of the objects over the approach and grasp
                 turned = _guard_grasp(world, poses, q_arm, hand, seed, start, start_blend,
                                       start_connect, posture, guard_static, guard_bridges,
-                                      alternatives)
+                                      alternatives, guard_late_bridges)
                 arm_info = turned.pop("info")
                 if turned:           # the transit keys then tell the turned (executed) path's
                     q_arm = turned["q_arm"]
@@ -848,10 +857,24 @@ def bridge_in(track: np.ndarray, start: np.ndarray, share: float) -> np.ndarray:
     joint path ``track`` (T, 7), reaching it after ``share`` of the steps, ``track`` after (a
     joint move onto the track, where the fade of ``_fade_in`` blends the two over the way)."""
     out = track.copy()
-    n = max(1, round(share * (len(track) - 1)))
+    n = bridge_join(len(track), share)
     s = min_jerk(np.arange(n + 1) / n)[:, None]
     out[:n] = start + s[:n] * (track[n] - start)          # step n on: the track, exactly
     return out
+
+
+def bridge_join(T: int, share: float) -> int:
+    """The step at which :func:`bridge_in` of a ``T``-step track with ``share`` is on the track."""
+    return max(1, round(share * (T - 1)))
+
+
+def late_bridge_clear(world: World, q: np.ndarray, hand: np.ndarray, share: float,
+                      end: int) -> bool:
+    """Whether the bridge ``q`` (T, 7) of ``share`` (:func:`bridge_in`) keeps the robot (every
+    link) out of every object (closer than ``LATE_BRIDGE_MARGIN``) from the transit's end
+    ``end`` to its join, every ``GUARD_EVERY`` step (True where it joins by ``end``)."""
+    steps = range(end, bridge_join(len(q), share), GUARD_EVERY)
+    return not path_hits(world, q, hand, steps, margin=LATE_BRIDGE_MARGIN)
 
 
 def _off_poses(q: np.ndarray, poses: np.ndarray) -> float:
@@ -862,11 +885,13 @@ def _off_poses(q: np.ndarray, poses: np.ndarray) -> float:
 
 def _guard_transit(world: World, poses, q_arm, hand, seed, start, start_blend,
                    start_connect: str = "fade", posture=None, static: bool = False,
-                   track: np.ndarray | None = None) -> dict:
+                   track: np.ndarray | None = None, late: bool = False) -> dict:
     """``execute(guard=True)``: {"info": ...} and, where a lift or a bridge cleared the path,
     its q_arm, ik_error and bridged runs. ``track``: the joint path the start was faded into
     (given with ``guard_bridges``), whose bridges are tried where the faded path hits; None: no
-    bridges, for the lifted paths either (also where the unlifted path needed no fade)."""
+    bridges, for the lifted paths either (also where the unlifted path needed no fade).
+    ``late`` (``guard_late_bridges``): a bridge joining after the transit's end must also be in
+    no object from there to its join (:func:`late_bridge_clear`)."""
     end = transit_end(poses[:, :3])
     steps = range(1, end, GUARD_EVERY)
     world.p.restoreState(world.state_id)        # the objects where the world placed them
@@ -884,6 +909,12 @@ def _guard_transit(world: World, poses, q_arm, hand, seed, start, start_blend,
         clear = [(share, bridge_in(track_, start[0], share)) for share in GUARD_BRIDGES]
         clear = [(share, q) for share, q in clear
                  if not path_hits(world, q, hand, steps, static=static)]
+        if late:        # and in no object from the transit's end to where it joins
+            kept = [(share, q) for share, q in clear if late_bridge_clear(world, q, hand, share,
+                                                                          end)]
+            if len(kept) < len(clear):
+                info["late_rejected"] = info.get("late_rejected", 0) + len(clear) - len(kept)
+            clear = kept
         return min(clear, key=lambda c: _off_poses(c[1], poses_)) if clear else None
 
     got = bridged(track, poses)
@@ -991,7 +1022,7 @@ def _grasp_solution(pose: np.ndarray, posture, seed: int) -> np.ndarray:
 
 def _guard_grasp(world: World, poses, q_arm, hand, seed, start, start_blend,
                  start_connect: str = "fade", posture=None, static: bool = False,
-                 bridges: bool = True, alternatives=()) -> dict:
+                 bridges: bool = True, alternatives=(), late: bool = False) -> dict:
     """``execute(guard_grasp=True)``: {"info": ...} and, where another grasp posture or a turn
     cleared the arm, that motion's q_arm, ik_error, bridged runs and transit-guard info. The
     transit guard has already run on ``q_arm``; each candidate is tracked and guarded afresh:
@@ -1031,7 +1062,7 @@ def _guard_grasp(world: World, poses, q_arm, hand, seed, start, start_blend,
             #                   changes the transit only): not worth guarding
         guarded = _guard_transit(world, turned, q2, hand, seed, start, start_blend,
                                  start_connect, postures[k], static,
-                                 seen.get("_track") if bridges else None)
+                                 seen.get("_track") if bridges else None, late)
         transit = guarded.pop("info")
         if not transit["cleared"]:
             continue

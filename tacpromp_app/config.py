@@ -73,6 +73,8 @@ class EvalConfig:
     guard_bridges: bool = True         # ... and a faded start that hits: joint bridges tried first
     guard_grasp: bool = True           # ... and the arm's links clear at the approach and grasp
                                        # (other grasp postures, then turns; default since #18)
+    guard_late_bridges: bool = False   # ... and a bridge joining after the transit's end kept
+                                       # out of every object up to its join (hand too)
     max_joint_speed: Optional[float] = 6.0    # rad/s: the arm never commanded faster (every row)
     max_joint_accel: Optional[float] = 25.0   # rad/s^2: nor accelerated faster (None: no limit)
     posture_prior: bool = True         # executions end near the chosen interaction's demo posture
@@ -292,6 +294,7 @@ def executor_options(cfg: DictConfig) -> dict:
                 guard_static=bool(cfg.eval.get("guard_static")),
                 guard_bridges=bool(cfg.eval.get("guard_bridges")),
                 guard_grasp=bool(cfg.eval.get("guard_grasp")),
+                guard_late_bridges=bool(cfg.eval.get("guard_late_bridges")),
                 max_joint_speed=cfg.eval.get("max_joint_speed"),
                 max_joint_accel=cfg.eval.get("max_joint_accel"),
                 start_connect=cfg.eval.get("start_connect") or "fade")

@@ -202,3 +202,85 @@ def test_the_guard_bridges_a_faded_start_that_hits(scene_dict, monkeypatch):
     assert len(clear) > 1 and info["connect"] != max(clear)    # not merely the first that clears
     np.testing.assert_allclose(cmd[0], start_q, atol=1e-12)
     assert "_track" not in res.extra and "_track" not in plain.extra
+
+
+def test_late_bridges_are_kept_out_of_the_objects_up_to_their_join(scene_dict, monkeypatch):
+    """``execute(guard=True, guard_late_bridges=True)``: a bridge that joins the track after the
+    transit's end (``GUARD_REACH`` shortened so that the transit ends before the 0.4 and 0.5
+    bridges join) is also checked from the transit's end to its join, at
+    ``LATE_BRIDGE_MARGIN``. The objects are virtual (as above): in the transit only the fade
+    hits, so every bridge clears it, and without the late check the nearest to the poses is
+    executed; a second virtual object put on that bridge's flange between the transit's end
+    and its join (and away from every other bridge there) rejects it, and the nearest of the
+    others is executed instead, its late steps clear; a bridge joining by the transit's end has
+    no late steps to check."""
+    pytest.importorskip("pybullet")
+    import sim.executor as executor
+    from sim.blend import blend_from
+    from sim.executor import (GUARD_BRIDGES, GUARD_EVERY, LATE_BRIDGE_MARGIN, bridge_in,
+                              bridge_join, transit_end)
+    q_ref, poses = _path()
+    start_q = q_ref[0] + np.array([0.0, 0.5, 0.0, -0.6, 0.0, 0.4, 0.0])
+    flange = lambda q: forward_kinematics(torch.as_tensor(q)).numpy()[..., :3]  # noqa: E731
+    monkeypatch.setattr(executor, "GUARD_REACH", 0.45)
+    end = transit_end(poses[:, :3])
+    late = [s for s in GUARD_BRIDGES if bridge_join(T, s) > end]
+    assert late and len(late) < len(GUARD_BRIDGES), (end, late)
+    fade = _fade_in(q_ref.copy(), start_q, START_BLEND, _Limits)
+    blended = blend_from(poses.copy(), forward_kinematics(torch.as_tensor(start_q)).numpy(),
+                         START_BLEND)
+    bridges = {s: bridge_in(q_ref, start_q, s) for s in GUARD_BRIDGES}
+    off = {s: np.linalg.norm(flange(q) - blended[:, :3], axis=1).max() for s, q in bridges.items()}
+    nearest = min(off, key=off.get)
+    assert nearest in late                      # the case: the nearest bridge joins late
+    t_mid = (end + bridge_join(T, nearest)) // 2
+    centre = flange(bridges[nearest][t_mid])
+    gap = min(np.linalg.norm(flange(q[end:bridge_join(T, s)]) - centre, axis=1).min()
+              for s, q in bridges.items() if s in late and s != nearest) if len(late) > 1 else 1.0
+    radius = 0.5 * gap
+    assert radius > 0.005
+    margins = []
+
+    def virtual_hits(world, q_arm, hand, steps_, margin=None, static=False):
+        out = []
+        for t in steps_:
+            if t < end:          # the transit: only the fade is in an object
+                if np.abs(q_arm[t] - fade[t]).max() < 1e-12 and t > 0:
+                    out.append(int(t))
+            else:                # after it (the late check only looks there)
+                margins.append(margin)
+                if np.linalg.norm(flange(q_arm[t]) - centre) < radius:
+                    out.append(int(t))
+        return out
+
+    monkeypatch.setattr(executor, "_track", lambda poses_, seed, start=None, posture=None:
+                        (q_ref.copy(), np.zeros((T, 2))))
+    monkeypatch.setattr(executor, "path_hits", virtual_hits)
+    scene = scene_dict("hardness")
+    hand = np.zeros((T, 5))
+    run = dict(arm_kind="pose", sensor_noise="zero", start=(start_q, np.zeros(5)),
+               max_joint_speed=None, guard=True)
+    plain = executor.execute(scene, poses, hand, **run)
+    assert plain.extra["guard"]["connect"] == nearest and not margins
+    assert "late_rejected" not in plain.extra["guard"]
+    res = executor.execute(scene, poses, hand, guard_late_bridges=True, **run)
+    info = res.extra["guard"]
+    others = {s: o for s, o in off.items() if s != nearest}
+    assert info["cleared"] and info["connect"] == min(others, key=others.get)
+    assert info["late_rejected"] == 1
+    cmd = res.extra["arm_command"]
+    np.testing.assert_allclose(cmd, bridges[info["connect"]], atol=1e-12)
+    assert np.linalg.norm(flange(cmd[end:]) - centre, axis=1).min() >= radius or \
+        bridge_join(T, info["connect"]) <= end
+    assert margins and set(margins) == {LATE_BRIDGE_MARGIN}
+    # the late steps checked: from the transit's end to the join, every GUARD_EVERY
+    seen = []
+    monkeypatch.setattr(executor, "path_hits",
+                        lambda world, q, hand, steps_, margin=None, static=False:
+                        seen.append(list(steps_)) or [])
+    assert executor.late_bridge_clear(None, bridges[nearest], hand, nearest, end)
+    assert seen == [list(range(end, bridge_join(T, nearest), GUARD_EVERY))]
+    early = min(GUARD_BRIDGES)
+    assert bridge_join(T, early) <= end
+    assert executor.late_bridge_clear(None, bridges[early], hand, early, end)
+    assert seen[-1] == []

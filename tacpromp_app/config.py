@@ -73,8 +73,8 @@ class EvalConfig:
     guard_bridges: bool = True         # ... and a faded start that hits: joint bridges tried first
     guard_grasp: bool = True           # ... and the arm's links clear at the approach and grasp
                                        # (other grasp postures, then turns; default since #18)
-    guard_late_bridges: bool = False   # ... and a bridge joining after the transit's end kept
-                                       # out of every object up to its join (hand too)
+    guard_late_bridges: bool = True    # ... and a bridge joining after the transit's end kept
+                                       # out of every object up to its join (hand too; #19)
     max_joint_speed: Optional[float] = 6.0    # rad/s: the arm never commanded faster (every row)
     max_joint_accel: Optional[float] = 25.0   # rad/s^2: nor accelerated faster (None: no limit)
     posture_prior: bool = True         # executions end near the chosen interaction's demo posture

@@ -42,16 +42,24 @@ def guard_text(info: dict) -> str:
     in words for the console."""
     arm = ""
     if info.get("n_arm_hits"):
+        if not info.get("arm_cleared"):
+            how = "no other posture or turn cleared it: executed as inferred"
+        elif info.get("turn_deg"):
+            how = (f"the motion turned by {info['turn_deg']:+.0f} deg about the "
+                   f"{info['pivot']}'s axis to clear it")
+        else:
+            how = (f"the IK ended near another demonstrated grasp posture (branch "
+                   f"{info.get('posture')}) to clear it")
         arm = (f"; the arm came into an object at the approach or grasp ({info['n_arm_hits']} "
-               f"checked steps): " + (f"the motion turned by {info['turn_deg']:+.0f} deg about "
-                                      f"the {info['pivot']}'s axis to clear it"
-                                      if info.get("arm_cleared") else
-                                      "no turn cleared it: executed as inferred"))
+               f"checked steps): " + how)
     if not info.get("n_hits"):
         return "transit guard: the commanded transit keeps clear" + arm
     done = []
     if info.get("connect") is not None:
         done.append(f"the start bridged onto the motion's IK track at {info['connect']:.0%} of it")
+    if info.get("late_rejected"):
+        done.append(f"{info['late_rejected']} bridge(s) joining after the transit's end passed "
+                    f"over (the robot in an object before they join)")
     if info.get("lift_m"):
         done.append(f"the transit lifted by {info['lift_m'] * 100:.0f} cm")
     what = (" and ".join(done) + " to clear it") if info.get("cleared") else \

@@ -25,10 +25,11 @@ guard_grasp: true           # with transit_guard: also keep the arm's own links 
                             # demos' approach yaw range); the first that clears (execute(guard_grasp=...);
                             # the default since session #18: docs/results.md, *Other grasp postures where
                             # the arm meets an object*)
-guard_late_bridges: false   # with transit_guard: a start bridge that joins the track only after the transit's
+guard_late_bridges: true    # with transit_guard: a start bridge that joins the track only after the transit's
                             # end (bridge shares 0.4-0.5) must also keep the whole robot, hand included, out
                             # of every object from the transit's end to its join, where the transit check no
-                            # longer looks (execute(guard_late_bridges=...); docs/results.md, *Late bridges*)
+                            # longer looks (execute(guard_late_bridges=...); the default since session #19:
+                            # docs/results.md, *Late bridges*)
 max_joint_speed: 6.0        # rad/s: never command the arm faster on any joint, the motion slowed along its own
                             # path where it would be (sim.executor.retime); null: as inferred; every row alike.
                             # 6: the 99.9th percentile of the training demos' own joint speeds (6.3-6.9 rad/s)

@@ -176,7 +176,8 @@ def test_a_checkpoint_without_postures_executes_without_them_and_says_so(trained
 
 def test_the_console_says_what_the_transit_guard_did():
     """``guard_text``: each of the guard's outcomes (``sim.executor.execute``'s
-    ``extra["guard"]``) in words: clear, lifted, bridged, both, nothing cleared."""
+    ``extra["guard"]``) in words: clear, lifted, bridged, both, nothing cleared, late bridges
+    passed over, the arm cleared by a turn or another posture."""
     from tacpromp_app.infer import guard_text
     base = {"transit_end": 60, "hits": [], "n_hits": 0, "lift_m": 0.0, "cleared": True}
     assert guard_text(base) == "transit guard: the commanded transit keeps clear"
@@ -198,4 +199,12 @@ def test_the_console_says_what_the_transit_guard_did():
     assert turned.startswith("transit guard: the commanded transit keeps clear; ")
     assert "(5 checked steps): the motion turned by -8 deg about the bottle's axis" in turned
     stuck = guard_text({**hit, "n_arm_hits": 3, "arm_cleared": False, "pivot": "mug"})
-    assert "lifted" not in stuck and stuck.endswith("no turn cleared it: executed as inferred")
+    assert "lifted" not in stuck and stuck.endswith("no other posture or turn cleared it: "
+                                                    "executed as inferred")
+    other = guard_text({**clear_arm, "n_arm_hits": 4, "posture": 2, "pivot": "bar"})
+    assert other.endswith("(4 checked steps): the IK ended near another demonstrated grasp "
+                          "posture (branch 2) to clear it") and "turned" not in other
+    # eval.guard_late_bridges: bridges passed over before the one kept (or the lift)
+    late = guard_text({**hit, "connect": 0.3, "late_rejected": 1, "lift_m": 0.08})
+    assert "at 30% of it and 1 bridge(s) joining after the transit's end passed over" in late
+    assert "lifted by 8 cm to clear it" in late

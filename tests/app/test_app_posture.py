@@ -133,6 +133,19 @@ def test_the_grasp_guard_acts_where_the_transit_guard_does(compose_cfg, exp, act
     assert grasp_branches(off) is False and executor_options(off)["guard_grasp"] is False
 
 
+@pytest.mark.parametrize("exp", ["hardness", "multi_object", "hardness_moved",
+                                 "multi_object_moved"])
+def test_late_bridges_are_checked_by_default(compose_cfg, exp):
+    """eval.guard_late_bridges is every experiment's default since session #19 and reaches the
+    executor (where it acts only inside the transit guard: the moved scenes)."""
+    from tacpromp_app.config import executor_options, validate
+    cfg = validate(compose_cfg(f"+exp={exp}"))
+    assert cfg.eval.guard_late_bridges is True
+    assert executor_options(cfg)["guard_late_bridges"] is True
+    off = validate(compose_cfg(f"+exp={exp}", "eval.guard_late_bridges=false"))
+    assert executor_options(off)["guard_late_bridges"] is False
+
+
 def test_without_recorded_joints_the_evaluation_says_so_and_goes_on(compose_cfg, tmp_path,
                                                                    monkeypatch):
     from tacpromp_app.config import validate

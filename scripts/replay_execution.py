@@ -16,6 +16,14 @@ executor options, seed, placement and start), executes it in a world built here 
   commanded joints) and the executed one, both at every executed step (before 2026-12-22 #13 a
   motion slowed by the joint speed limit was compared at mismatched steps, which showed gaps
   of several cm that were not there).
+* with ``--clearance A:B``: at every second commanded step from A to B (the executed steps: a
+  motion slowed by the speed limit has more of them than the motion), the robot put at its
+  commanded joints and hand with the objects where the world placed them (nothing simulated),
+  the nearest distance [cm] of the hand and of the arm's own links to each object within 30 cm,
+  and which link; negative: inside (session #19 found the thumb inside a late bridge's target
+  this way).
+
+    python scripts/replay_execution.py RUN_DIR --row tacpromp --demo 5 --clearance 60:110
 
 Pose runs (``data.arm=pose``) of the simulated scenes only.
 """
@@ -34,8 +42,11 @@ if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
 
-def replay(run_dir: str | Path, row: str, demo: int) -> dict:
-    """The report (a dict, see the module text) of execution ``demo`` of ``row`` in ``run_dir``."""
+def replay(run_dir: str | Path, row: str, demo: int, clearance: tuple[int, int] | None = None
+           ) -> dict:
+    """The report (a dict, see the module text) of execution ``demo`` of ``row`` in ``run_dir``;
+    with ``clearance`` (first, last commanded step) also its ``"clearance"`` rows
+    (:func:`command_clearance`)."""
     from omegaconf import OmegaConf
 
     from sim.kinematics import forward_kinematics
@@ -85,6 +96,13 @@ def replay(run_dir: str | Path, row: str, demo: int) -> dict:
             other = names.get(c[2], "robot" if c[2] == world.robot.body else f"body {c[2]}")
             key = f"{link} | {other}"
             contacts[key] = contacts.get(key, 0.0) + float(c[9])
+        near = None
+        if clearance is not None:
+            cmd = np.asarray(res.extra["arm_command"])
+            hand_cmd = np.asarray(res.extra["hand_command"])
+            world.p.restoreState(world.state_id)        # the objects where the world placed them
+            steps = range(max(0, clearance[0]), min(len(cmd), clearance[1] + 1), 2)
+            near = command_clearance(world, cmd, hand_cmd, steps)
     finally:
         world.close()
     commanded = np.asarray(res.extra["arm_command"])
@@ -106,7 +124,35 @@ def replay(run_dir: str | Path, row: str, demo: int) -> dict:
         "joints_off_at_end_rad": (commanded[-1] - res.arm_joints[-1]).tolist(),
         "contacts_at_end_N": contacts,
         "command_to_execution_cm_per_tenth": tenths,
+        **({} if near is None else {"clearance": near}),
     }
+
+
+def command_clearance(world, q_arm: np.ndarray, hand: np.ndarray, steps, reach: float = 0.3
+                      ) -> list[dict]:
+    """Per step t of ``steps``: the robot put at ``q_arm[t]`` / ``hand[t]`` (nothing simulated),
+    {"step": t, object: {"hand": (cm, link), "arm": (cm, link)}} for each object within
+    ``reach`` [m] of the robot: the nearest distance of the hand (every link but the arm's own,
+    ``sim.executor.arm_links``) and of the arm's links, negative inside, with the link's name
+    (PyBullet's closest points)."""
+    from sim.executor import arm_links
+    p, r = world.p, world.robot
+    arm = set(arm_links(world))
+    name = {j: p.getJointInfo(r.body, j)[12].decode() for j in range(p.getNumJoints(r.body))}
+    rows = []
+    for t in steps:
+        r.reset(q_arm[t], hand[t])
+        row = {"step": int(t)}
+        for obj, o in world.objects.items():
+            best = {}
+            for c in p.getClosestPoints(r.body, o.body, reach):
+                part = "arm" if c[3] in arm else "hand"
+                if part not in best or c[8] < best[part][0]:
+                    best[part] = (float(c[8]), name.get(c[3], "base"))
+            if best:
+                row[obj] = {part: (d * 100, link) for part, (d, link) in best.items()}
+        rows.append(row)
+    return rows
 
 
 def command_gap_tenths(res) -> list[float]:
@@ -132,9 +178,21 @@ def main(argv=None) -> dict:
     ap.add_argument("--row", default="tacpromp")
     ap.add_argument("--demo", type=int, default=0)
     ap.add_argument("--json", default=None)
+    ap.add_argument("--clearance", default=None, metavar="A:B",
+                    help="the hand's and the arm's nearest distance to each object at every "
+                         "second commanded step from A to B")
     args = ap.parse_args(argv)
+    span = None
+    if args.clearance is not None:
+        try:
+            a, b = (int(v) for v in args.clearance.split(":"))
+        except ValueError:
+            raise SystemExit(f"--clearance wants two steps A:B, got {args.clearance!r}") from None
+        if not 0 <= a <= b:
+            raise SystemExit(f"--clearance wants 0 <= A <= B, got {args.clearance!r}")
+        span = (a, b)
     torch.set_num_threads(1)
-    out = replay(args.run_dir, args.row, args.demo)
+    out = replay(args.run_dir, args.row, args.demo, span)
     logged = out["results_json"]
     print(f"\n{out['row']} demo {out['demo']} (label {out['label']}, component "
           f"{out['component']}): {out['failure'] or 'held'}; final flange "
@@ -149,6 +207,11 @@ def main(argv=None) -> dict:
                                                out["contacts_at_end_N"].items()) or "none"))
     print("commanded -> executed flange per tenth [cm]: "
           + " ".join(f"{v:.1f}" for v in out["command_to_execution_cm_per_tenth"]))
+    for row in out.get("clearance", []):
+        print(f"step {row['step']:4d}: " + " | ".join(
+            f"{obj} " + ", ".join(f"{part} {cm:+.1f} cm ({link})" for part, (cm, link)
+                                  in sorted(parts.items()))
+            for obj, parts in row.items() if obj != "step"))
     if args.json:
         Path(args.json).write_text(json.dumps(out, indent=1))
     return out
